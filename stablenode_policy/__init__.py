@@ -1,0 +1,58 @@
+"""stablenode-policy: provably stable motion generators learned with Stable Neural ODEs.
+
+The library modules here hold the math and the learning and never import a simulator;
+``stablenode_policy.envs``, ``.datasets`` and ``.eval`` build on them.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def _default_headless_gl() -> None:
+    # MuJoCo reads MUJOCO_GL when it first renders; choose a headless backend before any
+    # simulator import: EGL where an NVIDIA GPU is present, OSMesa (predictable on CPU) otherwise.
+    if "MUJOCO_GL" not in os.environ:
+        os.environ["MUJOCO_GL"] = "egl" if os.path.exists("/dev/nvidiactl") else "osmesa"
+    if "PYOPENGL_PLATFORM" not in os.environ:
+        os.environ["PYOPENGL_PLATFORM"] = os.environ["MUJOCO_GL"]
+
+
+_default_headless_gl()
+
+from .dynamics import DynamicsTerms, StableDynamics  # noqa: E402
+from .encoders import ConvEncoder, images_to_tensor  # noqa: E402
+from .flows import AffineCoupling, CouplingFlow, mlp_conditioner  # noqa: E402
+from .losses import average_hausdorff, initial_point_loss, trajectory_loss  # noqa: E402
+from .lyapunov import (  # noqa: E402
+    ICNN,
+    ConvexLyapunov,
+    Lyapunov,
+    ProductLyapunov,
+    SigmoidBlendLyapunov,
+)
+from .model import SolverConfig, StableNODE  # noqa: E402
+from .nets import MLP  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ICNN",
+    "MLP",
+    "AffineCoupling",
+    "ConvEncoder",
+    "ConvexLyapunov",
+    "CouplingFlow",
+    "DynamicsTerms",
+    "Lyapunov",
+    "ProductLyapunov",
+    "SigmoidBlendLyapunov",
+    "SolverConfig",
+    "StableDynamics",
+    "StableNODE",
+    "average_hausdorff",
+    "images_to_tensor",
+    "initial_point_loss",
+    "mlp_conditioner",
+    "trajectory_loss",
+]

@@ -1,0 +1,126 @@
+r"""Stable latent dynamics :math:`\hat f = f_\theta + u` with the corrective term of eq. (4).
+
+.. math::
+    L(x) = \nabla V(x)^\top f(x) + \alpha V(x)
+
+    u(x) = \begin{cases}
+        0 & L \le 0 \\
+        -\dfrac{\nabla V\, L + \epsilon s L f}{|\nabla V|^2 + \epsilon} & 0 < L < 1/s \\
+        -\dfrac{\nabla V\, L + \epsilon f}{|\nabla V|^2 + \epsilon} & L \ge 1/s
+    \end{cases}
+
+``u`` is continuous: the middle branch is 0 at ``L = 0`` and equals the last at ``L = 1/s``.
+With ``eps = 0`` this is the projection of Deep Stable Dynamics (Kolter and Manek 2019).
+Theorem 1: solutions converge to :math:`E = \{V \le 1/(s\alpha)\} \cup X_c`.
+
+References:
+    Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
+    ODEs, eq. (4) and Theorem 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from .lyapunov import Lyapunov
+
+__all__ = ["StableDynamics", "DynamicsTerms"]
+
+
+def _positive(name: str, value: object, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    ok = value >= 0 if allow_zero else value > 0
+    if not ok or value != value or value == float("inf"):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be finite and {bound}, got {value!r}")
+    return value
+
+
+class DynamicsTerms(NamedTuple):
+    """Every quantity of eq. (4) at a batch of states, each with batch dimension ``B`` first."""
+
+    V: Tensor  # (B,)
+    grad_V: Tensor  # (B, d)
+    f: Tensor  # (B, d) nominal field
+    L: Tensor  # (B,)
+    u: Tensor  # (B, d) corrective term
+    f_hat: Tensor  # (B, d) = f + u
+
+
+class StableDynamics(nn.Module):
+    r"""The StableNODE vector field :math:`\hat f(x) = f_\theta(x) + u(x)` of eq. (4).
+
+    Callable as ``dyn(t, x)`` with ``x`` of shape ``(B, d)``, returning ``(B, d)`` (the
+    torchdiffeq signature; the system is autonomous, ``t`` is ignored). :math:`\nabla V` is
+    taken by autograd; whenever autograd is enabled at the call the graph is kept
+    (``create_graph``), so a loss on the solution reaches the Lyapunov weights.
+
+    Arguments:
+        nominal: the nominal field :math:`f_\theta`, a module mapping ``(B, d)`` to ``(B, d)``.
+        lyapunov: the candidate :math:`V_\theta`.
+        alpha: decay rate :math:`\alpha > 0`.
+        eps: regularizer :math:`\epsilon \ge 0`; 0 gives Deep Stable Dynamics.
+        s: soft-band slope :math:`s > 0`; the soft branch covers :math:`0 < L < 1/s`.
+    """
+
+    def __init__(
+        self,
+        nominal: Callable[[Tensor], Tensor],
+        lyapunov: Lyapunov,
+        alpha: float = 1e-3,
+        eps: float = 1e-5,
+        s: float = 20.0,
+    ) -> None:
+        super().__init__()
+        if not callable(nominal):
+            raise TypeError(f"nominal must be callable (B, d) -> (B, d), got {nominal!r}")
+        if not isinstance(lyapunov, Lyapunov):
+            raise TypeError(f"lyapunov must be a stablenode_policy Lyapunov, got {lyapunov!r}")
+        self.nominal = nominal
+        self.lyapunov = lyapunov
+        self.alpha = _positive("alpha", alpha)
+        self.eps = _positive("eps", eps, allow_zero=True)
+        self.s = _positive("s", s)
+        self.nfe = 0  # evaluations since the last reset; the model resets it per solve
+
+    @property
+    def dim(self) -> int:
+        return self.lyapunov.dim
+
+    def terms(self, x: Tensor) -> DynamicsTerms:
+        """All terms of eq. (4) at ``x`` with shape ``(B, d)``."""
+        if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.dim:
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"StableDynamics expects x with shape (B, {self.dim}), got {shape}")
+        keep_graph = torch.is_grad_enabled()
+        with torch.enable_grad():
+            x_ = x if x.requires_grad else x.detach().requires_grad_(True)
+            V = self.lyapunov(x_)
+            (grad_V,) = torch.autograd.grad(V.sum(), x_, create_graph=keep_graph)
+        if not keep_graph:
+            V = V.detach()
+        f = self.nominal(x)
+        L = (grad_V * f).sum(-1) + self.alpha * V
+        L_ = L.unsqueeze(-1)
+        denom = (grad_V * grad_V).sum(-1, keepdim=True) + self.eps
+        # Where u = 0 the denominator may vanish (eps = 0 at an attractor); keep it away from 0
+        # there so the unused branch cannot put NaN into the backward pass.
+        denom = torch.where(L_ > 0, denom, torch.ones_like(denom))
+        # The soft branch's f-coefficient, eps*s*L, rises from 0 at L=0 to eps at L=1/s.
+        f_coef = self.eps * torch.clamp(self.s * L_, max=1.0)
+        u = -(grad_V * L_ + f_coef * f) / denom
+        u = torch.where(L_ > 0, u, torch.zeros_like(u))
+        return DynamicsTerms(V, grad_V, f, L, u, f + u)
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        self.nfe += 1
+        return self.terms(x).f_hat
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha:g}, eps={self.eps:g}, s={self.s:g}"

@@ -1,0 +1,320 @@
+r"""Candidate Lyapunov functions :math:`V_\theta` for StableNODE (Definition 2, Theorem 1).
+
+Every class here maps a batch of latent states ``x`` with shape ``(B, d)`` to ``V(x)`` with shape
+``(B,)``, is exactly zero at each of its attractors, positive elsewhere and continuously
+differentiable, and exposes the attractors as a ``(K, d)`` tensor through ``attractors``.
+
+The attractors can be reassigned (``lyap.attractors = x_star``) with a tensor that carries a
+graph: :class:`~stablenode_policy.model.StableNODE` does so before every solve with
+:math:`x^*_i = \psi_\theta^{-1}(z^*_i)`, so the loss also trains the output map through them.
+
+References:
+    Amos, Xu and Kolter. Input Convex Neural Networks. ICML 2017.
+    Kolter and Manek. Learning Stable Deep Dynamics Models. NeurIPS 2019.
+    Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
+    ODEs (sections "Stable Neural ODEs" and "Results on the LASA dataset").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["ICNN", "Lyapunov", "ConvexLyapunov", "SigmoidBlendLyapunov", "ProductLyapunov"]
+
+
+def _check_dim(dim: object) -> int:
+    if isinstance(dim, bool) or not isinstance(dim, int):
+        raise TypeError(f"dim must be an int, got {type(dim).__name__} {dim!r}")
+    if dim < 1:
+        raise ValueError(f"dim must be >= 1, got {dim}")
+    return dim
+
+
+def _check_hidden(hidden: object) -> tuple[int, ...]:
+    if not isinstance(hidden, Sequence) or len(hidden) == 0:
+        raise ValueError(f"hidden must be a non-empty sequence of layer widths, got {hidden!r}")
+    widths = tuple(hidden)
+    for w in widths:
+        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+            raise ValueError(f"hidden widths must be positive ints, got {hidden!r}")
+    return widths
+
+
+def _check_input(x: Tensor, dim: int, who: str) -> None:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{who} expects a torch.Tensor x, got {type(x).__name__}")
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise ValueError(f"{who} expects x with shape (B, {dim}), got {tuple(x.shape)}")
+
+
+class ICNN(nn.Module):
+    r"""Input-convex neural network :math:`g: \mathbb{R}^d \to \mathbb{R}` (Amos et al. 2017).
+
+    .. math::
+        h_1 = \sigma(W_0 x + b_0), \quad
+        h_{k+1} = \sigma(U_k h_k + W_k x + b_k), \quad
+        g(x) = U_K h_K + W_K x + b_K
+
+    with :math:`U_k \ge 0` elementwise and :math:`\sigma` = softplus (convex, non-decreasing and
+    smooth, so :math:`\nabla g` is smooth too). Non-negativity is a reparameterization,
+    :math:`U_k = \mathrm{softplus}(\tilde U_k)`, so every parameter value is a convex network.
+
+    Arguments:
+        dim: input dimension :math:`d`.
+        hidden: widths of the hidden layers.
+    """
+
+    def __init__(self, dim: int, hidden: Sequence[int] = (64, 64)) -> None:
+        super().__init__()
+        self.dim = _check_dim(dim)
+        self.hidden = _check_hidden(hidden)
+        widths = (*self.hidden, 1)
+        # W_k: unconstrained skip connections from the input to every layer.
+        self.W = nn.ModuleList(nn.Linear(self.dim, w) for w in widths)
+        # U_k: raw hidden-to-hidden weights; softplus keeps them non-negative.
+        self.U_raw = nn.ParameterList(
+            nn.Parameter(self._init_raw(w_out, w_in))
+            for w_in, w_out in zip(widths[:-1], widths[1:], strict=True)
+        )
+
+    @staticmethod
+    def _init_raw(w_out: int, w_in: int) -> Tensor:
+        # softplus(raw) ~ U(0, 2/w_in): non-negative with mean 1/w_in, so activations keep their
+        # scale through the depth at initialization.
+        u = torch.rand(w_out, w_in) * (2.0 / w_in) + 1e-6
+        return torch.log(torch.expm1(u))
+
+    def forward(self, x: Tensor) -> Tensor:
+        r"""Evaluate :math:`g(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
+        h = F.softplus(self.W[0](x))
+        for U_raw, W in zip(self.U_raw[:-1], self.W[1:-1], strict=True):
+            h = F.softplus(F.linear(h, F.softplus(U_raw)) + W(x))
+        return (F.linear(h, F.softplus(self.U_raw[-1])) + self.W[-1](x)).squeeze(-1)
+
+
+class Lyapunov(nn.Module):
+    """Base class: a candidate Lyapunov function with a ``(K, d)`` tensor of ``attractors``."""
+
+    dim: int
+
+    @property
+    def attractors(self) -> Tensor:
+        raise NotImplementedError
+
+    @attractors.setter
+    def attractors(self, value: Tensor) -> None:
+        raise NotImplementedError
+
+    def _check_attractors(self, value: Tensor, k: int) -> Tensor:
+        if not isinstance(value, Tensor):
+            value = torch.as_tensor(value, dtype=torch.get_default_dtype())
+        if value.ndim == 1:
+            value = value.unsqueeze(0)
+        if value.shape != (k, self.dim):
+            raise ValueError(
+                f"{type(self).__name__} expects attractors with shape ({k}, {self.dim}), "
+                f"got {tuple(value.shape)}"
+            )
+        if not torch.isfinite(value).all():
+            raise ValueError(f"{type(self).__name__} attractors must be finite, got {value}")
+        return value
+
+
+class ConvexLyapunov(Lyapunov):
+    r"""Convex positive-definite candidate anchored at one attractor ``center`` :math:`c`.
+
+    .. math::
+        V(x) = g(x) - g(c) - \nabla g(c)^\top (x - c) + q\,|x - c|^2
+
+    where :math:`g` is an :class:`ICNN`. The first three terms are the Bregman divergence of the
+    convex :math:`g`, which is :math:`\ge 0` and zero at :math:`x = c`; the quadratic makes ``V``
+    strictly convex, so :math:`c` is its only minimum and only critical point, ``V(c) = 0`` and
+    ``V > 0`` elsewhere. ``V`` is smooth (softplus activations).
+
+    The first-order anchoring replaces the ``ReHU(g(x) - g(c)) + q|x-c|^2`` form of Kolter and
+    Manek: a random ICNN has regions where :math:`g(x) < g(c)`, and the thin, steep ReHU band
+    at their edge makes :math:`\hat f` nearly discontinuous there, so solvers chatter on it.
+
+    Arguments:
+        dim: state dimension :math:`d`.
+        center: the attractor :math:`c`, shape ``(d,)``.
+        hidden: ICNN hidden widths.
+        q: weight of the quadratic term, ``> 0``.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        center: Tensor | Sequence[float] | None = None,
+        hidden: Sequence[int] = (64, 64),
+        q: float = 1e-2,
+    ) -> None:
+        super().__init__()
+        self.dim = _check_dim(dim)
+        if isinstance(q, bool) or not isinstance(q, (int, float)) or not q > 0:
+            raise ValueError(f"q must be a positive number, got {q!r}")
+        self.q = float(q)
+        self.g = ICNN(self.dim, hidden)
+        if center is None:
+            center = torch.zeros(self.dim)
+        self.register_buffer("center", self._check_attractors(center, 1)[0].clone())
+
+    @property
+    def attractors(self) -> Tensor:
+        return self.center.unsqueeze(0)
+
+    @attractors.setter
+    def attractors(self, value: Tensor) -> None:
+        self.center = self._check_attractors(value, 1)[0]
+
+    def forward(self, x: Tensor) -> Tensor:
+        r"""Evaluate :math:`V(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
+        _check_input(x, self.dim, type(self).__name__)
+        c = self.center.to(x)
+        with torch.enable_grad():
+            c_ = c if c.requires_grad else c.detach().requires_grad_(True)
+            g_c = self.g(c_.unsqueeze(0))
+            # Keep the graph whenever autograd is on: grad V then reaches the ICNN weights.
+            (dg_c,) = torch.autograd.grad(g_c.sum(), c_, create_graph=torch.is_grad_enabled())
+        if not torch.is_grad_enabled():
+            g_c, dg_c = g_c.detach(), dg_c.detach()
+        dx = x - c
+        # The Bregman divergence is >= 0 by convexity; the clamp only removes round-off.
+        bregman = torch.clamp(self.g(x) - g_c - dx @ dg_c, min=0.0)
+        return bregman + self.q * (dx * dx).sum(-1)
+
+
+class SigmoidBlendLyapunov(Lyapunov):
+    r"""Two-attractor candidate: the paper's sigmoid blend of two single-attractor candidates.
+
+    The paper writes :math:`V = \sigma_\gamma(x) V_1(x) + (1 - \sigma_\gamma(x)) V_2(x)`.
+    Orientation of the blend: with attractors :math:`x^*_1` (of ``v1``) and :math:`x^*_2`
+    (of ``v2``), midpoint :math:`m` and unit axis :math:`n = (x^*_1 - x^*_2)/|x^*_1 - x^*_2|`,
+
+    .. math::
+        \sigma_\gamma(x) = \mathrm{sigmoid}\big(\gamma\, n^\top (x - m)\big),
+
+    so :math:`\sigma_\gamma \to 1` on the side of :math:`x^*_1` (``V`` follows ``v1``) and
+    :math:`\to 0` on the side of :math:`x^*_2` (``V`` follows ``v2``); the switch happens on
+    the hyperplane through :math:`m` normal to the axis, over a width of about :math:`4/\gamma`.
+
+    ``form="convex"`` is the paper's convex combination literally. It is not zero at the
+    attractors: :math:`V(x^*_1) = (1-\sigma_\gamma(x^*_1)) V_2(x^*_1) > 0`, so its minima sit
+    slightly off :math:`x^*_i` and Theorem 1's assumption fails. The default ``form="harmonic"``
+    blends the same two functions with the same weight as a weighted harmonic mean,
+
+    .. math::
+        \frac{1}{V} = \frac{\sigma_\gamma}{V_1} + \frac{1-\sigma_\gamma}{V_2}
+        \iff V = \frac{V_1 V_2}{\sigma_\gamma V_2 + (1-\sigma_\gamma) V_1},
+
+    which equals the paper's blend wherever the sigmoid saturates, is exactly zero at both
+    attractors, positive elsewhere and smooth (the denominator never vanishes).
+
+    Arguments:
+        v1: candidate for the first attractor (one attractor, e.g. :class:`ConvexLyapunov`).
+        v2: candidate for the second attractor.
+        gamma: sigmoid scale :math:`\gamma > 0` (in inverse units of ``x``).
+        form: ``"harmonic"`` (exact zeros) or ``"convex"`` (the paper's formula).
+    """
+
+    def __init__(
+        self, v1: Lyapunov, v2: Lyapunov, gamma: float = 70.0, form: str = "harmonic"
+    ) -> None:
+        super().__init__()
+        for name, v in (("v1", v1), ("v2", v2)):
+            if not isinstance(v, Lyapunov) or v.attractors.shape[0] != 1:
+                raise TypeError(f"{name} must be a single-attractor Lyapunov, got {v!r}")
+        if v1.dim != v2.dim:
+            raise ValueError(f"v1 and v2 must share dim, got {v1.dim} and {v2.dim}")
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
+            raise ValueError(f"gamma must be a positive number, got {gamma!r}")
+        if form not in ("harmonic", "convex"):
+            raise ValueError(f"form must be 'harmonic' or 'convex', got {form!r}")
+        self.v1, self.v2, self.gamma, self.form, self.dim = v1, v2, float(gamma), form, v1.dim
+
+    @property
+    def attractors(self) -> Tensor:
+        return torch.cat([self.v1.attractors, self.v2.attractors])
+
+    @attractors.setter
+    def attractors(self, value: Tensor) -> None:
+        value = self._check_attractors(value, 2)
+        self.v1.attractors, self.v2.attractors = value[:1], value[1:]
+
+    def weight(self, x: Tensor) -> Tensor:
+        r""":math:`\sigma_\gamma(x)` with shape ``(B,)``: 1 towards ``v1``'s attractor."""
+        c1, c2 = self.v1.attractors[0].to(x), self.v2.attractors[0].to(x)
+        n = (c1 - c2) / torch.linalg.vector_norm(c1 - c2)
+        return torch.sigmoid(self.gamma * ((x - 0.5 * (c1 + c2)) @ n))
+
+    def forward(self, x: Tensor) -> Tensor:
+        _check_input(x, self.dim, type(self).__name__)
+        s, V1, V2 = self.weight(x), self.v1(x), self.v2(x)
+        if self.form == "convex":
+            return s * V1 + (1 - s) * V2
+        return V1 * V2 / (s * V2 + (1 - s) * V1)
+
+
+class ProductLyapunov(Lyapunov):
+    r"""N-attractor candidate: the paper's product :math:`V = \prod_i V_i / D_i`.
+
+    Each factor :math:`V_i` is a single-attractor candidate, so ``V`` is exactly zero at every
+    attractor and positive elsewhere. It has spurious critical points between the attractors
+    (the set :math:`X_c` of Theorem 1).
+
+    Normalization (``normalize=True``): a raw product of K quadratic-like factors spans many
+    orders of magnitude, and the corrective term :math:`\alpha V \nabla V / (|\nabla V|^2 +
+    \epsilon)` near a critical point peaks at :math:`\alpha V / (2\sqrt\epsilon)`, so an
+    unscaled V makes the ODE needlessly stiff and :math:`\epsilon` meaningless. Each factor is
+    divided by :math:`D_i`, its mean value at the other attractors,
+    :math:`D_i = \frac{1}{K-1}\sum_{j \ne i} V_i(x^*_j)`, so ``V`` is dimensionless and of
+    order one at the scale of the attractor spacing. :math:`D_i` follows the parameters (it is
+    part of the graph). With one factor, or ``normalize=False``, :math:`D_i = 1`.
+
+    Arguments:
+        vs: the single-attractor factors :math:`V_i`, all of one ``dim``.
+        normalize: divide each factor by :math:`D_i`.
+    """
+
+    def __init__(self, vs: Sequence[Lyapunov], normalize: bool = True) -> None:
+        super().__init__()
+        vs = list(vs)
+        if len(vs) == 0:
+            raise ValueError("ProductLyapunov needs at least one factor, got an empty list")
+        for i, v in enumerate(vs):
+            if not isinstance(v, Lyapunov) or v.attractors.shape[0] != 1:
+                raise TypeError(f"vs[{i}] must be a single-attractor Lyapunov, got {v!r}")
+        dims = {v.dim for v in vs}
+        if len(dims) != 1:
+            raise ValueError(f"all factors must share dim, got dims {sorted(dims)}")
+        self.vs = nn.ModuleList(vs)
+        self.dim = vs[0].dim
+        self.normalize = bool(normalize)
+
+    @property
+    def attractors(self) -> Tensor:
+        return torch.cat([v.attractors for v in self.vs])
+
+    @attractors.setter
+    def attractors(self, value: Tensor) -> None:
+        value = self._check_attractors(value, len(self.vs))
+        for i, v in enumerate(self.vs):
+            v.attractors = value[i : i + 1]
+
+    def scales(self) -> Tensor:
+        r""":math:`D_i` with shape ``(K,)``."""
+        K = len(self.vs)
+        if not self.normalize or K == 1:
+            return torch.ones(K, dtype=self.attractors.dtype, device=self.attractors.device)
+        X = self.attractors
+        rows = [v(X) for v in self.vs]  # rows[i][j] = V_i(x*_j), zero on the diagonal
+        return torch.stack([r.sum() / (K - 1) for r in rows])
+
+    def forward(self, x: Tensor) -> Tensor:
+        _check_input(x, self.dim, type(self).__name__)
+        V = torch.stack([v(x) for v in self.vs], dim=-1)  # (B, K)
+        return (V / self.scales().to(x)).prod(-1)

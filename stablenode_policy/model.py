@@ -1,0 +1,177 @@
+r"""StableNODE (Definition 2): input map, stable latent dynamics, output map, attractors.
+
+.. math::
+    x(t_0) = \phi_\theta(y), \qquad \dot x = \hat f(x), \qquad z(t) = \psi_\theta(x(t))
+
+Attractors are given in output space, :math:`Z_e`, and placed in latent space as
+:math:`X_e = \psi_\theta^{-1}(Z_e)` before every solve, so they stay where the user put them
+while :math:`\psi_\theta` trains. This module is the only caller of torchdiffeq.
+
+References:
+    Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
+    ODEs, Definition 2 and section "Attractors in the output space".
+    Chen, Rubanova, Bettencourt and Duvenaud. Neural Ordinary Differential Equations. 2018.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import torch
+import torchdiffeq
+from torch import Tensor, nn
+
+from .dynamics import StableDynamics
+from .flows import CouplingFlow
+
+__all__ = ["StableNODE", "SolverConfig", "SOLVERS"]
+
+SOLVERS = ("dopri5", "euler", "rk4")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SolverConfig:
+    """How :class:`StableNODE` integrates the latent ODE.
+
+    Attributes:
+        method: ``"dopri5"`` (adaptive, default), ``"euler"`` or ``"rk4"`` (fixed step).
+        rtol, atol: tolerances of the adaptive solver.
+        step_size: step of the fixed-step solvers; ``None`` steps on the output times ``t``.
+        adjoint: gradients by the adjoint ODE instead of autodiff through the solver.
+    """
+
+    method: str = "dopri5"
+    rtol: float = 1e-5
+    atol: float = 1e-6
+    step_size: float | None = None
+    adjoint: bool = False
+
+    def __post_init__(self) -> None:
+        if self.method not in SOLVERS:
+            raise ValueError(f"method must be one of {SOLVERS}, got {self.method!r}")
+        for name in ("rtol", "atol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.step_size is not None and not (
+            isinstance(self.step_size, (int, float)) and self.step_size > 0
+        ):
+            raise ValueError(f"step_size must be None or a positive number, got {self.step_size!r}")
+        if not isinstance(self.adjoint, bool):
+            raise TypeError(f"adjoint must be a bool, got {self.adjoint!r}")
+
+
+class StableNODE(nn.Module):
+    r"""A StableNODE: ``model(y, t) -> z`` with ``z`` of shape ``(B, T, d)``.
+
+    Arguments:
+        dynamics: the stable latent field :math:`\hat f` (:class:`StableDynamics`).
+        encoder: input map :math:`\phi_\theta`, ``(B, ...) -> (B, d)``; ``None`` is the identity.
+        flow: output map :math:`\psi_\theta` (:class:`CouplingFlow`); ``None`` is the identity.
+        attractors: :math:`Z_e` in OUTPUT space, shape ``(K, d)`` with ``K`` the number of
+            attractors of the Lyapunov function; ``None`` keeps the Lyapunov's own (latent)
+            attractors unchanged.
+        solver: a :class:`SolverConfig`, or its fields as keyword arguments.
+    """
+
+    def __init__(
+        self,
+        dynamics: StableDynamics,
+        encoder: nn.Module | None = None,
+        flow: CouplingFlow | None = None,
+        attractors: Tensor | Sequence[Sequence[float]] | None = None,
+        solver: SolverConfig | None = None,
+        **solver_fields: object,
+    ) -> None:
+        super().__init__()
+        if not isinstance(dynamics, StableDynamics):
+            raise TypeError(f"dynamics must be a StableDynamics, got {type(dynamics).__name__}")
+        unknown = set(solver_fields) - {f.name for f in dataclasses.fields(SolverConfig)}
+        if unknown:
+            raise TypeError(f"unknown solver option(s) {sorted(unknown)}")
+        if solver is not None and solver_fields:
+            raise TypeError("give either solver=SolverConfig(...) or its fields, not both")
+        self.solver = solver or SolverConfig(**solver_fields)
+        d = dynamics.dim
+        if flow is not None and getattr(flow, "dim", d) != d:
+            raise ValueError(f"flow dim {flow.dim} does not match the dynamics' dim {d}")
+        self.dynamics, self.encoder, self.flow = dynamics, encoder, flow
+        if attractors is not None:
+            z_star = torch.as_tensor(attractors, dtype=torch.get_default_dtype())
+            k = dynamics.lyapunov.attractors.shape[0]
+            if z_star.ndim == 1:
+                z_star = z_star.unsqueeze(0)
+            if z_star.shape != (k, d) or not torch.isfinite(z_star).all():
+                raise ValueError(
+                    f"attractors must be finite with shape ({k}, {d}) to match the Lyapunov "
+                    f"function, got shape {tuple(z_star.shape)}"
+                )
+            self.register_buffer("z_star", z_star.clone())
+        else:
+            self.z_star = None
+        self.nfe = 0  # function evaluations of the last solve
+        self.sync_attractors()
+
+    @property
+    def dim(self) -> int:
+        return self.dynamics.dim
+
+    def encode(self, y: Tensor) -> Tensor:
+        r""":math:`x_0 = \phi_\theta(y)` with shape ``(B, d)``."""
+        x0 = y if self.encoder is None else self.encoder(y)
+        if not isinstance(x0, Tensor) or x0.ndim != 2 or x0.shape[1] != self.dim:
+            shape = tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__
+            raise ValueError(f"initial latent state must have shape (B, {self.dim}), got {shape}")
+        return x0
+
+    def decode(self, x: Tensor) -> Tensor:
+        r""":math:`z = \psi_\theta(x)`, shape ``(*, d)`` to ``(*, d)``."""
+        return x if self.flow is None else self.flow(x)
+
+    def latent_attractors(self) -> Tensor:
+        r""":math:`X_e = \psi_\theta^{-1}(Z_e)` with shape ``(K, d)``."""
+        if self.z_star is None:
+            return self.dynamics.lyapunov.attractors
+        return self.z_star if self.flow is None else self.flow.inverse(self.z_star)
+
+    def sync_attractors(self) -> None:
+        """Place the Lyapunov function's attractors at :math:`\\psi^{-1}(Z_e)` (with graph)."""
+        if self.z_star is not None:
+            self.dynamics.lyapunov.attractors = self.latent_attractors()
+
+    def integrate(self, x0: Tensor, t: Tensor) -> Tensor:
+        """Solve from ``x0`` ``(B, d)`` at times ``t`` ``(T,)``; returns ``(B, T, d)``."""
+        t = self._check_times(t, x0)
+        self.sync_attractors()
+        cfg = self.solver
+        options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
+        kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
+        self.dynamics.nfe = 0
+        if cfg.adjoint:
+            # The latent attractors depend on the flow's weights, which are not parameters of
+            # the dynamics module: hand them to the adjoint solve explicitly.
+            params = list(self.dynamics.parameters())
+            if self.flow is not None and self.z_star is not None:
+                params += list(self.flow.parameters())
+            x = torchdiffeq.odeint_adjoint(
+                self.dynamics, x0, t, adjoint_params=tuple(params), **kwargs
+            )
+        else:
+            x = torchdiffeq.odeint(self.dynamics, x0, t, **kwargs)
+        self.nfe = self.dynamics.nfe
+        return x.transpose(0, 1)
+
+    def forward(self, y: Tensor, t: Tensor) -> Tensor:
+        r"""Generate :math:`z(t) = \psi_\theta(x(t))` with shape ``(B, T, d)`` from inputs ``y``."""
+        return self.decode(self.integrate(self.encode(y), t))
+
+    def _check_times(self, t: Tensor, x0: Tensor) -> Tensor:
+        t = torch.as_tensor(t, dtype=x0.dtype, device=x0.device)
+        if t.ndim != 1 or t.numel() < 2:
+            raise ValueError(
+                f"t must be a 1-D tensor of at least 2 times, got shape {tuple(t.shape)}"
+            )
+        if not torch.isfinite(t).all() or not (t[1:] > t[:-1]).all():
+            raise ValueError("t must be finite and strictly increasing")
+        return t
