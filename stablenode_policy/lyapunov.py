@@ -17,7 +17,8 @@ References:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -66,15 +67,20 @@ class ICNN(nn.Module):
     Arguments:
         dim: input dimension :math:`d`.
         hidden: widths of the hidden layers.
+        affine_output: include the output skip :math:`W_K x + b_K`. An affine term cancels in
+            a first-order anchored :class:`ConvexLyapunov`, which therefore leaves it out.
     """
 
-    def __init__(self, dim: int, hidden: Sequence[int] = (64, 64)) -> None:
+    def __init__(
+        self, dim: int, hidden: Sequence[int] = (64, 64), affine_output: bool = True
+    ) -> None:
         super().__init__()
         self.dim = _check_dim(dim)
         self.hidden = _check_hidden(hidden)
         widths = (*self.hidden, 1)
-        # W_k: unconstrained skip connections from the input to every layer.
-        self.W = nn.ModuleList(nn.Linear(self.dim, w) for w in widths)
+        # W_k: unconstrained skip connections from the input to every hidden layer.
+        self.W = nn.ModuleList(nn.Linear(self.dim, w) for w in self.hidden)
+        self.W_out = nn.Linear(self.dim, 1) if affine_output else None
         # U_k: raw hidden-to-hidden weights; softplus keeps them non-negative.
         self.U_raw = nn.ParameterList(
             nn.Parameter(self._init_raw(w_out, w_in))
@@ -91,15 +97,46 @@ class ICNN(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         r"""Evaluate :math:`g(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
         h = F.softplus(self.W[0](x))
-        for U_raw, W in zip(self.U_raw[:-1], self.W[1:-1], strict=True):
+        for U_raw, W in zip(self.U_raw[:-1], self.W[1:], strict=True):
             h = F.softplus(F.linear(h, F.softplus(U_raw)) + W(x))
-        return (F.linear(h, F.softplus(self.U_raw[-1])) + self.W[-1](x)).squeeze(-1)
+        out = F.linear(h, F.softplus(self.U_raw[-1]))
+        if self.W_out is not None:
+            out = out + self.W_out(x)
+        return out.squeeze(-1)
 
 
 class Lyapunov(nn.Module):
-    """Base class: a candidate Lyapunov function with a ``(K, d)`` tensor of ``attractors``."""
+    """Base class: a candidate Lyapunov function with a ``(K, d)`` tensor of ``attractors``.
+
+    Terms that depend only on the parameters and the attractors (``g(c)``, ``grad g(c)``, the
+    product's scales) are recomputed at every call, unless inside :meth:`cached`, which an ODE
+    solve uses: within one solve the parameters do not change.
+    """
 
     dim: int
+    _cache: dict | None = None
+
+    @contextlib.contextmanager
+    def cached(self) -> Iterator[None]:
+        """Memoize the parameter-only terms of this function and its parts until exit."""
+        parts = [m for m in self.modules() if isinstance(m, Lyapunov)]
+        for m in parts:
+            m._cache = {}
+        try:
+            yield
+        finally:
+            for m in parts:
+                m._cache = None
+
+    def _memo(self, name: str, like: Tensor, compute):  # noqa: ANN001, ANN202
+        # Keyed by grad mode too: a term computed without a graph must not serve a solve that
+        # backpropagates through it.
+        if self._cache is None:
+            return compute()
+        key = (name, like.dtype, like.device, torch.is_grad_enabled())
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
 
     @property
     def attractors(self) -> Tensor:
@@ -158,7 +195,7 @@ class ConvexLyapunov(Lyapunov):
         if isinstance(q, bool) or not isinstance(q, (int, float)) or not q > 0:
             raise ValueError(f"q must be a positive number, got {q!r}")
         self.q = float(q)
-        self.g = ICNN(self.dim, hidden)
+        self.g = ICNN(self.dim, hidden, affine_output=False)
         if center is None:
             center = torch.zeros(self.dim)
         self.register_buffer("center", self._check_attractors(center, 1)[0].clone())
@@ -170,18 +207,26 @@ class ConvexLyapunov(Lyapunov):
     @attractors.setter
     def attractors(self, value: Tensor) -> None:
         self.center = self._check_attractors(value, 1)[0]
+        if self._cache is not None:
+            self._cache.clear()
 
-    def forward(self, x: Tensor) -> Tensor:
-        r"""Evaluate :math:`V(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
-        _check_input(x, self.dim, type(self).__name__)
-        c = self.center.to(x)
+    def _anchor(self, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:math:`c`, :math:`g(c)` and :math:`\nabla g(c)` in the dtype of ``like``."""
+        c = self.center.to(like)
+        keep_graph = torch.is_grad_enabled()
         with torch.enable_grad():
             c_ = c if c.requires_grad else c.detach().requires_grad_(True)
             g_c = self.g(c_.unsqueeze(0))
             # Keep the graph whenever autograd is on: grad V then reaches the ICNN weights.
-            (dg_c,) = torch.autograd.grad(g_c.sum(), c_, create_graph=torch.is_grad_enabled())
-        if not torch.is_grad_enabled():
+            (dg_c,) = torch.autograd.grad(g_c.sum(), c_, create_graph=keep_graph)
+        if not keep_graph:
             g_c, dg_c = g_c.detach(), dg_c.detach()
+        return c, g_c, dg_c
+
+    def forward(self, x: Tensor) -> Tensor:
+        r"""Evaluate :math:`V(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
+        _check_input(x, self.dim, type(self).__name__)
+        c, g_c, dg_c = self._memo("anchor", x, lambda: self._anchor(x))
         dx = x - c
         # The Bregman divergence is >= 0 by convexity; the clamp only removes round-off.
         bregman = torch.clamp(self.g(x) - g_c - dx @ dg_c, min=0.0)
@@ -311,10 +356,13 @@ class ProductLyapunov(Lyapunov):
         if not self.normalize or K == 1:
             return torch.ones(K, dtype=self.attractors.dtype, device=self.attractors.device)
         X = self.attractors
-        rows = [v(X) for v in self.vs]  # rows[i][j] = V_i(x*_j), zero on the diagonal
-        return torch.stack([r.sum() / (K - 1) for r in rows])
+        return self.factors(X).sum(0) / (K - 1)  # factors(X)[j, i] = V_i(x*_j), 0 if i == j
+
+    def factors(self, x: Tensor) -> Tensor:
+        """The unnormalized factors :math:`V_i(x)` with shape ``(B, K)``."""
+        return torch.stack([v(x) for v in self.vs], dim=-1)
 
     def forward(self, x: Tensor) -> Tensor:
         _check_input(x, self.dim, type(self).__name__)
-        V = torch.stack([v(x) for v in self.vs], dim=-1)  # (B, K)
-        return (V / self.scales().to(x)).prod(-1)
+        D = self._memo("scales", x, lambda: self.scales().to(x))
+        return (self.factors(x) / D).prod(-1)

@@ -148,19 +148,23 @@ class StableNODE(nn.Module):
         options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
         kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
         self.dynamics.nfe = 0
+        with self.dynamics.lyapunov.cached():
+            x = self._odeint(x0, t, kwargs)
+        self.nfe = self.dynamics.nfe
+        return x.transpose(0, 1)
+
+    def _odeint(self, x0: Tensor, t: Tensor, kwargs: dict) -> Tensor:
+        cfg = self.solver
         if cfg.adjoint:
             # The latent attractors depend on the flow's weights, which are not parameters of
             # the dynamics module: hand them to the adjoint solve explicitly.
             params = list(self.dynamics.parameters())
             if self.flow is not None and self.z_star is not None:
                 params += list(self.flow.parameters())
-            x = torchdiffeq.odeint_adjoint(
+            return torchdiffeq.odeint_adjoint(
                 self.dynamics, x0, t, adjoint_params=tuple(params), **kwargs
             )
-        else:
-            x = torchdiffeq.odeint(self.dynamics, x0, t, **kwargs)
-        self.nfe = self.dynamics.nfe
-        return x.transpose(0, 1)
+        return torchdiffeq.odeint(self.dynamics, x0, t, **kwargs)
 
     def forward(self, y: Tensor, t: Tensor) -> Tensor:
         r"""Generate :math:`z(t) = \psi_\theta(x(t))` with shape ``(B, T, d)`` from inputs ``y``."""

@@ -1,0 +1,134 @@
+import pytest
+import torch
+
+from stablenode_policy import (
+    MLP,
+    ConvEncoder,
+    ConvexLyapunov,
+    CouplingFlow,
+    ProductLyapunov,
+    SolverConfig,
+    StableDynamics,
+    StableNODE,
+    trajectory_loss,
+)
+
+pytestmark = pytest.mark.usefixtures("float64")
+
+
+def _perturb(module, scale=0.1, seed=0):
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn_like(p))
+    return module
+
+
+class _MinusX(torch.nn.Module):
+    def forward(self, x):
+        return -x
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [
+        dict(method="dopri5"),
+        dict(method="rk4", step_size=0.01),
+        dict(method="euler", step_size=1e-3),
+    ],
+)
+def test_matches_closed_form_solution(solver):
+    # With f = -x and a convex V minimal at 0, grad V . x >= V, so L = grad V . f + alpha V
+    # <= (alpha - 1) V <= 0: u vanishes and x(t) = x0 exp(-t) exactly.
+    torch.manual_seed(0)
+    dyn = StableDynamics(_MinusX(), ConvexLyapunov(3, torch.zeros(3)), alpha=0.5, eps=1e-4, s=10.0)
+    model = StableNODE(dyn, rtol=1e-9, atol=1e-11, **{k: v for k, v in solver.items()})
+    x0 = torch.randn(16, 3)
+    t = torch.linspace(0, 2, 21)
+    with torch.no_grad():
+        assert torch.all(dyn.terms(x0).L <= 0)
+        x = model(x0, t)
+    exact = x0[:, None] * torch.exp(-t)[None, :, None]
+    tol = {"dopri5": 1e-8, "rk4": 1e-9, "euler": 2e-3}[solver["method"]]
+    assert x.shape == (16, 21, 3)
+    assert (x - exact).abs().max() < tol
+
+
+def _image_model(adjoint=False):
+    torch.manual_seed(1)
+    d = 6
+    centers = torch.randn(5, d)
+    V = ProductLyapunov([ConvexLyapunov(d, c, hidden=(16, 16)) for c in centers])
+    dyn = StableDynamics(MLP(d, d, (16, 16)), V, alpha=1.0, eps=1e-4, s=10.0)
+    flow = _perturb(CouplingFlow(d, 3, hidden=(16,)), seed=2)
+    return StableNODE(
+        dyn, ConvEncoder(d), flow, attractors=centers, rtol=1e-8, atol=1e-10, adjoint=adjoint
+    )
+
+
+def test_gradients_reach_every_parameter_through_dopri5():
+    model = _image_model()
+    y = torch.rand(2, 3, 84, 84)
+    z = model(y, torch.linspace(0, 1, 8))
+    loss = trajectory_loss(z, torch.randn(2, 10, 6), k=15.0)
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient reaches {name}"
+
+
+def test_adjoint_and_direct_gradients_agree():
+    y = torch.rand(2, 3, 84, 84)
+    target = torch.randn(2, 10, 6)
+    grads = []
+    for adjoint in (False, True):
+        model = _image_model(adjoint)
+        trajectory_loss(model(y, torch.linspace(0, 1, 6)), target, k=15.0).backward()
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters()})
+    for name in grads[0]:
+        assert torch.allclose(grads[0][name], grads[1][name], rtol=1e-5, atol=1e-9), name
+
+
+def test_attractors_are_set_in_output_space():
+    model = _image_model()
+    x_star = model.latent_attractors()
+    assert torch.allclose(model.flow(x_star), model.z_star, atol=1e-10)
+    assert torch.equal(model.dynamics.lyapunov.attractors, x_star)
+    assert torch.all(model.dynamics.lyapunov(x_star).abs() < 1e-12)
+    # Change the flow's weights: the next solve moves the latent attractors with it.
+    _perturb(model.flow, seed=5)
+    model.integrate(torch.randn(1, 6), torch.linspace(0, 0.1, 2))
+    assert torch.allclose(model.flow(model.dynamics.lyapunov.attractors), model.z_star, atol=1e-10)
+
+
+@pytest.mark.parametrize("s", [100.0, 1e4])
+def test_output_trajectories_converge_into_E_around_the_output_attractor(s):
+    torch.manual_seed(3)
+    z_star = torch.tensor([[0.5, -0.3]])
+    dyn = StableDynamics(MLP(2, 2), ConvexLyapunov(2), alpha=1.0, eps=1e-4, s=s)
+    model = StableNODE(dyn, flow=_perturb(CouplingFlow(2), 0.2), attractors=z_star)
+    with torch.no_grad():
+        z = model(4 * torch.randn(50, 2), torch.linspace(0, 40, 5))
+        V_end = dyn.lyapunov(model.flow.inverse(z[:, -1]))
+    # Theorem 1: the limit lies in E = {V <= 1/(s alpha)}, which shrinks onto z* as s grows.
+    assert torch.all(V_end <= 1 / (s * dyn.alpha) * (1 + 1e-4))
+    radius = {100.0: 0.3, 1e4: 0.03}[s]
+    assert (z[:, -1] - z_star).norm(dim=-1).max() < radius
+
+
+def test_bad_solver_options():
+    dyn = StableDynamics(MLP(2, 2), ConvexLyapunov(2))
+    with pytest.raises(ValueError, match="method"):
+        StableNODE(dyn, method="heun")
+    with pytest.raises(TypeError, match="unknown solver option"):
+        StableNODE(dyn, rtool=1e-3)
+    with pytest.raises(ValueError, match="rtol"):
+        SolverConfig(rtol=0)
+    with pytest.raises(ValueError, match="attractors"):
+        StableNODE(dyn, attractors=torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="flow dim"):
+        StableNODE(dyn, flow=CouplingFlow(3))
+    model = StableNODE(dyn)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        model(torch.zeros(1, 2), torch.tensor([0.0, 1.0, 0.5]))
+    with pytest.raises(ValueError, match=r"\(B, 2\)"):
+        model(torch.zeros(1, 3), torch.linspace(0, 1, 3))
