@@ -56,3 +56,15 @@ __all__ = [
     "mlp_conditioner",
     "trajectory_loss",
 ]
+
+
+def _register_envs() -> None:
+    # The entry point is a string, so registering imports no simulator; gymnasium imports
+    # stablenode_policy.envs.lift only when the env is made.
+    from gymnasium.envs.registration import register, registry
+
+    if "StableNODE/Lift-v0" not in registry:
+        register(id="StableNODE/Lift-v0", entry_point="stablenode_policy.envs.lift:LiftEnv")
+
+
+_register_envs()

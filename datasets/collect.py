@@ -1,0 +1,281 @@
+"""``stablenode collect``: scripted Lift demonstrations, written in robomimic's HDF5 schema.
+
+Each attempt resets the scene with its own seed, draws a :class:`DemoStyle`, and runs the
+:class:`ScriptedLiftExpert` until the cube is lifted (robosuite's success check) or the horizon
+passes; failed attempts are discarded. Stepping never renders: a successful demo is replayed
+from its recorded MuJoCo states afterwards to render one upright ``agentview`` frame per step
+(the same frames a rendering rollout would give), so discarded attempts cost no rendering.
+
+Example::
+
+    stablenode collect --demos 120 --out datasets/lift_scripted.hdf5 --seed 0
+    stablenode collect --demos 120 --out datasets/lift_wide.hdf5 --rect 0.08 0.08
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame, seed_episode_rng
+
+from .robomimic import RobomimicWriter
+from .scripted import DemoStyle, ScriptedLiftExpert
+
+__all__ = ["CollectSummary", "add_arguments", "collect_demos", "env_args", "run"]
+
+#: Low-dimensional observation keys stored per step, as robomimic names them.
+LOW_DIM_KEYS = (
+    "object",
+    "robot0_eef_pos",
+    "robot0_eef_quat",
+    "robot0_gripper_qpos",
+    "robot0_gripper_qvel",
+    "robot0_joint_pos",
+    "robot0_joint_pos_cos",
+    "robot0_joint_pos_sin",
+    "robot0_joint_vel",
+)
+
+
+@dataclass(frozen=True)
+class CollectSummary:
+    """What :func:`collect_demos` wrote.
+
+    Attributes:
+        path: The HDF5 file.
+        demos: Demos written.
+        attempts: Episodes run, failures included.
+        total_samples: Steps over all demos (``data.attrs["total"]``).
+    """
+
+    path: Path
+    demos: int
+    attempts: int
+    total_samples: int
+
+    @property
+    def success_rate(self) -> float:
+        """Share of attempts that lifted the cube."""
+        return self.demos / self.attempts
+
+
+def env_args(config: LiftConfig, **extra: Any) -> dict[str, Any]:
+    """robomimic's ``env_args`` for scenes built from ``config``.
+
+    ``env_kwargs`` rebuild the scene with ``robosuite.make("Lift", **env_kwargs)``, as
+    robomimic does for rollouts, with camera observations on; robosuite takes the cube
+    rectangle only as a sampler object, so it travels in ``env_args["stablenode"]`` with the
+    full :class:`LiftConfig` and ``extra``.
+    """
+    import robosuite
+
+    kwargs = config.env_kwargs()
+    kwargs["use_camera_obs"] = True
+    return {
+        "env_name": "Lift",
+        "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+        "env_version": robosuite.__version__,
+        "env_kwargs": kwargs,
+        "stablenode": {"lift_config": dataclasses.asdict(config), **extra},
+    }
+
+
+def _low_dim(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    obs = {key: np.array(raw[key], dtype=np.float64) for key in LOW_DIM_KEYS if key != "object"}
+    obs["object"] = np.array(raw["object-state"], dtype=np.float64)
+    return obs
+
+
+def _run_attempt(
+    sim_env: Any, expert: ScriptedLiftExpert, style: DemoStyle, seed: int, horizon: int
+) -> dict[str, Any] | None:
+    """One scripted episode; its record, or ``None`` if the cube was not lifted."""
+    seed_episode_rng(sim_env, np.random.default_rng(seed))
+    raw = sim_env.reset()
+    expert.reset(raw["cube_pos"], style)
+    states, actions, rewards, obs = [], [], [], [_low_dim(raw)]
+    for _ in range(horizon):
+        states.append(sim_env.sim.get_state().flatten())
+        action = expert(raw)
+        raw, reward, _, _ = sim_env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        obs.append(_low_dim(raw))
+        # Stop at success, as robomimic's human demos do.
+        if sim_env._check_success():
+            final_state = sim_env.sim.get_state().flatten()
+            return {
+                "states": np.array(states),
+                "final_state": final_state,
+                "actions": np.array(actions, dtype=np.float64),
+                "rewards": np.array(rewards, dtype=np.float64),
+                "obs": obs,
+            }
+    return None
+
+
+def _replay_frames(sim_env: Any, states: np.ndarray, config: LiftConfig) -> np.ndarray:
+    """Upright frames of the given flattened MuJoCo states, uint8 ``(len(states), S, S, 3)``."""
+    frames = np.empty((len(states), config.image_size, config.image_size, 3), np.uint8)
+    for i, state in enumerate(states):
+        sim_env.sim.set_state_from_flattened(state)
+        sim_env.sim.forward()
+        frames[i] = render_frame(sim_env, config.camera, config.image_size)
+    return frames
+
+
+def collect_demos(
+    out: str | os.PathLike[str],
+    n_demos: int,
+    *,
+    seed: int = 0,
+    config: LiftConfig | None = None,
+    valid_fraction: float = 0.1,
+    max_attempts: int | None = None,
+    progress: bool = True,
+) -> CollectSummary:
+    """Records ``n_demos`` successful scripted demos into ``out`` (robomimic schema).
+
+    Args:
+        out: Destination ``.hdf5``; written to a temporary file and renamed when complete.
+        n_demos: Successful demos to keep.
+        seed: Seeds the episodes, the styles and the train/valid split.
+        config: The scene (cube rectangle, horizon, frame size); default ``LiftConfig()``.
+        valid_fraction: Share of demos in ``mask/valid``.
+        max_attempts: Give up after this many episodes; default ``2 * n_demos + 10``.
+        progress: Show a tqdm progress bar.
+
+    Returns:
+        :class:`CollectSummary`.
+    """
+    if isinstance(n_demos, bool) or not isinstance(n_demos, int) or n_demos < 1:
+        raise ValueError(f"n_demos must be a positive int, got {n_demos!r}")
+    if not 0 <= valid_fraction < 1:  # checked now, not after an hour of collecting
+        raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction!r}")
+    config = config or LiftConfig()
+    max_attempts = 2 * n_demos + 10 if max_attempts is None else max_attempts
+    if max_attempts < n_demos:
+        raise ValueError(f"max_attempts must be >= n_demos = {n_demos}, got {max_attempts!r}")
+    from tqdm import tqdm
+
+    from stablenode_policy.envs.lift import make_lift_env
+
+    sim_env = make_lift_env(config)
+    expert = ScriptedLiftExpert()
+    rng = np.random.default_rng(seed)
+    attempts = 0
+    bar = tqdm(total=n_demos, desc="collect", unit="demo", disable=not progress)
+    try:
+        with RobomimicWriter(
+            out, env_args(config, demonstrator="ScriptedLiftExpert", seed=seed)
+        ) as w:
+            while len(w.names) < n_demos:
+                if attempts >= max_attempts:
+                    raise ValueError(
+                        f"only {len(w.names)} of {attempts} scripted attempts lifted the cube "
+                        f"(max_attempts={max_attempts}); is the rectangle x_range="
+                        f"{config.x_range}, y_range={config.y_range} within reach?"
+                    )
+                attempts += 1
+                episode_seed = int(rng.integers(2**31))
+                style = DemoStyle.sample(rng)
+                record = _run_attempt(sim_env, expert, style, episode_seed, config.horizon)
+                bar.set_postfix(attempts=attempts)
+                if record is None:
+                    continue
+                T = len(record["actions"])
+                # Read per demo: a hard-resetting config rebuilds the model every episode.
+                model_file = sim_env.sim.model.get_xml()
+                frames = _replay_frames(
+                    sim_env, np.vstack([record["states"], record["final_state"]]), config
+                )
+                steps = record["obs"]
+                obs = {k: np.stack([o[k] for o in steps[:-1]]) for k in steps[0]}
+                next_obs = {k: np.stack([o[k] for o in steps[1:]]) for k in steps[0]}
+                obs["agentview_image"], next_obs["agentview_image"] = frames[:-1], frames[1:]
+                dones = np.zeros(T, dtype=np.int64)
+                dones[-1] = 1
+                w.add_demo(
+                    actions=record["actions"],
+                    states=record["states"],
+                    rewards=record["rewards"],
+                    dones=dones,
+                    obs=obs,
+                    next_obs=next_obs,
+                    model_file=model_file,
+                )
+                bar.update(1)
+            path = w.close(valid_fraction=valid_fraction, seed=seed)
+            total = w.total
+    finally:
+        bar.close()
+        close_sim_env(sim_env)
+    return CollectSummary(path=path, demos=n_demos, attempts=attempts, total_samples=total)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``stablenode collect`` options."""
+    parser.add_argument("--demos", type=int, default=120, help="successful demos to keep")
+    parser.add_argument(
+        "--out", type=Path, default=Path("datasets/lift_scripted.hdf5"), help="output .hdf5"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seeds episodes, styles and split")
+    parser.add_argument(
+        "--rect",
+        type=float,
+        nargs=2,
+        metavar=("HALF_X", "HALF_Y"),
+        help="cube rectangle as half-widths: x in [-HALF_X, HALF_X], y in [-HALF_Y, HALF_Y] "
+        "(default: the paper's 0.03 0.02)",
+    )
+    parser.add_argument(
+        "--x-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="cube x range, metres"
+    )
+    parser.add_argument(
+        "--y-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="cube y range, metres"
+    )
+    parser.add_argument("--horizon", type=int, default=200, help="steps before an attempt fails")
+    parser.add_argument("--valid-fraction", type=float, default=0.1, help="share in mask/valid")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs ``stablenode collect``; bad options raise ``ValueError``."""
+    changes: dict[str, Any] = {"horizon": args.horizon}
+    if args.rect is not None:
+        if args.x_range is not None or args.y_range is not None:
+            raise ValueError("give either --rect or --x-range/--y-range, not both")
+        half_x, half_y = args.rect
+        if half_x < 0 or half_y < 0:
+            raise ValueError(f"--rect half-widths must be >= 0, got {args.rect}")
+        changes |= {"x_range": (-half_x, half_x), "y_range": (-half_y, half_y)}
+    if args.x_range is not None:
+        changes["x_range"] = tuple(args.x_range)
+    if args.y_range is not None:
+        changes["y_range"] = tuple(args.y_range)
+    config = LiftConfig().replace(**changes)
+    if args.out.exists() and not args.force:
+        raise ValueError(f"--out {args.out} exists; pass --force to replace it")
+    if args.out.suffix not in (".hdf5", ".h5"):
+        raise ValueError(f"--out must end in .hdf5 or .h5, got {args.out}")
+    summary = collect_demos(
+        args.out,
+        args.demos,
+        seed=args.seed,
+        config=config,
+        valid_fraction=args.valid_fraction,
+        progress=not args.no_progress,
+    )
+    print(
+        f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "
+        f"scripted success {summary.demos}/{summary.attempts} = {summary.success_rate:.1%}"
+    )
+    return 0

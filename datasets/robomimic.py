@@ -1,0 +1,333 @@
+"""Demonstrations in robomimic's HDF5 schema: writing ours, reading ours and robomimic's alike.
+
+The schema (robomimic v0.1+, as in its released ``lift/ph/image.hdf5``)::
+
+    data/                       attrs: total (int), env_args (JSON: env_name, type, env_kwargs)
+      demo_<i>/                 attrs: num_samples (int T), model_file (MuJoCo XML)
+        actions     (T, 7)      float64
+        states      (T, S)      flattened MuJoCo state [time, qpos, qvel] before each action
+        rewards     (T,)        dones (T,)
+        obs/<key>   (T, ...)    the observation each action was taken from
+        next_obs/<key> (T, ...) the observation after it
+    mask/train, mask/valid      demo names (bytes)
+
+Image observations are uint8 ``(T, H, W, 3)``, upright.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+__all__ = ["DemoFileError", "Demos", "RobomimicWriter", "load_demos"]
+
+
+class DemoFileError(ValueError):
+    """A demonstration file that cannot be used: its message names the file, demo and key."""
+
+
+@dataclass(frozen=True)
+class Demos:
+    """Demonstrations as the model trains on them (demos have different lengths ``T_i``).
+
+    Attributes:
+        path: The file they came from.
+        names: Demo group names, in file order (``demo_0``, ``demo_1``, ...), length ``N``.
+        first_frames: Each demo's first image, uint8 with shape ``(N, H, W, 3)``.
+        eef_pos: Each demo's end-effector positions, float64 arrays with shape ``(T_i, 3)``.
+        gripper: Each demo's gripper actions (-1 open, +1 close), float64 ``(T_i,)``.
+        env_args: The file's parsed ``data.attrs["env_args"]``.
+    """
+
+    path: str
+    names: tuple[str, ...]
+    first_frames: np.ndarray
+    eef_pos: tuple[np.ndarray, ...]
+    gripper: tuple[np.ndarray, ...]
+    env_args: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """Each demo's number of steps, int with shape ``(N,)``."""
+        return np.array([len(p) for p in self.eef_pos], dtype=np.int64)
+
+
+def _demo_sort_key(name: str) -> tuple[int, int | str]:
+    # robomimic orders demo_10 after demo_9, not after demo_1.
+    suffix = name.rpartition("_")[2]
+    return (0, int(suffix)) if suffix.isdigit() else (1, name)
+
+
+def load_demos(
+    path: str | os.PathLike[str],
+    image_key: str = "agentview_image",
+    filter_key: str | None = None,
+    *,
+    eef_key: str = "robot0_eef_pos",
+    image_size: int | None = 84,
+    max_demos: int | None = None,
+) -> Demos:
+    """Reads first frames, end-effector paths and gripper actions from a robomimic file.
+
+    Args:
+        path: An HDF5 file in robomimic's schema (ours or robomimic's released ones).
+        image_key: The ``obs/`` key of the image whose first frame is returned.
+        filter_key: A ``mask/`` entry (``"train"``, ``"valid"``) selecting demos; ``None``
+            reads all of ``data/``.
+        eef_key: The ``obs/`` key of the end-effector positions.
+        image_size: Expected frame side in pixels; ``None`` accepts any square size.
+        max_demos: Read at most this many demos (in file order).
+
+    Returns:
+        :class:`Demos`.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        DemoFileError: The file is not HDF5, lacks a group or key, holds a frame of the wrong
+            size, an empty demo or a non-finite value; the message names file, demo and key.
+    """
+    import h5py
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(2, "no such demonstration file", path)
+    if not h5py.is_hdf5(path):
+        raise DemoFileError(f"{path}: not an HDF5 file")
+    if max_demos is not None and (isinstance(max_demos, bool) or max_demos < 1):
+        raise ValueError(f"max_demos must be a positive int or None, got {max_demos!r}")
+
+    with h5py.File(path, "r") as f:
+        if "data" not in f or not isinstance(f["data"], h5py.Group):
+            raise DemoFileError(f"{path}: no 'data' group; not a robomimic dataset")
+        data = f["data"]
+        if filter_key is None:
+            names = sorted(data.keys(), key=_demo_sort_key)
+        else:
+            mask = f"mask/{filter_key}"
+            if mask not in f:
+                available = sorted(f["mask"].keys()) if "mask" in f else []
+                raise DemoFileError(
+                    f"{path}: filter key {mask!r} is missing; available: {available}"
+                )
+            names = [n.decode() if isinstance(n, bytes) else str(n) for n in f[mask][()]]
+            missing = [n for n in names if n not in data]
+            if missing:
+                raise DemoFileError(f"{path}: {mask} names demos not in data/: {missing[:5]}")
+            names = sorted(names, key=_demo_sort_key)
+        if max_demos is not None:
+            names = names[:max_demos]
+        if not names:
+            raise DemoFileError(f"{path}: no demos (filter_key={filter_key!r})")
+
+        frames, eef_pos, gripper = [], [], []
+        for name in names:
+            demo = data[name]
+            image = _dataset(path, demo, name, f"obs/{image_key}")
+            eef = _dataset(path, demo, name, f"obs/{eef_key}")
+            actions = _dataset(path, demo, name, "actions")
+            where = f"{path}: data/{name}"
+            if image.shape[0] == 0 or eef.shape[0] == 0 or actions.shape[0] == 0:
+                raise DemoFileError(f"{where} is empty (obs/{eef_key} has {eef.shape[0]} steps)")
+            size = image.shape[1] if image_size is None else image_size
+            if image.shape[1:] != (size, size, 3) or image.dtype != np.uint8:
+                raise DemoFileError(
+                    f"{where}/obs/{image_key} has shape {image.shape} and dtype {image.dtype}; "
+                    f"expected (T, {size}, {size}, 3) uint8"
+                )
+            if eef.ndim != 2 or eef.shape[1] != 3:
+                raise DemoFileError(f"{where}/obs/{eef_key} has shape {eef.shape}; expected (T, 3)")
+            if actions.ndim != 2 or actions.shape[0] != eef.shape[0]:
+                raise DemoFileError(
+                    f"{where}/actions has shape {actions.shape}; expected ({eef.shape[0]}, A) "
+                    f"to match obs/{eef_key}"
+                )
+            eef = np.asarray(eef[()], dtype=np.float64)
+            grip = np.asarray(actions[:, -1], dtype=np.float64)
+            for key, value in ((f"obs/{eef_key}", eef), ("actions", grip)):
+                if not np.isfinite(value).all():
+                    raise DemoFileError(f"{where}/{key} holds NaN or inf")
+            if frames and image.shape[1:] != frames[0].shape:
+                raise DemoFileError(
+                    f"{where}/obs/{image_key} frames are {image.shape[1:]}, "
+                    f"unlike {names[0]}'s {frames[0].shape}"
+                )
+            frames.append(np.asarray(image[0]))
+            eef_pos.append(eef)
+            gripper.append(grip)
+        env_args = _parse_env_args(path, data.attrs.get("env_args"))
+
+    return Demos(
+        path=path,
+        names=tuple(names),
+        first_frames=np.stack(frames),
+        eef_pos=tuple(eef_pos),
+        gripper=tuple(gripper),
+        env_args=env_args,
+    )
+
+
+def _dataset(path: str, demo: Any, name: str, key: str) -> Any:
+    import h5py
+
+    if key not in demo or not isinstance(demo[key], h5py.Dataset):
+        raise DemoFileError(f"{path}: data/{name}/{key} is missing")
+    return demo[key]
+
+
+def _parse_env_args(path: str, raw: Any) -> dict[str, Any]:
+    if raw is None:
+        return {}
+    try:
+        return json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except (TypeError, ValueError) as e:
+        raise DemoFileError(f"{path}: data.attrs['env_args'] is not JSON ({e})") from None
+
+
+class RobomimicWriter:
+    """Writes demos in robomimic's schema, atomically.
+
+    Everything goes to a temporary file beside ``path``, renamed onto ``path`` by
+    :meth:`close` once the masks and totals are in; leaving the ``with`` block by an
+    exception (``KeyboardInterrupt`` included) deletes it, so ``path`` only ever holds a whole
+    file (or whatever it held before).
+
+    Args:
+        path: Destination ``.hdf5``.
+        env_args: robomimic's environment metadata: ``env_name``, ``type`` (1 = robosuite),
+            ``env_kwargs``; stored as JSON.
+        image_keys: Observation keys that are images, stored gzip-compressed, chunked by frame.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        env_args: Mapping[str, Any],
+        image_keys: Sequence[str] = ("agentview_image",),
+    ) -> None:
+        import h5py
+
+        for key in ("env_name", "type", "env_kwargs"):
+            if key not in env_args:
+                raise ValueError(f"env_args must have {key!r}, got keys {sorted(env_args)}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".partial"
+        )
+        os.close(fd)
+        # mkstemp makes the file private (0600); give the dataset the usual umask permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        self._tmp = Path(tmp)
+        self._file = h5py.File(self._tmp, "w")
+        self._data = self._file.create_group("data")
+        self._env_args = json.dumps(dict(env_args))
+        self._image_keys = set(image_keys)
+        self.names: list[str] = []
+        self.total = 0
+
+    def add_demo(
+        self,
+        *,
+        actions: np.ndarray,
+        states: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        obs: Mapping[str, np.ndarray],
+        next_obs: Mapping[str, np.ndarray],
+        model_file: str,
+    ) -> str:
+        """Appends one demo of ``T`` steps; every array's first axis is ``T``.
+
+        Returns:
+            Its group name, ``demo_<i>``.
+        """
+        actions = np.asarray(actions, dtype=np.float64)
+        T = len(actions)
+        if T == 0 or actions.ndim != 2:
+            raise ValueError(f"actions must have shape (T, A), T >= 1, got {actions.shape}")
+        arrays = {"actions": actions, "states": states, "rewards": rewards, "dones": dones}
+        arrays |= {f"obs/{k}": v for k, v in obs.items()}
+        arrays |= {f"next_obs/{k}": v for k, v in next_obs.items()}
+        if set(obs) != set(next_obs):
+            raise ValueError(f"obs keys {sorted(obs)} differ from next_obs keys {sorted(next_obs)}")
+        name = f"demo_{len(self.names)}"
+        group = self._data.create_group(name)
+        for key, value in arrays.items():
+            value = np.asarray(value)
+            if len(value) != T:
+                raise ValueError(f"{key} has {len(value)} steps, expected T = {T} like actions")
+            if key.split("/")[-1] in self._image_keys:
+                group.create_dataset(
+                    key,
+                    data=value,
+                    chunks=(1, *value.shape[1:]),
+                    compression="gzip",
+                    compression_opts=4,
+                )
+            else:
+                group.create_dataset(key, data=value)
+        group.attrs["num_samples"] = T
+        group.attrs["model_file"] = model_file
+        self.names.append(name)
+        self.total += T
+        return name
+
+    def close(self, valid_fraction: float = 0.1, seed: int = 0) -> Path:
+        """Writes the masks and totals and moves the file into place.
+
+        Args:
+            valid_fraction: Share of demos in ``mask/valid`` (robomimic's default split is
+                0.1); the rest are in ``mask/train``.
+            seed: Seeds the split.
+
+        Returns:
+            The destination path.
+        """
+        if not 0 <= valid_fraction < 1:
+            raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction!r}")
+        if not self.names:
+            raise ValueError(f"no demos were added; {self.path} not written")
+        order = np.random.default_rng(seed).permutation(len(self.names))
+        n_valid = int(round(valid_fraction * len(self.names)))
+        valid = sorted((self.names[i] for i in order[:n_valid]), key=_demo_sort_key)
+        train = sorted((self.names[i] for i in order[n_valid:]), key=_demo_sort_key)
+        mask = self._file.create_group("mask")
+        mask.create_dataset("train", data=np.array(train, dtype="S"))
+        mask.create_dataset("valid", data=np.array(valid, dtype="S"))
+        self._data.attrs["total"] = self.total
+        self._data.attrs["env_args"] = self._env_args
+        self._file.close()
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drops everything written; ``path`` is left untouched."""
+        if self._file.id.valid:
+            self._file.close()
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> RobomimicWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is not None or self._tmp.exists():
+            # An exception, or a with-block that never called close(): no half file stays.
+            self.abort()

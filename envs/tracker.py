@@ -1,0 +1,312 @@
+r"""Turning a planned end-effector path into OSC_POSE actions.
+
+The paper leaves low-level control out of scope: its model plans end-effector positions, and a
+controller tracks them. Here that controller is saturated proportional tracking on top of
+robosuite's operational-space controller, whose delta actions move the OSC goal by
+``action * 0.05`` m (position) and ``action * 0.5`` rad (axis-angle) per control step:
+
+.. math:: a_{0:3} = \operatorname{sat}\big(k_p (p_{t+h} - p) / 0.05\big), \qquad
+          a_{3:6} = \operatorname{sat}\big(k_R \log(R^* R^\top) / 0.5\big)
+
+with :math:`p` the end-effector position, :math:`p_{t+h}` the waypoint ``lookahead`` steps
+ahead, :math:`R^*` the orientation held fixed for the episode, and ``sat`` scaling a vector
+down so that its largest component is ``max_action`` (which keeps its direction).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+__all__ = [
+    "POSITION_SCALE",
+    "ROTATION_SCALE",
+    "TrackerConfig",
+    "WaypointTracker",
+    "rotation_error",
+    "tracking_action",
+]
+
+#: Metres of OSC goal motion per unit of position action (robosuite's OSC_POSE ``output_max``).
+POSITION_SCALE = 0.05
+#: Radians of OSC goal rotation per unit of rotation action.
+ROTATION_SCALE = 0.5
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Gains and the privileged grasp rule of :class:`WaypointTracker`.
+
+    Args:
+        gain: Position gain :math:`k_p`; 1.0 asks the OSC goal to jump onto the waypoint in one
+            step. Above 1 compensates the OSC's lag behind its goal.
+        orientation_gain: Rotation gain :math:`k_R`.
+        max_action: Saturation of the position and rotation channels, in ``(0, 1]``.
+        lookahead: Steps ahead of the current one whose waypoint is the target.
+        grasp_distance: ``"privileged"`` mode closes the gripper once the end-effector is
+            within this distance (metres) of the cube's centre. 2 cm matches the grasp's
+            lateral tolerance (~15-17 mm): a plan that ends at the rectangle's centre, blind to
+            the cube, then lifts it in ~70% of episodes.
+        close_steps: Steps the gripper is given to close, still following the plan, before
+            lifting.
+        lift_height: How far (metres) ``"privileged"`` mode lifts after closing.
+    """
+
+    gain: float = 3.0
+    orientation_gain: float = 1.0
+    max_action: float = 1.0
+    lookahead: int = 1
+    grasp_distance: float = 0.02
+    close_steps: int = 8
+    lift_height: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("gain", "orientation_gain", "grasp_distance", "lift_height"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        if not (isinstance(self.max_action, (int, float)) and 0 < self.max_action <= 1):
+            raise ValueError(f"max_action must be in (0, 1], got {self.max_action!r}")
+        for name in ("lookahead", "close_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+
+
+def _saturate(v: np.ndarray, limit: float) -> np.ndarray:
+    peak = np.max(np.abs(v))
+    return v * (limit / peak) if peak > limit else v
+
+
+def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of xyzw quaternions."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def rotation_error(target_quat: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """Axis-angle vector ``r`` (world frame, radians) with ``R(r) R(quat) = R(target_quat)``.
+
+    Args:
+        target_quat: xyzw quaternion with shape ``(4,)``.
+        quat: xyzw quaternion with shape ``(4,)``.
+
+    Returns:
+        Rotation vector with shape ``(3,)``, angle in ``[0, pi]``.
+    """
+    conj = np.array([-quat[0], -quat[1], -quat[2], quat[3]]) / np.dot(quat, quat)
+    q = _quat_multiply(np.asarray(target_quat, dtype=np.float64), conj)
+    q /= np.linalg.norm(q)
+    if q[3] < 0:  # q and -q are the same rotation; take the short way round
+        q = -q
+    s = np.linalg.norm(q[:3])
+    if s < 1e-12:
+        return np.zeros(3)
+    return q[:3] * (2.0 * np.arctan2(s, q[3]) / s)
+
+
+def tracking_action(
+    eef_pos: np.ndarray,
+    eef_quat: np.ndarray,
+    target_pos: np.ndarray,
+    target_quat: np.ndarray,
+    gripper: float,
+    config: TrackerConfig,
+) -> np.ndarray:
+    """One OSC_POSE action towards a target pose (the module's control law).
+
+    Args:
+        eef_pos: End-effector position, world frame, shape ``(3,)``.
+        eef_quat: End-effector orientation, xyzw, shape ``(4,)``.
+        target_pos: Target position, shape ``(3,)``.
+        target_quat: Target orientation, xyzw, shape ``(4,)``.
+        gripper: Gripper command in ``[-1, 1]`` (-1 open, +1 close).
+        config: Gains and saturation.
+
+    Returns:
+        float32 action with shape ``(7,)``, every entry in ``[-1, 1]``.
+    """
+    action = np.empty(7, dtype=np.float32)
+    position = config.gain * (np.asarray(target_pos) - np.asarray(eef_pos)) / POSITION_SCALE
+    action[0:3] = _saturate(position, config.max_action)
+    rotation = config.orientation_gain * rotation_error(target_quat, eef_quat) / ROTATION_SCALE
+    action[3:6] = _saturate(rotation, config.max_action)
+    action[6] = np.clip(gripper, -1.0, 1.0)
+    return action
+
+
+def _obs_array(obs: Mapping[str, np.ndarray], key: str, size: int) -> np.ndarray:
+    if key not in obs:
+        raise ValueError(f"obs must contain {key!r}, got keys {sorted(obs)}")
+    value = np.asarray(obs[key], dtype=np.float64)
+    if value.shape != (size,) or not np.isfinite(value).all():
+        raise ValueError(f"obs[{key!r}] must be finite with shape ({size},), got {value!r}")
+    return value
+
+
+class WaypointTracker:
+    r"""Tracks a planned end-effector path with OSC_POSE actions, orientation held fixed.
+
+    ``reset(waypoints, gripper)`` loads a plan for one episode; each call
+    ``tracker(obs) -> action`` advances one control step. The held orientation is the
+    end-effector's at the first call after ``reset`` (or the one given to ``reset``).
+
+    Gripper modes:
+        ``"privileged"`` (the paper's): the gripper stays open while the path is tracked; once
+        the end-effector is within ``grasp_distance`` of ``obs["cube_pos"]`` (the cube's
+        position read from the simulator) the gripper closes while the path is still
+        followed for ``close_steps`` steps, then the hand lifts straight up by
+        ``lift_height`` from where it is. A plan's gripper channel is ignored.
+        ``"learned"``: the gripper follows the plan's channel, ``gripper[t]`` at step ``t``;
+        no simulator state beyond the end-effector pose is read. After the plan's last step
+        the tracker holds its last waypoint and gripper value.
+
+    Args:
+        mode: ``"privileged"`` or ``"learned"``.
+        config: Gains and the grasp rule.
+    """
+
+    def __init__(
+        self,
+        mode: Literal["privileged", "learned"] = "privileged",
+        config: TrackerConfig | None = None,
+    ) -> None:
+        if mode not in ("privileged", "learned"):
+            raise ValueError(f"mode must be 'privileged' or 'learned', got {mode!r}")
+        self.mode = mode
+        self.config = config or TrackerConfig()
+        self._waypoints: np.ndarray | None = None
+        self._gripper: np.ndarray | None = None
+        self._orientation: np.ndarray | None = None
+        self._t = 0
+        self._phase = "track"
+        self._hold: np.ndarray | None = None
+        self._closing = 0
+
+    def reset(
+        self,
+        waypoints: np.ndarray,
+        gripper: np.ndarray | None = None,
+        orientation: np.ndarray | None = None,
+    ) -> None:
+        """Starts an episode on a new plan.
+
+        Args:
+            waypoints: End-effector positions at control-step times, world frame, metres,
+                shape ``(T, 3)``; ``waypoints[0]`` is the position at the reset step.
+            gripper: Planned gripper channel in ``[-1, 1]``, shape ``(T,)``; required in
+                ``"learned"`` mode.
+            orientation: xyzw quaternion to hold, shape ``(4,)``; default: the end-effector's
+                orientation at the first call.
+        """
+        self.set_plan(waypoints, gripper)
+        if orientation is not None:
+            orientation = np.asarray(orientation, dtype=np.float64)
+            if orientation.shape != (4,) or not np.isfinite(orientation).all():
+                raise ValueError(
+                    f"orientation must be a finite xyzw quaternion of shape (4,), got "
+                    f"{orientation!r}"
+                )
+            orientation = orientation / np.linalg.norm(orientation)
+        self._orientation = orientation
+        self._t = 0
+        self._phase = "track"
+        self._hold = None
+        self._closing = 0
+
+    def set_plan(self, waypoints: np.ndarray, gripper: np.ndarray | None = None) -> None:
+        """Replaces the plan mid-episode, keeping the step count and the grasp phase.
+
+        Shapes as in :meth:`reset`; a replanning policy calls this every step.
+        """
+        waypoints = np.asarray(waypoints, dtype=np.float64)
+        if waypoints.ndim != 2 or waypoints.shape[1] != 3 or len(waypoints) == 0:
+            raise ValueError(f"waypoints must have shape (T, 3), T >= 1, got {waypoints.shape}")
+        if not np.isfinite(waypoints).all():
+            raise ValueError("waypoints must be finite, got NaN or inf")
+        if gripper is not None:
+            gripper = np.asarray(gripper, dtype=np.float64)
+            if gripper.shape != (len(waypoints),):
+                raise ValueError(
+                    f"gripper must have shape (T,) = ({len(waypoints)},) to match waypoints, "
+                    f"got {gripper.shape}"
+                )
+            if not (np.isfinite(gripper).all() and np.all(np.abs(gripper) <= 1)):
+                raise ValueError("gripper must hold finite values in [-1, 1]")
+        elif self.mode == "learned":
+            raise ValueError("gripper is required in 'learned' mode, got None")
+        self._waypoints = waypoints
+        self._gripper = gripper
+
+    @property
+    def waypoints(self) -> np.ndarray | None:
+        """The plan's positions, shape ``(T, 3)``."""
+        return self._waypoints
+
+    @property
+    def gripper(self) -> np.ndarray | None:
+        """The plan's gripper channel, shape ``(T,)``, or ``None``."""
+        return self._gripper
+
+    @property
+    def phase(self) -> str:
+        """``"track"``, then in ``"privileged"`` mode ``"close"`` and ``"lift"``."""
+        return self._phase
+
+    @property
+    def step_count(self) -> int:
+        """Calls since the last :meth:`reset`."""
+        return self._t
+
+    def __call__(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The action for this step.
+
+        Args:
+            obs: Needs ``robot0_eef_pos`` ``(3,)`` and ``robot0_eef_quat`` ``(4,)``; in
+                ``"privileged"`` mode also ``cube_pos`` ``(3,)``.
+
+        Returns:
+            float32 OSC_POSE action with shape ``(7,)``.
+        """
+        if self._waypoints is None:
+            raise RuntimeError("WaypointTracker.reset(waypoints) must be called before use")
+        eef_pos = _obs_array(obs, "robot0_eef_pos", 3)
+        eef_quat = _obs_array(obs, "robot0_eef_quat", 4)
+        if self._orientation is None:
+            self._orientation = eef_quat / np.linalg.norm(eef_quat)
+        last = len(self._waypoints) - 1
+        target = self._waypoints[min(self._t + self.config.lookahead, last)]
+        if self.mode == "learned":
+            gripper = float(self._gripper[min(self._t, last)])
+        else:
+            target, gripper = self._grasp_rule(eef_pos, target, _obs_array(obs, "cube_pos", 3))
+        self._t += 1
+        return tracking_action(eef_pos, eef_quat, target, self._orientation, gripper, self.config)
+
+    def _grasp_rule(
+        self, eef_pos: np.ndarray, target: np.ndarray, cube_pos: np.ndarray
+    ) -> tuple[np.ndarray, float]:
+        if self._phase == "track":
+            if np.linalg.norm(eef_pos - cube_pos) >= self.config.grasp_distance:
+                return target, -1.0
+            self._phase = "close"
+        if self._phase == "close":
+            self._closing += 1
+            # Keep following the plan while the fingers close: the trigger can fire up to
+            # grasp_distance above the cube, and the plan finishes the descent (holding the
+            # trigger point instead drops success at 3 cm from 100% to 30% on exact plans).
+            if self._closing <= self.config.close_steps:
+                return target, 1.0
+            self._phase, self._hold = "lift", eef_pos.copy()
+        return self._hold + np.array([0.0, 0.0, self.config.lift_height]), 1.0

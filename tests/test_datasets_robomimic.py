@@ -1,0 +1,315 @@
+"""robomimic-format demonstrations: `stablenode collect` -> file -> load_demos, checked against
+robomimic's own SequenceDataset reader, and the loader's errors on bad files."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from stablenode_policy.cli import main as cli_main
+from stablenode_policy.datasets import DemoFileError, RobomimicWriter, load_demos
+
+LOW_DIM = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    """Two scripted demos written by the real CLI (about 15 s: every step is rendered)."""
+    path = tmp_path_factory.mktemp("collect") / "lift_two.hdf5"
+    argv = ["collect", "--demos", "2", "--out", str(path), "--seed", "0", "--valid-fraction", "0.5"]
+    status = cli_main(argv)
+    assert status == 0 and path.exists()
+    return path
+
+
+def write_tiny(path, *, image_size=84, steps=(3, 2), eef=None):
+    """A small synthetic file through the real writer (no simulator)."""
+    env_args = {"env_name": "Lift", "type": 1, "env_kwargs": {}}
+    with RobomimicWriter(path, env_args) as writer:
+        for i, T in enumerate(steps):
+            images = np.full((T, image_size, image_size, 3), 10 * i, np.uint8)
+            pos = np.arange(3 * T, dtype=float).reshape(T, 3) if eef is None else eef
+            actions = np.zeros((T, 7))
+            actions[:, 6] = np.linspace(-1, 1, T) if T else []
+            obs = {"agentview_image": images, "robot0_eef_pos": pos}
+            writer.add_demo(
+                actions=actions,
+                states=np.zeros((T, 5)),
+                rewards=np.zeros(T),
+                dones=np.zeros(T),
+                obs=obs,
+                next_obs=obs,
+                model_file="<mujoco/>",
+            )
+        writer.close(valid_fraction=0.5)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# The collected file
+
+
+@pytest.mark.sim
+def test_collect_writes_robomimics_schema(collected):
+    with h5py.File(collected, "r") as f:
+        data = f["data"]
+        names = sorted(data.keys())
+        assert names == ["demo_0", "demo_1"]
+        total = 0
+        for name in names:
+            demo = data[name]
+            T = int(demo.attrs["num_samples"])
+            total += T
+            assert 20 < T < 200
+            assert demo["actions"].shape == (T, 7) and demo["actions"].dtype == np.float64
+            assert np.all(np.abs(demo["actions"][()]) <= 1)
+            nq_nv = demo["states"].shape[1] - 1  # [time, qpos, qvel]
+            assert demo["states"].shape == (T, nq_nv + 1) and nq_nv > 20
+            assert demo["rewards"].shape == (T,) and demo["rewards"][-1] == 1.0
+            assert demo["dones"][()].tolist() == [0] * (T - 1) + [1]
+            assert demo.attrs["model_file"].startswith("<mujoco")
+            for group in ("obs", "next_obs"):
+                image = demo[f"{group}/agentview_image"]
+                assert image.shape == (T, 84, 84, 3) and image.dtype == np.uint8
+                for key in LOW_DIM:
+                    assert demo[f"{group}/{key}"].shape[0] == T
+            assert demo["obs/object"].shape == (T, 10)  # cube pos, quat, gripper-to-cube
+            x, y = demo["obs/object"][0, :2]  # the cube starts in the paper's rectangle
+            assert -0.03 <= x <= 0.03 and -0.02 <= y <= 0.02
+            # next_obs is obs shifted by one step, images included.
+            for key in (*LOW_DIM, "agentview_image"):
+                np.testing.assert_array_equal(demo[f"next_obs/{key}"][:-1], demo[f"obs/{key}"][1:])
+            # The demo lifts the cube: its last next_obs has the cube 4+ cm above the table.
+            assert demo["next_obs/object"][-1, 2] > 0.84
+        assert data.attrs["total"] == total
+        env_args = json.loads(data.attrs["env_args"])
+        assert env_args["env_name"] == "Lift" and env_args["type"] == 1
+        assert env_args["env_kwargs"]["robots"] == ["Panda"]
+        assert env_args["stablenode"]["lift_config"]["x_range"] == [-0.03, 0.03]
+        train = [n.decode() for n in f["mask/train"][()]]
+        valid = [n.decode() for n in f["mask/valid"][()]]
+        assert sorted(train + valid) == names and not set(train) & set(valid)
+
+
+@pytest.mark.sim
+def test_states_reproduce_the_stored_observations(collected):
+    """robomimic re-renders datasets from `states`; they must give back our obs and frames."""
+    from stablenode_policy.envs import make_lift_env, render_frame
+    from stablenode_policy.envs.lift import close_sim_env
+
+    sim_env = make_lift_env()
+    try:
+        with h5py.File(collected, "r") as f:
+            demo = f["data/demo_1"]
+            for t in (0, demo.attrs["num_samples"] // 2, demo.attrs["num_samples"] - 1):
+                sim_env.sim.set_state_from_flattened(demo["states"][t])
+                sim_env.sim.forward()
+                eef = sim_env.sim.data.site_xpos[sim_env.robots[0].eef_site_id["right"]]
+                # robosuite's lite physics reads observations after mj_step2, one 2 ms
+                # substep behind the state it integrated to; exact only at reset.
+                atol = 1e-9 if t == 0 else 1e-3
+                np.testing.assert_allclose(eef, demo["obs/robot0_eef_pos"][t], atol=atol)
+                frame = render_frame(sim_env)
+                np.testing.assert_array_equal(frame, demo["obs/agentview_image"][t])
+    finally:
+        close_sim_env(sim_env)
+
+
+@pytest.mark.sim
+def test_load_demos_round_trip(collected):
+    demos = load_demos(collected)
+    assert demos.names == ("demo_0", "demo_1") and len(demos) == 2
+    assert demos.first_frames.shape == (2, 84, 84, 3) and demos.first_frames.dtype == np.uint8
+    assert demos.env_args["env_name"] == "Lift"
+    with h5py.File(collected, "r") as f:
+        for i, name in enumerate(demos.names):
+            demo = f[f"data/{name}"]
+            np.testing.assert_array_equal(demos.first_frames[i], demo["obs/agentview_image"][0])
+            np.testing.assert_array_equal(demos.eef_pos[i], demo["obs/robot0_eef_pos"][()])
+            np.testing.assert_array_equal(demos.gripper[i], demo["actions"][:, 6])
+            assert demos.lengths[i] == demo.attrs["num_samples"]
+            # Opens, then closes on the cube and stays closed.
+            g = demos.gripper[i]
+            assert g[0] == -1 and g[-1] == 1 and np.all(np.diff(g) >= 0)
+    # The demos differ from each other (different cube, style, start pose).
+    assert demos.lengths[0] != demos.lengths[1] or not np.allclose(*demos.eef_pos)
+    valid = load_demos(collected, filter_key="valid")
+    train = load_demos(collected, filter_key="train")
+    assert len(valid) == len(train) == 1
+    assert sorted(valid.names + train.names) == list(demos.names)
+
+
+@pytest.mark.sim
+def test_robomimics_own_reader_agrees_with_load_demos(collected):
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.utils.dataset import SequenceDataset
+
+    ObsUtils.initialize_obs_utils_with_obs_specs(
+        {"obs": {"low_dim": list(LOW_DIM), "rgb": ["agentview_image"]}}
+    )
+    dataset = SequenceDataset(
+        hdf5_path=str(collected),
+        obs_keys=(*LOW_DIM, "agentview_image"),
+        dataset_keys=("actions", "rewards", "dones"),
+        seq_length=10,
+        hdf5_cache_mode="low_dim",
+        filter_by_attribute=None,
+    )
+    demos = load_demos(collected)
+    assert len(dataset) == int(sum(demos.lengths))  # one sequence per step
+    for i in range(len(demos)):
+        trajectory = dataset.get_trajectory_at_index(i)
+        assert trajectory["ep"] == demos.names[i]
+        np.testing.assert_allclose(trajectory["obs"]["robot0_eef_pos"], demos.eef_pos[i])
+        np.testing.assert_array_equal(
+            trajectory["obs"]["agentview_image"][0], demos.first_frames[i]
+        )
+        np.testing.assert_allclose(trajectory["actions"][:, 6], demos.gripper[i])
+    # A training sample: 10 steps of images and actions, padded at the demo's end.
+    item = dataset[0]
+    assert item["obs"]["agentview_image"].shape == (10, 84, 84, 3)
+    assert item["actions"].shape == (10, 7)
+    np.testing.assert_array_equal(item["obs"]["agentview_image"][0], demos.first_frames[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# The CLI's input checks (no simulator: they fail before a scene is built)
+
+
+def test_collect_refuses_to_overwrite_and_bad_rectangles(tmp_path, capsys):
+    existing = tmp_path / "there.hdf5"
+    existing.write_bytes(b"keep me")
+    assert cli_main(["collect", "--demos", "1", "--out", str(existing)]) == 2
+    assert "exists" in capsys.readouterr().err and existing.read_bytes() == b"keep me"
+    out = str(tmp_path / "new.hdf5")
+    assert cli_main(["collect", "--out", out, "--rect", "0.08", "0.08", "--x-range", "0", "1"]) == 2
+    assert "either --rect or --x-range" in capsys.readouterr().err
+    assert cli_main(["collect", "--out", out, "--x-range", "0.1", "-0.1"]) == 2
+    assert "x_range" in capsys.readouterr().err
+    assert cli_main(["collect", "--out", out, "--demos", "0"]) == 2
+    assert "n_demos" in capsys.readouterr().err
+    assert cli_main(["collect", "--out", out, "--valid-fraction", "1"]) == 2
+    assert "valid_fraction" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == [existing]
+
+
+# ---------------------------------------------------------------------------------------------
+# The writer and the loader on bad files
+
+
+def test_writer_leaves_no_half_file_behind(tmp_path):
+    path = tmp_path / "demos.hdf5"
+    path.write_bytes(b"previous")
+    with pytest.raises(KeyboardInterrupt):
+        with RobomimicWriter(path, {"env_name": "Lift", "type": 1, "env_kwargs": {}}) as w:
+            w.add_demo(
+                actions=np.zeros((2, 7)),
+                states=np.zeros((2, 3)),
+                rewards=np.zeros(2),
+                dones=np.zeros(2),
+                obs={"robot0_eef_pos": np.zeros((2, 3))},
+                next_obs={"robot0_eef_pos": np.zeros((2, 3))},
+                model_file="<mujoco/>",
+            )
+            raise KeyboardInterrupt
+    assert path.read_bytes() == b"previous"
+    assert [p.name for p in tmp_path.iterdir()] == ["demos.hdf5"]
+
+
+def test_writer_rejects_mismatched_lengths(tmp_path):
+    with RobomimicWriter(
+        tmp_path / "x.hdf5", {"env_name": "Lift", "type": 1, "env_kwargs": {}}
+    ) as w:
+        with pytest.raises(ValueError, match=r"obs/robot0_eef_pos has 3 steps, expected T = 2"):
+            w.add_demo(
+                actions=np.zeros((2, 7)),
+                states=np.zeros((2, 3)),
+                rewards=np.zeros(2),
+                dones=np.zeros(2),
+                obs={"robot0_eef_pos": np.zeros((3, 3))},
+                next_obs={"robot0_eef_pos": np.zeros((3, 3))},
+                model_file="<mujoco/>",
+            )
+
+
+def test_load_demos_on_a_tiny_file_sorts_demos_numerically(tmp_path):
+    path = write_tiny(tmp_path / "tiny.hdf5", steps=(3,) * 12)
+    demos = load_demos(path)
+    assert demos.names[:3] == ("demo_0", "demo_1", "demo_2") and demos.names[-1] == "demo_11"
+    assert demos.first_frames[11, 0, 0, 0] == 110
+    np.testing.assert_array_equal(demos.gripper[0], [-1, 0, 1])
+    assert len(load_demos(path, max_demos=4)) == 4
+
+
+def test_missing_file_names_the_file(tmp_path):
+    path = tmp_path / "nowhere.hdf5"
+    with pytest.raises(FileNotFoundError, match="nowhere.hdf5"):
+        load_demos(path)
+
+
+def test_not_an_hdf5_file(tmp_path):
+    path = tmp_path / "notes.hdf5"
+    path.write_text("these are not demos")
+    with pytest.raises(DemoFileError, match=r"notes\.hdf5: not an HDF5 file"):
+        load_demos(path)
+
+
+def test_hdf5_without_data_group(tmp_path):
+    path = tmp_path / "other.hdf5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("x", data=np.zeros(3))
+    with pytest.raises(DemoFileError, match="no 'data' group"):
+        load_demos(path)
+
+
+def test_missing_key_names_file_demo_and_key(tmp_path):
+    path = write_tiny(tmp_path / "tiny.hdf5")
+    with h5py.File(path, "a") as f:
+        del f["data/demo_1/obs/agentview_image"]
+    with pytest.raises(DemoFileError, match=r"tiny\.hdf5: data/demo_1/obs/agentview_image"):
+        load_demos(path)
+    with pytest.raises(DemoFileError, match=r"data/demo_0/obs/robot0_eye_in_hand_image"):
+        load_demos(path, image_key="robot0_eye_in_hand_image")
+    with pytest.raises(DemoFileError, match=r"mask/test.*available: \['train', 'valid'\]"):
+        load_demos(path, filter_key="test")
+
+
+def test_wrong_image_size(tmp_path):
+    path = write_tiny(tmp_path / "small.hdf5", image_size=64)
+    with pytest.raises(DemoFileError, match=r"data/demo_0/obs/agentview_image has shape \(3, 64"):
+        load_demos(path)
+    assert load_demos(path, image_size=64).first_frames.shape == (2, 64, 64, 3)
+
+
+def test_empty_demo(tmp_path):
+    path = write_tiny(tmp_path / "empty.hdf5")
+    with h5py.File(path, "a") as f:
+        for key in ("obs/agentview_image", "obs/robot0_eef_pos", "actions"):
+            shape = f[f"data/demo_1/{key}"].shape
+            del f[f"data/demo_1/{key}"]
+            f.create_dataset(f"data/demo_1/{key}", shape=(0, *shape[1:]), dtype="f8")
+    with pytest.raises(DemoFileError, match=r"empty\.hdf5: data/demo_1 is empty"):
+        load_demos(path)
+
+
+def test_nan_demo(tmp_path):
+    eef = np.zeros((3, 3))
+    eef[1, 2] = np.nan
+    path = write_tiny(tmp_path / "nan.hdf5", steps=(3,), eef=eef)
+    with pytest.raises(DemoFileError, match=r"nan\.hdf5: data/demo_0/obs/robot0_eef_pos.*NaN"):
+        load_demos(path)
+
+
+@pytest.mark.sim
+def test_real_copy_with_a_key_removed(collected, tmp_path):
+    """The same error on a real collected file, demo_1 missing its end-effector positions."""
+    path = tmp_path / "broken.hdf5"
+    shutil.copy(collected, path)
+    with h5py.File(path, "a") as f:
+        del f["data/demo_1/obs/robot0_eef_pos"]
+    with pytest.raises(DemoFileError, match=r"broken\.hdf5: data/demo_1/obs/robot0_eef_pos"):
+        load_demos(path)
