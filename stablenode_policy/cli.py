@@ -18,7 +18,7 @@ __all__ = ["main", "COMMANDS"]
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("stablenode_policy.demo", "train a StableNODE on one LASA shape and draw it"),
+    "demo": ("stablenode_policy.eval.demo", "train a StableNODE on one LASA shape and draw it"),
     "collect": (
         "stablenode_policy.datasets.collect",
         "record scripted Lift demonstrations in robomimic's HDF5 schema",

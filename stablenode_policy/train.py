@@ -1,0 +1,111 @@
+"""Training: one readable loop that fits a StableNODE to demonstrated trajectories.
+
+The loss is eq. (10): the average Hausdorff distance between the generated and the
+demonstrated trajectory plus ``k`` times the squared initial-point error (``k = 0`` for LASA,
+where the initial point is given exactly by the identity input map).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from .losses import trajectory_loss
+from .model import StableNODE
+
+__all__ = ["TrainConfig", "fit"]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Optimization settings (saved beside the weights by the commands that train).
+
+    Attributes:
+        steps: optimizer steps.
+        lr: Adam learning rate.
+        batch_size: demos per step (``N_B``); ``None`` uses all of them every step.
+        k: weight of the initial-point term of eq. (10).
+        grad_clip: clip the global gradient norm to this value; ``None`` disables.
+        seed: seed of the batch sampler.
+    """
+
+    steps: int = 1000
+    lr: float = 1e-3
+    batch_size: int | None = None
+    k: float = 0.0
+    grad_clip: float | None = 10.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
+            raise ValueError(f"steps must be an int >= 0, got {self.steps!r}")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ValueError(f"lr must be > 0, got {self.lr!r}")
+        if self.batch_size is not None and not (
+            isinstance(self.batch_size, int) and self.batch_size >= 1
+        ):
+            raise ValueError(f"batch_size must be None or an int >= 1, got {self.batch_size!r}")
+        if not (isinstance(self.k, (int, float)) and self.k >= 0):
+            raise ValueError(f"k must be >= 0, got {self.k!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip must be None or > 0, got {self.grad_clip!r}")
+
+
+def fit(
+    model: StableNODE,
+    inputs: Tensor,
+    demos: Tensor,
+    t: Tensor,
+    config: TrainConfig,
+    demo_mask: Tensor | None = None,
+    progress: bool = True,
+    on_step: Callable[[int, float], None] | None = None,
+) -> list[float]:
+    """Fit ``model`` so that ``model(inputs[i], t)`` traces ``demos[i]``.
+
+    Arguments:
+        model: the StableNODE to train (in place).
+        inputs: observations ``y``, ``(N, ...)``: initial states for an identity input map,
+            images for an encoder.
+        demos: demonstrated output trajectories, ``(N, M, d)`` (padded, see ``demo_mask``).
+        t: output times of the generated trajectory, ``(T,)``.
+        config: optimization settings.
+        demo_mask: optional bool ``(N, M)`` marking the valid samples of padded demos.
+        progress: show a progress bar with the running loss.
+        on_step: called as ``on_step(step, loss)`` after every step.
+
+    Returns:
+        The loss of every step.
+    """
+    n = demos.shape[0]
+    if inputs.shape[0] != n:
+        raise ValueError(f"inputs hold {inputs.shape[0]} demos but demos hold {n}")
+    batch = n if config.batch_size is None else min(config.batch_size, n)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    gen = torch.Generator().manual_seed(config.seed)
+    losses: list[float] = []
+    model.train()
+    bar = tqdm(range(config.steps), desc="train", disable=not progress, dynamic_ncols=True)
+    for step in bar:
+        idx = torch.randperm(n, generator=gen)[:batch] if batch < n else torch.arange(n)
+        z = model(inputs[idx], t)
+        mask = None if demo_mask is None else demo_mask[idx]
+        loss = trajectory_loss(z, demos[idx], k=config.k, demo_mask=mask)
+        if not math.isfinite(loss.item()):
+            raise FloatingPointError(f"loss became {loss.item()} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        opt.step()
+        losses.append(loss.item())
+        bar.set_postfix(loss=f"{losses[-1]:.4f}", nfe=model.nfe)
+        if on_step is not None:
+            on_step(step, losses[-1])
+    model.eval()
+    return losses
