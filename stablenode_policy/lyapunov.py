@@ -116,6 +116,14 @@ class Lyapunov(nn.Module):
     dim: int
     _cache: dict | None = None
 
+    def __getstate__(self) -> dict:
+        # Transient state (a memo, an attractor tensor that carries a graph) is not copied or
+        # pickled: deepcopy of a non-leaf tensor is an error, and the next solve rebuilds both.
+        state = dict(super().__getstate__())
+        state["_cache"] = None
+        state.pop("_live_center", None)
+        return state
+
     @contextlib.contextmanager
     def cached(self) -> Iterator[None]:
         """Memoize the parameter-only terms of this function and its parts until exit."""
@@ -202,17 +210,25 @@ class ConvexLyapunov(Lyapunov):
 
     @property
     def attractors(self) -> Tensor:
-        return self.center.unsqueeze(0)
+        return self._center().unsqueeze(0)
 
     @attractors.setter
     def attractors(self, value: Tensor) -> None:
-        self.center = self._check_attractors(value, 1)[0]
+        value = self._check_attractors(value, 1)[0]
+        # The buffer holds a detached copy (saved in state_dicts, safe to deepcopy); a value
+        # that carries a graph (psi^{-1}(z*) during training) is used as is until replaced.
+        self.center = value.detach().clone()
+        self._live_center = value if value.requires_grad else None
         if self._cache is not None:
             self._cache.clear()
 
+    def _center(self) -> Tensor:
+        live = self.__dict__.get("_live_center")
+        return self.center if live is None else live
+
     def _anchor(self, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """:math:`c`, :math:`g(c)` and :math:`\nabla g(c)` in the dtype of ``like``."""
-        c = self.center.to(like)
+        c = self._center().to(like)
         keep_graph = torch.is_grad_enabled()
         with torch.enable_grad():
             c_ = c if c.requires_grad else c.detach().requires_grad_(True)

@@ -132,3 +132,17 @@ def test_bad_solver_options():
         model(torch.zeros(1, 2), torch.tensor([0.0, 1.0, 0.5]))
     with pytest.raises(ValueError, match=r"\(B, 2\)"):
         model(torch.zeros(1, 3), torch.linspace(0, 1, 3))
+
+
+def test_trained_model_can_be_deep_copied_and_state_dict_round_trips():
+    import copy
+
+    model = _image_model()
+    z = model(torch.rand(1, 3, 84, 84), torch.linspace(0, 0.5, 3))
+    z.sum().backward()
+    clone = copy.deepcopy(model)
+    fresh = _image_model()
+    fresh.load_state_dict(model.state_dict())
+    y, t = torch.rand(2, 3, 84, 84), torch.linspace(0, 0.5, 4)
+    with torch.no_grad():
+        assert torch.allclose(clone(y, t), model(y, t)) and torch.allclose(fresh(y, t), model(y, t))
