@@ -4,14 +4,14 @@ The paper's LASA settings: identity input and output maps, a feed-forward nomina
 convex ICNN Lyapunov function at the attractor, the average Hausdorff loss, dopri5, and
 ``eps = 1e-5, alpha = 1e-3, s = 20``. Training uses every demo's first point as the initial
 state and a downsampled copy of the demos; reproductions are scored against the full
-1000-sample demos in millimetres.
+1000-sample demos in millimetres. Training and scoring are those of ``stablenode lasa``
+(:func:`stablenode_policy.eval.lasa_bench.train_lasa`), so the two commands agree.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,51 +31,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
-    from stablenode_policy.datasets.lasa import downsample, load_shape
+    from stablenode_policy.datasets.lasa import load_shape
     from stablenode_policy.eval.figures import plot_vector_fields
-    from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
-    from stablenode_policy.train import TrainConfig, fit
+    from stablenode_policy.eval.lasa_bench import evaluate_lasa, train_lasa
 
     if args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
     shape = load_shape(args.shape)
-    torch.manual_seed(args.seed)
     torch.set_num_threads(1)
-    demos_n = shape.normalized()  # (7, 1000, 2) in [-1, 1]^2, attractor at 0
-    times = shape.times - shape.times[:, :1]
-    train_pos, _ = downsample(demos_n, times, args.points)
-    duration = float(times[:, -1].mean())
-
-    dyn = StableDynamics(
-        MLP(2, 2, (64, 64)), ConvexLyapunov(2, torch.zeros(2)), alpha=1e-3, eps=1e-5, s=20.0
+    trained = train_lasa(
+        "stablenode",
+        shape,
+        steps=args.steps,
+        points=args.points,
+        lr=args.lr,
+        seed=args.seed,
+        progress=not args.no_progress,
     )
-    model = StableNODE(dyn, rtol=1e-4, atol=1e-5)
-    demos_t = torch.as_tensor(train_pos, dtype=torch.float32)
-    # Train past the demos' end: the extra points must stay at the attractor, so the loss also
-    # penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
-    t = torch.linspace(0.0, 1.5 * duration, args.points)
-    config = TrainConfig(steps=args.steps, lr=args.lr, seed=args.seed)
-    t0 = time.perf_counter()
-    losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=not args.no_progress)
-    train_s = time.perf_counter() - t0
-
     # Reproduce every demo from its initial point, for twice the demo's duration.
-    t_eval = torch.linspace(0.0, 2 * duration, 1000)
-    with torch.no_grad():
-        repro_n = model(torch.as_tensor(demos_n[:, 0], dtype=torch.float32), t_eval).numpy()
-    repro_mm = shape.normalization.invert(repro_n.astype(np.float64))
-    dtw = [dtw_distance(repro_mm[k], shape.positions[k]) for k in range(len(repro_mm))]
-    fd = [frechet_distance(repro_mm[k], shape.positions[k]) for k in range(len(repro_mm))]
+    repro_n, dtw, fd = evaluate_lasa(trained)
+    repro_mm = shape.normalization.invert(repro_n)
+    dyn = trained.model.dynamics
+    demos_n = shape.normalized()
 
     out = Path(args.out)
     fig = plot_vector_fields(
         dyn, demos_n, repro_n, out / f"{args.shape}_fields.png", title=f"LASA {args.shape}"
     )
+    losses = trained.losses
     record = {
         "shape": args.shape,
         "steps": args.steps,
-        "train_seconds": round(train_s, 2),
+        "train_seconds": round(trained.train_seconds, 2),
         "final_loss": losses[-1] if losses else None,
         "dtw_mm": dtw,
         "frechet_mm": fd,
@@ -87,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     }
     (out / f"{args.shape}.json").write_text(json.dumps(record, indent=2))
     print(
-        f"{args.shape}: trained {args.steps} steps in {train_s:.1f} s; median DTWD "
+        f"{args.shape}: trained {args.steps} steps in {trained.train_seconds:.1f} s; median DTWD "
         f"{record['median_dtw_mm']:.1f} mm, median FD {record['median_frechet_mm']:.2f} mm; "
         f"figure {fig}"
     )

@@ -23,7 +23,12 @@ _default_headless_gl()
 from .dynamics import DynamicsTerms, StableDynamics  # noqa: E402
 from .encoders import ConvEncoder, images_to_tensor  # noqa: E402
 from .flows import AffineCoupling, CouplingFlow, mlp_conditioner  # noqa: E402
-from .losses import average_hausdorff, initial_point_loss, trajectory_loss  # noqa: E402
+from .losses import (  # noqa: E402
+    average_hausdorff,
+    initial_point_loss,
+    mse_trajectory_loss,
+    trajectory_loss,
+)
 from .lyapunov import (  # noqa: E402
     ICNN,
     ConvexLyapunov,
@@ -54,6 +59,7 @@ __all__ = [
     "images_to_tensor",
     "initial_point_loss",
     "mlp_conditioner",
+    "mse_trajectory_loss",
     "trajectory_loss",
 ]
 

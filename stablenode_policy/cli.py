@@ -19,6 +19,10 @@ __all__ = ["main", "COMMANDS"]
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("stablenode_policy.eval.demo", "train a StableNODE on one LASA shape and draw it"),
+    "lasa": (
+        "stablenode_policy.eval.lasa_bench",
+        "compare StableNODE, Deep Stable Dynamics and Euclideanizing Flows on LASA shapes",
+    ),
     "collect": (
         "stablenode_policy.datasets.collect",
         "record scripted Lift demonstrations in robomimic's HDF5 schema",

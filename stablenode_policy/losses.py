@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["average_hausdorff", "initial_point_loss", "trajectory_loss"]
+__all__ = ["average_hausdorff", "initial_point_loss", "mse_trajectory_loss", "trajectory_loss"]
 
 
 def _check_mask(mask: Tensor | None, shape: tuple[int, int], name: str) -> Tensor | None:
@@ -111,3 +111,33 @@ def trajectory_loss(
     if k:
         loss = loss + k * initial_point_loss(z[:, 0] if z0 is None else z0, z_demo[:, 0])
     return loss.mean()
+
+
+def mse_trajectory_loss(z: Tensor, z_demo: Tensor, demo_mask: Tensor | None = None) -> Tensor:
+    r"""Mean squared error between time-aligned trajectories, averaged over the batch.
+
+    .. math::
+        L_{MSE} = \frac{1}{B\,T} \sum_{b, i} |z_{b,i} - z^d_{b,i}|^2
+
+    Unlike :func:`trajectory_loss` this compares sample ``i`` of the generated trajectory with
+    sample ``i`` of the demo, so both must be sampled at the same times (the loss Deep Stable
+    Dynamics trains with in the paper's LASA comparison).
+
+    Arguments:
+        z: generated trajectories, ``(B, T, d)``.
+        z_demo: demonstrated trajectories at the same times, ``(B, T, d)``.
+        demo_mask: optional bool ``(B, T)``; only ``True`` samples count.
+
+    Returns:
+        A scalar.
+    """
+    if not isinstance(z, Tensor) or not isinstance(z_demo, Tensor) or z.ndim != 3:
+        raise ValueError("z and z_demo must be tensors with shape (B, T, d)")
+    if z.shape != z_demo.shape:
+        raise ValueError(
+            f"mse_trajectory_loss compares time-aligned samples: z {tuple(z.shape)} and z_demo "
+            f"{tuple(z_demo.shape)} must have the same shape"
+        )
+    sq = ((z - z_demo.to(z.dtype)) ** 2).sum(-1)  # (B, T)
+    mask = _check_mask(demo_mask, tuple(sq.shape), "demo_mask")
+    return _masked_mean(sq, mask).mean()

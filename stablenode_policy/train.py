@@ -2,7 +2,9 @@
 
 The loss is eq. (10): the average Hausdorff distance between the generated and the
 demonstrated trajectory plus ``k`` times the squared initial-point error (``k = 0`` for LASA,
-where the initial point is given exactly by the identity input map).
+where the initial point is given exactly by the identity input map). ``loss="mse"`` swaps the
+Hausdorff term for the time-aligned mean squared error, which the Deep Stable Dynamics baseline
+trains with.
 """
 
 from __future__ import annotations
@@ -15,10 +17,12 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from .losses import trajectory_loss
+from .losses import initial_point_loss, mse_trajectory_loss, trajectory_loss
 from .model import StableNODE
 
-__all__ = ["TrainConfig", "fit"]
+__all__ = ["TrainConfig", "fit", "LOSSES"]
+
+LOSSES = ("ahd", "mse")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -32,6 +36,8 @@ class TrainConfig:
         k: weight of the initial-point term of eq. (10).
         grad_clip: clip the global gradient norm to this value; ``None`` disables.
         seed: seed of the batch sampler.
+        loss: ``"ahd"`` (eq. 8, time-invariant) or ``"mse"`` (time-aligned: the demos must
+            be sampled at the output times ``t``).
     """
 
     steps: int = 1000
@@ -40,6 +46,7 @@ class TrainConfig:
     k: float = 0.0
     grad_clip: float | None = 10.0
     seed: int = 0
+    loss: str = "ahd"
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
@@ -54,6 +61,8 @@ class TrainConfig:
             raise ValueError(f"k must be >= 0, got {self.k!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be None or > 0, got {self.grad_clip!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
 
 
 def fit(
@@ -85,6 +94,11 @@ def fit(
     n = demos.shape[0]
     if inputs.shape[0] != n:
         raise ValueError(f"inputs hold {inputs.shape[0]} demos but demos hold {n}")
+    if config.loss == "mse" and demos.shape[1] != t.shape[0]:
+        raise ValueError(
+            f"loss='mse' compares time-aligned samples: demos hold {demos.shape[1]} samples "
+            f"but t has {t.shape[0]} times"
+        )
     batch = n if config.batch_size is None else min(config.batch_size, n)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     gen = torch.Generator().manual_seed(config.seed)
@@ -95,7 +109,12 @@ def fit(
         idx = torch.randperm(n, generator=gen)[:batch] if batch < n else torch.arange(n)
         z = model(inputs[idx], t)
         mask = None if demo_mask is None else demo_mask[idx]
-        loss = trajectory_loss(z, demos[idx], k=config.k, demo_mask=mask)
+        if config.loss == "mse":
+            loss = mse_trajectory_loss(z, demos[idx], demo_mask=mask)
+            if config.k:
+                loss = loss + config.k * initial_point_loss(z[:, 0], demos[idx, 0]).mean()
+        else:
+            loss = trajectory_loss(z, demos[idx], k=config.k, demo_mask=mask)
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"loss became {loss.item()} at step {step}")
         opt.zero_grad(set_to_none=True)

@@ -12,7 +12,7 @@ def test_help_lists_every_command(capsys):
         main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    assert "demo" in out and "collect" in out
+    assert "demo" in out and "collect" in out and "lasa" in out
 
 
 def test_demo_trains_and_writes_figure_and_record(tmp_path):

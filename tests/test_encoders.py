@@ -30,7 +30,12 @@ def test_images_to_tensor_layout():
         (torch.rand(3, 84, 84), r"\(B, 3, 84, 84\)"),
         (torch.rand(1, 3, 64, 64), r"got shape \(1, 3, 64, 64\)"),
         (torch.randint(0, 255, (1, 3, 84, 84), dtype=torch.uint8), "images_to_tensor"),
-        (torch.rand(1, 3, 84, 84) * 255, r"got values in \[0\.\d+, 2\d\d"),
+        (
+            torch.full((1, 3, 84, 84), 0.5).index_put_(
+                (torch.tensor([0]),) * 4, torch.tensor(200.0)
+            ),
+            r"got values in \[0\.5, 200\]",
+        ),
     ],
 )
 def test_bad_images_name_the_expected_shape(y, match):

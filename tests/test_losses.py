@@ -99,3 +99,21 @@ def test_bad_inputs():
         average_hausdorff(
             torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), target_mask=torch.zeros(1, 3, dtype=bool)
         )
+
+
+def test_mse_trajectory_loss_is_the_time_aligned_mean_squared_error():
+    from stablenode_policy.losses import mse_trajectory_loss
+
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(3, 9, 2)), rng.normal(size=(3, 9, 2))
+    got = mse_trajectory_loss(torch.from_numpy(a), torch.from_numpy(b)).item()
+    np.testing.assert_allclose(got, ((a - b) ** 2).sum(-1).mean(), rtol=1e-12)
+    # Time-aligned: reversing one trajectory changes the MSE (but not the Hausdorff distance).
+    rev = torch.from_numpy(a[:, ::-1].copy())
+    assert mse_trajectory_loss(rev, torch.from_numpy(b)).item() != pytest.approx(got)
+    mask = torch.zeros(3, 9, dtype=torch.bool)
+    mask[:, :4] = True
+    masked = mse_trajectory_loss(torch.from_numpy(a), torch.from_numpy(b), demo_mask=mask).item()
+    np.testing.assert_allclose(masked, ((a - b)[:, :4] ** 2).sum(-1).mean(), rtol=1e-12)
+    with pytest.raises(ValueError, match="same shape"):
+        mse_trajectory_loss(torch.zeros(1, 5, 2), torch.zeros(1, 6, 2))

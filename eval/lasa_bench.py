@@ -1,0 +1,391 @@
+"""``stablenode lasa``: the paper's LASA comparison of StableNODE, DSD and EF (its Fig. 5).
+
+Every method trains on the same normalized demos of :mod:`stablenode_policy.datasets.lasa`
+(one shape at a time, attractor at the origin), reproduces each demo from its initial point and
+is scored with DTWD and discrete Frechet distance in millimetres against the full 1000-sample
+demos. Settings:
+
+- ``stablenode``: the paper's (identity maps, MLP nominal field, convex ICNN Lyapunov at the
+  origin, average Hausdorff loss, dopri5, ``eps = 1e-5, alpha = 1e-3, s = 20``). It trains on
+  ``points`` samples per demo (downsampled from 1000) and generates up to 1.5 times the mean
+  demo duration, so the loss also sees that the motion stays at the attractor.
+- ``dsd``: the same networks with ``eps = 0``, the time-aligned MSE loss and Euler steps. Each
+  demo's ``points`` samples are placed at one common time grid (demos are rescaled to the mean
+  duration) and padded with their end point to 1.5 times that duration; the Euler step is the
+  grid spacing, in training and in reproduction.
+- ``ef``: Euclideanizing Flows (10 coupling layers with random-Fourier-feature conditioners),
+  regressing velocities from finite differences of demos resampled to 200 samples and smoothed
+  with a Gaussian of 2 samples; reproductions use the closed-form solution, which the
+  module's RK4 integrator matches (tests check it).
+
+Reproductions run for twice the mean demo duration, with 1000 samples. One JSON record per
+(shape, method) under ``OUT/METHOD/SHAPE.json``; a pair with a record is skipped on re-run.
+``summary.md`` and ``boxplots.png`` summarize every record in ``OUT``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from stablenode_policy.datasets.lasa import SHAPES, LasaShape, downsample, load_shape
+
+__all__ = [
+    "METHODS",
+    "DEFAULT_STEPS",
+    "TrainedLasa",
+    "add_arguments",
+    "evaluate_lasa",
+    "parse_names",
+    "run",
+    "run_benchmark",
+    "summarize",
+    "train_lasa",
+]
+
+METHODS: tuple[str, ...] = ("stablenode", "dsd", "ef")
+DEFAULT_STEPS: dict[str, int] = {"stablenode": 400, "dsd": 400, "ef": 600}
+DEFAULT_LR: dict[str, float] = {"stablenode": 5e-3, "dsd": 5e-3, "ef": 1e-3}
+TRAIN_HORIZON = 1.5  # generate (and train) up to this multiple of the mean demo duration
+EVAL_HORIZON = 2.0
+EVAL_SAMPLES = 1000
+EF_SAMPLES, EF_SMOOTH, EF_BATCH = 200, 2.0, 256
+
+
+@dataclasses.dataclass
+class TrainedLasa:
+    """A model trained on one LASA shape.
+
+    Attributes:
+        method: one of :data:`METHODS`.
+        shape: the shape it was trained on.
+        model: the trained module (a ``StableNODE`` or an ``EuclideanizingFlow``).
+        reproduce: ``(x0, t) -> x``: normalized initial states ``(K, 2)`` and times ``(T,)`` to
+            normalized trajectories ``(K, T, 2)`` (numpy).
+        train_seconds: wall time of the training loop.
+        losses: loss of every step.
+        settings: everything needed to rerun it.
+    """
+
+    method: str
+    shape: LasaShape
+    model: nn.Module
+    reproduce: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    train_seconds: float
+    losses: list[float]
+    settings: dict[str, Any]
+
+
+def _duration(shape: LasaShape) -> float:
+    return float((shape.times[:, -1] - shape.times[:, 0]).mean())
+
+
+def train_lasa(
+    method: str,
+    shape: LasaShape,
+    steps: int | None = None,
+    points: int = 100,
+    lr: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> TrainedLasa:
+    """Train one method on one LASA shape with the settings of the module docstring.
+
+    Arguments:
+        method: one of :data:`METHODS`.
+        shape: from :func:`~stablenode_policy.datasets.lasa.load_shape`.
+        steps: optimizer steps; ``None`` uses :data:`DEFAULT_STEPS`.
+        points: samples per demo for ``stablenode`` and ``dsd`` (``2 <= points <= 1000``).
+        lr: Adam learning rate; ``None`` uses the method's default.
+        seed: seeds the weights and the batch sampler.
+        progress: show a training progress bar.
+    """
+    from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
+    from stablenode_policy.baselines import (
+        EuclideanizingFlow,
+        build_dsd,
+        finite_difference_velocities,
+        fit_dsd,
+        fit_ef,
+    )
+    from stablenode_policy.train import TrainConfig, fit
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    steps = DEFAULT_STEPS[method] if steps is None else steps
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+    lr = DEFAULT_LR[method] if lr is None else lr
+    torch.manual_seed(seed)
+    demos_n = shape.normalized()  # (7, 1000, 2) in [-1, 1]^2, attractor at 0
+    times = shape.times - shape.times[:, :1]
+    duration = _duration(shape)
+    settings: dict[str, Any] = {"steps": steps, "lr": lr, "seed": seed}
+    config = TrainConfig(steps=steps, lr=lr, seed=seed)
+    f32 = torch.float32
+
+    t0 = time.perf_counter()
+    if method == "stablenode":
+        train_pos, _ = downsample(demos_n, times, points)
+        dyn = StableDynamics(
+            MLP(2, 2, (64, 64)), ConvexLyapunov(2, torch.zeros(2)), alpha=1e-3, eps=1e-5, s=20.0
+        )
+        model: nn.Module = StableNODE(dyn, rtol=1e-4, atol=1e-5)
+        demos_t = torch.as_tensor(train_pos, dtype=f32)
+        # Train past the demos' end: the extra points must stay at the attractor, so the loss
+        # also penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
+        t = torch.linspace(0.0, TRAIN_HORIZON * duration, points)
+        losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=progress)
+        settings.update(
+            points=points, alpha=1e-3, eps=1e-5, s=20.0, solver="dopri5", rtol=1e-4, atol=1e-5
+        )
+    elif method == "dsd":
+        train_pos, _ = downsample(demos_n, times, points)
+        dt = duration / (points - 1)
+        extra = math.ceil((TRAIN_HORIZON - 1.0) * (points - 1))
+        pad = np.repeat(train_pos[:, -1:], extra, axis=1)
+        demos_t = torch.as_tensor(np.concatenate([train_pos, pad], axis=1), dtype=f32)
+        t = dt * torch.arange(points + extra, dtype=f32)
+        model = build_dsd(2, step_size=dt)
+        losses = fit_dsd(model, demos_t, t, config, progress=progress)
+        settings.update(points=points, alpha=1e-3, eps=0.0, solver="euler", step_size=dt)
+    else:
+        x, x_dot = finite_difference_velocities(
+            demos_n, times, n=EF_SAMPLES, smooth_sigma=EF_SMOOTH
+        )
+        model = EuclideanizingFlow(2)
+        losses = fit_ef(
+            model,
+            torch.as_tensor(x.reshape(-1, 2), dtype=f32),
+            torch.as_tensor(x_dot.reshape(-1, 2), dtype=f32),
+            steps=steps,
+            lr=lr,
+            batch_size=EF_BATCH,
+            seed=seed,
+            progress=progress,
+        )
+        settings.update(
+            resample=EF_SAMPLES,
+            smooth_sigma_samples=EF_SMOOTH,
+            batch_size=EF_BATCH,
+            n_layers=10,
+            n_features=100,
+            lengthscale=0.45,
+            rollout="closed form",
+        )
+    train_s = time.perf_counter() - t0
+
+    def reproduce(x0: np.ndarray, t_eval: np.ndarray) -> np.ndarray:
+        x0_t = torch.as_tensor(x0, dtype=f32)
+        t_t = torch.as_tensor(t_eval, dtype=f32)
+        with torch.no_grad():
+            out = model.exact(x0_t, t_t) if method == "ef" else model(x0_t, t_t)
+        return out.numpy().astype(np.float64)
+
+    return TrainedLasa(method, shape, model, reproduce, train_s, losses, settings)
+
+
+def evaluate_lasa(trained: TrainedLasa) -> tuple[np.ndarray, list[float], list[float]]:
+    """Reproduce every demo from its initial point and score it in millimetres.
+
+    Returns:
+        ``(reproductions, dtw, frechet)``: normalized reproductions ``(7, 1000, 2)`` over twice
+        the mean demo duration, and DTWD and discrete Frechet distance (mm) per demo against
+        the full 1000-sample demos.
+    """
+    from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
+
+    shape = trained.shape
+    t_eval = np.linspace(0.0, EVAL_HORIZON * _duration(shape), EVAL_SAMPLES)
+    repro_n = trained.reproduce(shape.normalized()[:, 0], t_eval)
+    repro_mm = shape.normalization.invert(repro_n)
+    dtw = [dtw_distance(r, d) for r, d in zip(repro_mm, shape.positions, strict=True)]
+    fd = [frechet_distance(r, d) for r, d in zip(repro_mm, shape.positions, strict=True)]
+    return repro_n, dtw, fd
+
+
+def parse_names(text: str, valid: Sequence[str], what: str) -> list[str]:
+    """``"all"`` or comma-separated names from ``valid`` (order kept, duplicates dropped)."""
+    if text.strip() == "all":
+        return list(valid)
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in valid]
+    if bad or not names:
+        raise ValueError(
+            f"unknown {what} {', '.join(map(repr, bad)) or repr(text)}; valid: all, "
+            f"{', '.join(valid)}"
+        )
+    return list(dict.fromkeys(names))
+
+
+def record_path(out: Path, shape: str, method: str) -> Path:
+    return out / method / f"{shape}.json"
+
+
+def run_benchmark(
+    shapes: Sequence[str],
+    methods: Sequence[str],
+    out: str | Path,
+    steps: int | None = None,
+    points: int = 100,
+    seed: int = 0,
+    progress: bool = True,
+) -> list[Path]:
+    """Train and score every (shape, method) pair without a record yet; returns the records
+    written now. Records are written atomically, so an interrupted run leaves none half-done."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    pairs = [(s, m) for s in shapes for m in methods]
+    written = []
+    bar = tqdm(pairs, desc="lasa", disable=not progress, dynamic_ncols=True)
+    for shape_name, method in bar:
+        path = record_path(out, shape_name, method)
+        bar.set_postfix(shape=shape_name, method=method)
+        if path.exists():
+            continue
+        wall0 = time.perf_counter()
+        shape = load_shape(shape_name)
+        trained = train_lasa(method, shape, steps, points, seed=seed, progress=progress)
+        _, dtw, fd = evaluate_lasa(trained)
+        record = {
+            "shape": shape_name,
+            "method": method,
+            "dtw_mm": dtw,
+            "frechet_mm": fd,
+            "median_dtw_mm": float(np.median(dtw)),
+            "median_frechet_mm": float(np.median(fd)),
+            "train_seconds": round(trained.train_seconds, 3),
+            "wall_seconds": round(time.perf_counter() - wall0, 3),
+            "final_loss": trained.losses[-1] if trained.losses else None,
+            "seed": seed,
+            "settings": trained.settings,
+            "evaluation": {
+                "horizon_x_mean_duration": EVAL_HORIZON,
+                "samples": EVAL_SAMPLES,
+                "against": "full 1000-sample demos, mm",
+            },
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(record, indent=2))
+        os.replace(tmp, path)
+        written.append(path)
+    return written
+
+
+def load_records(out: str | Path) -> list[dict[str, Any]]:
+    """Every record under ``out``, in :data:`METHODS` then shape order."""
+    out = Path(out)
+    records = []
+    for method in METHODS:
+        for path in sorted((out / method).glob("*.json")):
+            records.append(json.loads(path.read_text()))
+    return records
+
+
+def summarize(out: str | Path) -> tuple[Path, Path]:
+    """Write ``summary.md`` (median and std of DTWD and FD per method, pooled over every demo
+    of every shape done, and mean training seconds per shape) and ``boxplots.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    records = load_records(out)
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        by_method.setdefault(r["method"], []).append(r)
+    lines = [
+        "# LASA benchmark",
+        "",
+        "DTWD and discrete Frechet distance (FD) in mm, pooled over every demo of every shape "
+        "done (7 per shape).",
+        "",
+        "| method | shapes | median DTWD | std DTWD | median FD | std FD | train s / shape |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for method, rs in by_method.items():
+        dtw = np.concatenate([r["dtw_mm"] for r in rs])
+        fd = np.concatenate([r["frechet_mm"] for r in rs])
+        train_s = np.mean([r["train_seconds"] for r in rs])
+        lines.append(
+            f"| {method} | {len(rs)} | {np.median(dtw):.1f} | {np.std(dtw):.1f} | "
+            f"{np.median(fd):.2f} | {np.std(fd):.2f} | {train_s:.1f} |"
+        )
+    shapes = sorted({r["shape"] for r in records})
+    lines += ["", f"Shapes: {', '.join(shapes) if shapes else '(none)'}", ""]
+    md = out / "summary.md"
+    out.mkdir(parents=True, exist_ok=True)
+    md.write_text("\n".join(lines))
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4), constrained_layout=True)
+    names = list(by_method)
+    for ax, key, label in zip(
+        axes, ("dtw_mm", "frechet_mm"), ("DTWD (mm)", "Frechet distance (mm)"), strict=True
+    ):
+        data = [np.concatenate([r[key] for r in by_method[m]]) for m in names]
+        if data:
+            ax.boxplot(data, tick_labels=names)
+        ax.set(ylabel=label, title=label.split(" (")[0])
+        ax.grid(axis="y", alpha=0.3)
+    png = out / "boxplots.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return md, png
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--shapes", default="all", help="'all' (30 shapes) or names, e.g. Angle,Sine")
+    p.add_argument(
+        "--methods", default=",".join(METHODS), help=f"comma-separated: {', '.join(METHODS)}"
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="training steps of every method (default: "
+        + ", ".join(f"{m} {n}" for m, n in DEFAULT_STEPS.items())
+        + ")",
+    )
+    p.add_argument("--points", type=int, default=100, help="training samples per demo")
+    p.add_argument("--out", default="eval/results/lasa", help="folder for records and summary")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    shapes = parse_names(args.shapes, SHAPES, "shape(s)")
+    methods = parse_names(args.methods, METHODS, "method(s)")
+    if args.steps is not None and args.steps < 0:
+        raise ValueError(f"--steps must be >= 0, got {args.steps}")
+    if not 2 <= args.points <= 1000:
+        raise ValueError(f"--points must be in [2, 1000], got {args.points}")
+    torch.set_num_threads(1)
+    written = run_benchmark(
+        shapes,
+        methods,
+        args.out,
+        steps=args.steps,
+        points=args.points,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
+    md, png = summarize(args.out)
+    skipped = len(shapes) * len(methods) - len(written)
+    print(f"lasa: {len(written)} pair(s) trained, {skipped} already done; {md}, {png}")
+    print(md.read_text())
+    return 0

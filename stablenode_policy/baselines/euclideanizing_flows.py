@@ -1,0 +1,300 @@
+r"""Euclideanizing Flows (Rana et al. 2020): a learned diffeomorphism to a linear stable system.
+
+A diffeomorphism :math:`\psi: x \mapsto y` (a :class:`~stablenode_policy.flows.CouplingFlow`
+whose conditioners are random-Fourier-feature networks, as in the original) maps positions to a
+latent space where the motion is the linear system :math:`\dot y = -k\,(y - y^*)`,
+:math:`y^* = \psi(x^*)`. Pulled back to positions,
+
+.. math::
+    \dot x = J_\psi(x)^{-1} \big(-k\,(\psi(x) - \psi(x^*))\big),
+
+which is exactly zero at :math:`x^*`, and every solution is
+:math:`x(t) = \psi^{-1}\big(y^* + e^{-k t}(\psi(x_0) - y^*)\big) \to x^*`: globally
+asymptotically stable for any weights, since :math:`\psi` is a global diffeomorphism.
+:math:`k = e^{\log k} > 0` is a learned scalar rate (initially 1); it only rescales time.
+
+Training regresses :math:`\dot x` onto demonstrated velocities (mean squared error). The
+velocities come from finite differences, which EF needs but StableNODE and DSD do not:
+:func:`finite_difference_velocities` resamples each demo, smooths it with a Gaussian kernel and
+takes central differences. Rollouts integrate :math:`\dot x` with a fixed-step classical
+Runge-Kutta method (:func:`rk4`, kept here rather than calling torchdiffeq, which only
+``model.py`` calls); the closed-form solution above is :meth:`EuclideanizingFlow.exact`.
+
+References:
+    Rana, Li, Wierzbicki, Dhaliwal, Meier, Ratliff and Boots. Euclideanizing Flows:
+    Diffeomorphic Reduction for Learning Stable Dynamical Systems. L4DC 2020.
+    Rahimi and Recht. Random Features for Large-Scale Kernel Machines. NeurIPS 2007.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from ..flows import CouplingFlow
+
+__all__ = [
+    "EuclideanizingFlow",
+    "RandomFourierFeatures",
+    "finite_difference_velocities",
+    "fit_ef",
+    "rff_conditioner",
+    "rk4",
+]
+
+
+class RandomFourierFeatures(nn.Module):
+    r"""Conditioner ``(B, n_in) -> (B, n_out)``: a linear layer on fixed random Fourier features.
+
+    .. math::
+        h(x) = A\,[\cos(W x + b), \sin(W x + b)] + c,
+        \qquad W_{ij} \sim \mathcal N(0, 1/\ell^2),\ b_i \sim U[0, 2\pi)
+
+    ``W`` and ``b`` are buffers (not trained); ``A`` and ``c`` start at zero, so a new coupling
+    layer is the identity. The features are bounded, so :math:`s_k, t_k` are too.
+
+    Arguments:
+        n_in, n_out: input and output widths.
+        n_features: number of frequencies (the features are twice as many).
+        lengthscale: :math:`\ell > 0`, the kernel's length scale.
+    """
+
+    def __init__(self, n_in: int, n_out: int, n_features: int = 100, lengthscale: float = 0.45):
+        super().__init__()
+        if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
+            raise ValueError(f"n_features must be a positive int, got {n_features!r}")
+        if not (isinstance(lengthscale, (int, float)) and lengthscale > 0):
+            raise ValueError(f"lengthscale must be > 0, got {lengthscale!r}")
+        self.register_buffer("W", torch.randn(n_features, n_in) / lengthscale)
+        self.register_buffer("b", 2 * math.pi * torch.rand(n_features))
+        self.linear = nn.Linear(2 * n_features, n_out)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        # Products and sums instead of matmuls: a GEMM's rounding can depend on the batch size,
+        # and EF's field is exactly zero at the attractor only if psi(x) of a batch row equals
+        # psi(x*) computed alone, bit for bit.
+        h = (x.unsqueeze(-2) * self.W.to(x.dtype)).sum(-1) + self.b.to(x.dtype)
+        feats = torch.cat([torch.cos(h), torch.sin(h)], dim=-1)
+        return (feats.unsqueeze(-2) * self.linear.weight).sum(-1) + self.linear.bias
+
+
+def rff_conditioner(
+    n_features: int = 100, lengthscale: float = 0.45
+) -> Callable[[int, int], nn.Module]:
+    """Factory of :class:`RandomFourierFeatures` conditioners for ``CouplingFlow(conditioner=)``."""
+    return lambda n_in, n_out: RandomFourierFeatures(n_in, n_out, n_features, lengthscale)
+
+
+class EuclideanizingFlow(nn.Module):
+    r"""The EF vector field :math:`\dot x = J_\psi(x)^{-1}(-k(\psi(x) - \psi(x^*)))`.
+
+    Callable as ``ef(x)`` with ``x`` of shape ``(B, d)``, returning :math:`\dot x`, ``(B, d)``.
+    With autograd enabled the result carries a graph to the weights (for training), not to
+    ``x``.
+
+    Arguments:
+        dim: dimension :math:`d \ge 2`.
+        attractor: :math:`x^*`, shape ``(d,)``; the origin by default.
+        n_layers: coupling layers of :math:`\psi` (10 in the original).
+        n_features: random frequencies per conditioner.
+        lengthscale: the conditioners' length scale.
+    """
+
+    def __init__(
+        self,
+        dim: int = 2,
+        attractor: Tensor | Sequence[float] | None = None,
+        n_layers: int = 10,
+        n_features: int = 100,
+        lengthscale: float = 0.45,
+    ) -> None:
+        super().__init__()
+        self.psi = CouplingFlow(dim, n_layers, conditioner=rff_conditioner(n_features, lengthscale))
+        x_star = torch.zeros(dim) if attractor is None else torch.as_tensor(attractor)
+        x_star = x_star.to(torch.get_default_dtype())
+        if x_star.shape != (dim,) or not torch.isfinite(x_star).all():
+            raise ValueError(f"attractor must be finite with shape ({dim},), got {x_star!r}")
+        self.register_buffer("x_star", x_star.clone())
+        self.log_rate = nn.Parameter(torch.zeros(()))
+
+    @property
+    def dim(self) -> int:
+        return self.psi.dim
+
+    def latent(self, x: Tensor) -> Tensor:
+        r""":math:`y - y^* = \psi(x) - \psi(x^*)`, shape ``(B, d)``; exactly 0 at :math:`x^*`."""
+        return self.psi(x) - self.psi(self.x_star.to(x).unsqueeze(0))
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.dim:
+            shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(
+                f"EuclideanizingFlow expects x with shape (B, {self.dim}), got {shape}"
+            )
+        keep_graph = torch.is_grad_enabled()
+        B, d = x.shape
+        with torch.enable_grad():
+            # J_psi by one reverse pass: d copies of the batch, copy i back-propagates output i.
+            x_ = x.detach().repeat(d, 1).requires_grad_(True)  # (d B, d)
+            y_rep = self.latent(x_).view(d, B, d)
+            picked = torch.diagonal(y_rep, dim1=0, dim2=2).sum()  # sum_i,b y_rep[i, b, i]
+            (J,) = torch.autograd.grad(picked, x_, create_graph=keep_graph)
+        J = J.view(d, B, d).transpose(0, 1)  # (B, d, d), J[b, i, j] = dy_i / dx_j
+        y = y_rep[0]
+        if not keep_graph:
+            y, J = y.detach(), J.detach()
+        y_dot = -torch.exp(self.log_rate) * y
+        return torch.linalg.solve(J, y_dot.unsqueeze(-1)).squeeze(-1)
+
+    def exact(self, x0: Tensor, t: Tensor) -> Tensor:
+        r"""Closed-form solution :math:`\psi^{-1}(y^* + e^{-kt}(\psi(x_0) - y^*))`:
+        ``(B, d)`` and ``(T,)`` to ``(B, T, d)``."""
+        y_star = self.psi(self.x_star.to(x0).unsqueeze(0))
+        y0 = self.psi(x0) - y_star
+        decay = torch.exp(-torch.exp(self.log_rate) * (t.to(x0) - t[0].to(x0)))
+        return self.psi.inverse(y_star.unsqueeze(1) + decay[None, :, None] * y0.unsqueeze(1))
+
+    def rollout(self, x0: Tensor, t: Tensor, substeps: int = 1) -> Tensor:
+        """Integrate from ``x0`` ``(B, d)`` with :func:`rk4` at times ``t`` ``(T,)``;
+        returns ``(B, T, d)``."""
+        return rk4(self, x0, t, substeps=substeps)
+
+
+def rk4(f: Callable[[Tensor], Tensor], x0: Tensor, t: Tensor, substeps: int = 1) -> Tensor:
+    r"""Classical fixed-step Runge-Kutta for the autonomous :math:`\dot x = f(x)`.
+
+    Arguments:
+        f: the field, ``(B, d) -> (B, d)``.
+        x0: initial states at ``t[0]``, ``(B, d)``.
+        t: strictly increasing output times, ``(T,)``.
+        substeps: RK4 steps between consecutive output times (``>= 1``).
+
+    Returns:
+        The solution at ``t``, ``(B, T, d)`` (``[:, 0]`` is ``x0``).
+    """
+    t = torch.as_tensor(t, dtype=x0.dtype)
+    if t.ndim != 1 or t.numel() < 1 or not (t[1:] > t[:-1]).all():
+        raise ValueError("t must be a 1-D strictly increasing tensor")
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be a positive int, got {substeps!r}")
+    xs, x = [x0], x0
+    for dt in (t[1:] - t[:-1]).tolist():
+        h = dt / substeps
+        for _ in range(substeps):
+            k1 = f(x)
+            k2 = f(x + 0.5 * h * k1)
+            k3 = f(x + 0.5 * h * k2)
+            k4 = f(x + h * k3)
+            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+        xs.append(x)
+    return torch.stack(xs, dim=1)
+
+
+def finite_difference_velocities(
+    positions: np.ndarray, times: np.ndarray, n: int = 200, smooth_sigma: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
+    r"""Resample, smooth and differentiate demos: EF's training pairs :math:`(x, \dot x)`.
+
+    Each demo is resampled by linear interpolation to ``n`` samples uniformly spaced in time,
+    smoothed with a Gaussian kernel of ``smooth_sigma`` samples (edges padded with the end
+    values, and the end points kept exactly, so the last sample stays at the attractor), and
+    differentiated with central differences (``np.gradient``).
+
+    Arguments:
+        positions: demos, ``(K, T, d)``.
+        times: their sample times, ``(K, T)``, increasing per demo.
+        n: samples per demo after resampling, ``>= 3``.
+        smooth_sigma: kernel width in samples; 0 disables smoothing.
+
+    Returns:
+        ``(x, x_dot)``, each ``(K, n, d)``.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if positions.ndim != 3 or times.shape != positions.shape[:2]:
+        raise ValueError(
+            f"positions must be (K, T, d) and times (K, T), got {positions.shape}, {times.shape}"
+        )
+    if isinstance(n, bool) or not isinstance(n, int) or n < 3:
+        raise ValueError(f"n must be an int >= 3, got {n!r}")
+    if not smooth_sigma >= 0:
+        raise ValueError(f"smooth_sigma must be >= 0, got {smooth_sigma!r}")
+    xs, vs = [], []
+    for p, tk in zip(positions, times, strict=True):
+        tn = np.linspace(tk[0], tk[-1], n)
+        x = np.stack([np.interp(tn, tk, p[:, c]) for c in range(p.shape[1])], axis=-1)
+        if smooth_sigma > 0:
+            r = int(math.ceil(3 * smooth_sigma))
+            w = np.exp(-0.5 * (np.arange(-r, r + 1) / smooth_sigma) ** 2)
+            w /= w.sum()
+            padded = np.concatenate([np.repeat(x[:1], r, 0), x, np.repeat(x[-1:], r, 0)])
+            xsm = np.stack([np.convolve(padded[:, c], w, mode="valid") for c in range(x.shape[1])])
+            xsm = xsm.T
+            xsm[0], xsm[-1] = x[0], x[-1]
+            x = xsm
+        xs.append(x)
+        vs.append(np.gradient(x, tn, axis=0))
+    return np.stack(xs), np.stack(vs)
+
+
+def fit_ef(
+    model: EuclideanizingFlow,
+    x: Tensor,
+    x_dot: Tensor,
+    steps: int = 1000,
+    lr: float = 1e-3,
+    weight_decay: float = 1e-6,
+    batch_size: int | None = None,
+    seed: int = 0,
+    grad_clip: float | None = 10.0,
+    progress: bool = True,
+) -> list[float]:
+    r"""Regress :math:`\dot x` of ``model`` onto demonstrated velocities (mean squared error).
+
+    Arguments:
+        model: the flow to train (in place).
+        x: positions ``(N, d)``; ``x_dot``: their velocities ``(N, d)``.
+        steps: Adam steps; lr, weight_decay: its settings.
+        batch_size: points per step; ``None`` uses all of them.
+        seed: seed of the batch sampler.
+        grad_clip: clip the global gradient norm to this value; ``None`` disables. A near
+            singular :math:`J_\psi` makes single steps huge, so clipping keeps Adam stable.
+        progress: show a progress bar.
+
+    Returns:
+        The loss of every step.
+    """
+    if x.ndim != 2 or x.shape != x_dot.shape or x.shape[1] != model.dim:
+        raise ValueError(
+            f"x and x_dot must both be (N, {model.dim}), got {tuple(x.shape)}, {tuple(x_dot.shape)}"
+        )
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+    n = x.shape[0]
+    batch = n if batch_size is None else min(batch_size, n)
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    gen = torch.Generator().manual_seed(seed)
+    losses: list[float] = []
+    model.train()
+    bar = tqdm(range(steps), desc="train ef", disable=not progress, dynamic_ncols=True)
+    for step in bar:
+        idx = torch.randperm(n, generator=gen)[:batch] if batch < n else slice(None)
+        loss = ((model(x[idx]) - x_dot[idx]) ** 2).sum(-1).mean()
+        if not math.isfinite(loss.item()):
+            raise FloatingPointError(f"loss became {loss.item()} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        opt.step()
+        losses.append(loss.item())
+        bar.set_postfix(loss=f"{losses[-1]:.4f}")
+    model.eval()
+    return losses
