@@ -18,11 +18,14 @@ References:
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+T = TypeVar("T")
 
 __all__ = ["ICNN", "Lyapunov", "ConvexLyapunov", "SigmoidBlendLyapunov", "ProductLyapunov"]
 
@@ -136,7 +139,7 @@ class Lyapunov(nn.Module):
             for m in parts:
                 m._cache = None
 
-    def _memo(self, name: str, like: Tensor, compute):  # noqa: ANN001, ANN202
+    def _memo(self, name: str, like: Tensor, compute: Callable[[], T]) -> T:
         # Keyed by grad mode too: a term computed without a graph must not serve a solve that
         # backpropagates through it.
         if self._cache is None:
