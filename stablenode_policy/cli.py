@@ -23,9 +23,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "stablenode_policy.eval.lasa_bench",
         "compare StableNODE, Deep Stable Dynamics and Euclideanizing Flows on LASA shapes",
     ),
+    "lasa-region": ("stablenode_policy.eval.lasa_region", "a LASA StableNODE kept inside walls"),
+    "lasa-two": ("stablenode_policy.eval.lasa_two", "two LASA shapes, two attractors (Fig. 6)"),
     "collect": (
         "stablenode_policy.datasets.collect",
         "record scripted Lift demonstrations in robomimic's HDF5 schema",
+    ),
+    "train": (
+        "stablenode_policy.eval.train_lift",
+        "train the image-to-trajectory StableNODE on Lift demonstrations",
+    ),
+    "evaluate": (
+        "stablenode_policy.eval.evaluate",
+        "headless Lift success-rate evaluation of a policy over many trials",
     ),
 }
 
@@ -51,7 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv  # the command line, for commands that record it
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

@@ -1,5 +1,14 @@
 r"""Input map :math:`\phi_\theta`: a 4-layer CNN from an RGB frame to the latent state ``x0``.
 
+Two heads read the last feature map. ``"linear"`` (the plain reading of the paper's "4 layer
+convolutional input network") flattens it into a linear layer. ``"keypoints"`` is a spatial
+soft-argmax (Levine et al. 2016): each channel ``c`` becomes a probability map
+:math:`p_c = \mathrm{softmax}(h_c / T)` over pixels and contributes its expected image
+coordinates :math:`(\sum p_c u, \sum p_c v) \in [-1, 1]^2`; a linear layer maps the ``2C``
+coordinates to ``x0``. Coordinates of an object move linearly with the object, so a few
+frames pin down the map from image position to ``x0``; keep early strides at 1 so the map has
+the resolution to see a few pixels of motion.
+
 References:
     Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
     ODEs (section "Image-to-trajectory generation": "a 4 layer convolutional input network").
@@ -11,7 +20,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ConvEncoder", "images_to_tensor"]
+__all__ = ["ConvEncoder", "ENCODER_HEADS", "images_to_tensor"]
+
+ENCODER_HEADS = ("linear", "keypoints")
 
 
 def images_to_tensor(images: np.ndarray | Tensor, dtype: torch.dtype | None = None) -> Tensor:
@@ -36,7 +47,7 @@ def images_to_tensor(images: np.ndarray | Tensor, dtype: torch.dtype | None = No
 
 
 class ConvEncoder(nn.Module):
-    r"""Four convolutions (3x3, stride 2, ReLU), then a linear layer to :math:`\mathbb{R}^n`.
+    r"""Four convolutions (3x3, ReLU), then a head to :math:`\mathbb{R}^n` (module docstring).
 
     Input ``(B, 3, H, W)`` float in ``[0, 1]`` with ``H = W = image_size``; output ``(B, n)``.
     For uint8 ``(B, H, W, 3)`` frames use :func:`images_to_tensor` first.
@@ -45,10 +56,17 @@ class ConvEncoder(nn.Module):
         latent_dim: :math:`n`, the dimension of the latent state ``x0``.
         image_size: side of the square input image (84 in the paper).
         channels: output channels of the four convolutions.
+        strides: strides of the four convolutions.
+        head: ``"linear"`` or ``"keypoints"``.
     """
 
     def __init__(
-        self, latent_dim: int, image_size: int = 84, channels: tuple[int, ...] = (32, 32, 64, 64)
+        self,
+        latent_dim: int,
+        image_size: int = 84,
+        channels: tuple[int, ...] = (32, 32, 64, 64),
+        strides: tuple[int, ...] = (2, 2, 2, 2),
+        head: str = "linear",
     ) -> None:
         super().__init__()
         for name, v in (("latent_dim", latent_dim), ("image_size", image_size)):
@@ -56,16 +74,24 @@ class ConvEncoder(nn.Module):
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
         if len(channels) != 4:
             raise ValueError(f"channels must list 4 conv widths, got {channels!r}")
-        if image_size < 16:
-            raise ValueError(f"image_size must be >= 16 for four stride-2 convs, got {image_size}")
-        self.latent_dim, self.image_size = latent_dim, image_size
+        if len(strides) != 4 or any(isinstance(v, bool) or v not in (1, 2) for v in strides):
+            raise ValueError(f"strides must list 4 strides of 1 or 2, got {strides!r}")
+        if head not in ENCODER_HEADS:
+            raise ValueError(f"head must be one of {ENCODER_HEADS}, got {head!r}")
+        self.latent_dim, self.image_size, self.head_kind = latent_dim, image_size, head
         layers: list[nn.Module] = []
         c_in, side = 3, image_size
-        for c_out in channels:
-            layers += [nn.Conv2d(c_in, c_out, kernel_size=3, stride=2), nn.ReLU()]
-            c_in, side = c_out, (side - 3) // 2 + 1
+        for c_out, stride in zip(channels, strides, strict=True):
+            layers += [nn.Conv2d(c_in, c_out, kernel_size=3, stride=stride), nn.ReLU()]
+            c_in, side = c_out, (side - 3) // stride + 1
+            if side < 1:
+                raise ValueError(f"image_size {image_size} is too small for strides {strides}")
         self.conv = nn.Sequential(*layers)
-        self.head = nn.Linear(c_in * side * side, latent_dim)
+        if head == "linear":
+            self.head = nn.Linear(c_in * side * side, latent_dim)
+        else:
+            self.log_temperature = nn.Parameter(torch.zeros(()))
+            self.head = nn.Linear(2 * c_in, latent_dim)
 
     def forward(self, y: Tensor) -> Tensor:
         expected = f"(B, 3, {self.image_size}, {self.image_size}) float in [0, 1]"
@@ -83,4 +109,17 @@ class ConvEncoder(nn.Module):
                 f"ConvEncoder expects {expected}, got values in "
                 f"[{y.min().item():g}, {y.max().item():g}]"
             )
-        return self.head(self.conv(y).flatten(1))
+        h = self.conv(y)
+        if self.head_kind == "linear":
+            return self.head(h.flatten(1))
+        return self.head(self.keypoints(h))
+
+    def keypoints(self, h: Tensor) -> Tensor:
+        """Expected (u, v) image coordinates of each channel of feature maps ``h`` ``(B, C, S,
+        S)``, shape ``(B, 2C)`` in ``[-1, 1]`` (u along columns, v along rows)."""
+        b, c, side, _ = h.shape
+        p = torch.softmax(h.flatten(2) / self.log_temperature.exp(), dim=-1).view(b, c, side, side)
+        grid = torch.linspace(-1.0, 1.0, side, dtype=h.dtype, device=h.device)
+        u = (p.sum(2) * grid).sum(-1)  # marginal over rows, then columns
+        v = (p.sum(3) * grid).sum(-1)
+        return torch.cat([u, v], dim=1)

@@ -74,6 +74,10 @@ def fit(
     demo_mask: Tensor | None = None,
     progress: bool = True,
     on_step: Callable[[int, float], None] | None = None,
+    *,
+    optimizer: torch.optim.Optimizer | None = None,
+    start_step: int = 0,
+    augment: Callable[[Tensor, torch.Generator], Tensor] | None = None,
 ) -> list[float]:
     """Fit ``model`` so that ``model(inputs[i], t)`` traces ``demos[i]``.
 
@@ -87,9 +91,17 @@ def fit(
         demo_mask: optional bool ``(N, M)`` marking the valid samples of padded demos.
         progress: show a progress bar with the running loss.
         on_step: called as ``on_step(step, loss)`` after every step.
+        optimizer: an optimizer over ``model.parameters()`` (to resume with its state);
+            default: a fresh Adam with ``config.lr``.
+        start_step: first step to run (a resumed run passes the steps already done).
+        augment: ``augment(inputs, generator) -> inputs`` applied to each batch's inputs.
+
+    Every step draws its batch (and augmentation) from a generator seeded by
+    ``(config.seed, step)``, so a run resumed at any step continues exactly as the
+    uninterrupted run would.
 
     Returns:
-        The loss of every step.
+        The loss of every step run.
     """
     n = demos.shape[0]
     if inputs.shape[0] != n:
@@ -100,14 +112,24 @@ def fit(
             f"but t has {t.shape[0]} times"
         )
     batch = n if config.batch_size is None else min(config.batch_size, n)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    gen = torch.Generator().manual_seed(config.seed)
+    if isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0:
+        raise ValueError(f"start_step must be an int >= 0, got {start_step!r}")
+    opt = optimizer or torch.optim.Adam(model.parameters(), lr=config.lr)
     losses: list[float] = []
     model.train()
-    bar = tqdm(range(config.steps), desc="train", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        range(start_step, config.steps),
+        desc="train",
+        disable=not progress,
+        dynamic_ncols=True,
+        initial=start_step,
+        total=config.steps,
+    )
     for step in bar:
+        gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
         idx = torch.randperm(n, generator=gen)[:batch] if batch < n else torch.arange(n)
-        z = model(inputs[idx], t)
+        y = inputs[idx] if augment is None else augment(inputs[idx], gen)
+        z = model(y, t)
         mask = None if demo_mask is None else demo_mask[idx]
         if config.loss == "mse":
             loss = mse_trajectory_loss(z, demos[idx], demo_mask=mask)

@@ -1,0 +1,552 @@
+"""``stablenode evaluate``: headless Lift success rate over many seeded trials, in parallel.
+
+Trial ``i`` resets ``StableNODE/Lift-v0`` with seed ``--seed + i`` (which fixes the cube's
+position and yaw and the arm's start-pose noise) and runs one policy until the cube is lifted
+or the horizon ends. Every policy named in ``--policy`` runs the same trials:
+
+- ``checkpoint``: :class:`~stablenode_policy.policy.StableNODEPolicy` from ``--checkpoint``;
+- ``blind``: the scripted grasp aimed at the rectangle's centre, never told where the cube is
+  (what the rectangle's size alone allows);
+- ``expert``: the scripted demonstrator told the true cube position (the ceiling).
+
+Each policy writes ``OUT/POLICY/trials.jsonl``, one record per trial appended (and flushed to
+disk) as it finishes: trial, seed, cube position and yaw, success, steps, seconds, error.
+Re-running with the same ``OUT`` runs only the trials missing there, so a stopped run resumes
+and no trial appears twice; ``OUT/POLICY/run.json`` holds the settings, which must match.
+Trials run in ``--workers`` processes (one torch thread and one simulator each). An exception
+in a trial (a MuJoCo instability included) is recorded as a failed trial with its message and
+the worker rebuilds its env; a worker that dies is replaced and its trial recorded as failed.
+``OUT/summary.md`` and ``OUT/summary.json`` compare the policies (success rate with a 95%
+Wilson interval, steps to success); ``OUT/success_map.png`` shows outcomes over the cube
+rectangle and ``OUT/paths.png`` planned against executed end-effector paths.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "POLICIES",
+    "add_arguments",
+    "evaluate",
+    "load_records",
+    "run",
+    "summarize",
+    "wilson_interval",
+]
+
+POLICIES = ("checkpoint", "blind", "expert")
+#: Trials whose planned and executed paths are stored in their records (for the figure).
+PATH_TRIALS = 4
+# Test hook: "raise:3,kill:5" makes trial 3 raise and the worker running trial 5 exit.
+FAULTS_ENV = "STABLENODE_EVAL_FAULTS"
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# ---------------------------------------------------------------- policies (worker side)
+
+
+class _Scripted:
+    """The scripted grasp, told the true cube position (expert) or the centre (blind)."""
+
+    def __init__(self, blind: bool, centre: Sequence[float]) -> None:
+        from stablenode_policy.datasets.scripted import ScriptedLiftExpert
+
+        self.expert = ScriptedLiftExpert()
+        self.blind, self.centre = blind, np.asarray(centre, dtype=np.float64)
+        self.last_plan: np.ndarray | None = None
+
+    def reset(self, obs: dict[str, np.ndarray]) -> None:
+        self.expert.reset(self.centre if self.blind else obs["cube_pos"])
+        self.last_plan = None
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.blind:  # never let it see the cube
+            obs = {k: v for k, v in obs.items() if k != "cube_pos"}
+        action = self.expert(obs)
+        if self.last_plan is None:
+            self.last_plan = self.expert.plan[0].copy()
+        return action
+
+
+class _Learned:
+    def __init__(self, checkpoint: str, gripper: str | None) -> None:
+        from stablenode_policy.policy import StableNODEPolicy
+
+        self.policy = StableNODEPolicy.load(checkpoint)
+        if gripper is not None and gripper != self.policy.tracker.mode:
+            from stablenode_policy.envs.tracker import WaypointTracker
+
+            if gripper == "learned":
+                raise ValueError("--gripper learned needs a model trained with --gripper learned")
+            self.policy.tracker = WaypointTracker(gripper, self.policy.tracker.config)
+            self.policy.config = type(self.policy.config).from_dict(
+                {**self.policy.config.to_dict(), "gripper": gripper}
+            )
+
+    @property
+    def last_plan(self) -> np.ndarray | None:
+        plan = self.policy.last_plan
+        return None if plan is None else plan[:, :3]
+
+    def reset(self, obs: dict[str, np.ndarray]) -> None:
+        self.policy.reset()
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return self.policy(obs)
+
+
+def _make_policy(spec: dict[str, Any]) -> Any:
+    if spec["policy"] == "checkpoint":
+        return _Learned(spec["checkpoint"], spec["gripper"])
+    return _Scripted(spec["policy"] == "blind", spec["centre"])
+
+
+def _make_env(spec: dict[str, Any]) -> Any:
+    from stablenode_policy.envs.lift import LiftEnv
+
+    return LiftEnv(**spec["lift_config"])
+
+
+def _cube_yaw(env: Any) -> float:
+    sim_env = env.sim_env
+    w, x, y, z = sim_env.sim.data.body_xquat[sim_env.cube_body_id]
+    return float(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def run_trial(env: Any, policy: Any, trial: int, seed: int, keep_path: bool) -> dict[str, Any]:
+    """One episode; its record."""
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    record: dict[str, Any] = {
+        "trial": trial,
+        "seed": seed,
+        "cube": [round(float(v), 6) for v in obs["cube_pos"]],
+        "cube_yaw": round(_cube_yaw(env), 6),
+        "success": False,
+        "steps": 0,
+    }
+    policy.reset(obs)
+    path = [obs["robot0_eef_pos"].copy()]
+    success, steps = False, 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        steps += 1
+        path.append(obs["robot0_eef_pos"].copy())
+        if terminated or truncated:
+            success = bool(info["is_success"])
+            break
+    record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
+    if keep_path:
+        record["executed"] = np.round(np.array(path), 5).tolist()
+        plan = policy.last_plan
+        record["planned"] = None if plan is None else np.round(plan, 5).tolist()
+    record["error"] = None
+    return record
+
+
+def _parse_faults() -> dict[int, str]:
+    faults: dict[int, str] = {}
+    for item in filter(None, os.environ.get(FAULTS_ENV, "").split(",")):
+        kind, _, trial = item.partition(":")
+        faults[int(trial)] = kind
+    return faults
+
+
+def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    faults = _parse_faults()
+    env, policy = None, None
+    while True:
+        task = tasks.get()
+        if task is None:
+            break
+        trial, seed = task
+        results.put(("start", worker_id, trial))
+        try:
+            if env is None:
+                env = _make_env(spec)
+            if policy is None:
+                policy = _make_policy(spec)
+            if faults.get(trial) == "kill":
+                os._exit(17)
+            if faults.get(trial) == "raise":
+                raise RuntimeError(f"injected fault in trial {trial}")
+            record = run_trial(env, policy, trial, seed, trial < PATH_TRIALS)
+        except Exception as e:  # recorded, and the run goes on with a fresh env
+            record = _failed(trial, seed, f"{type(e).__name__}: {e}")
+            record["traceback"] = traceback.format_exc(limit=5)
+            if env is not None:
+                try:
+                    env.close()
+                except Exception:
+                    pass
+            env = None
+        results.put(("done", worker_id, record))
+    if env is not None:
+        env.close()
+
+
+def _failed(trial: int, seed: int, error: str) -> dict[str, Any]:
+    return {"trial": trial, "seed": seed, "success": False, "steps": 0, "error": error}
+
+
+# ---------------------------------------------------------------- the run (main side)
+
+
+def load_records(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a ``trials.jsonl``; a torn last line (a killed writer) is ignored."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    records = []
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i != len(lines) - 1:
+                raise ValueError(f"{path}: line {i + 1} is not JSON") from None
+    return records
+
+
+def _open_log(path: Path) -> Any:
+    # Drop a torn last line before appending after it.
+    if path.exists():
+        data = path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            path.write_bytes(data[: data.rfind(b"\n") + 1])
+    return path.open("a", encoding="utf-8")
+
+
+def evaluate(
+    out: str | Path,
+    policy: str,
+    trials: int,
+    *,
+    seed: int = 0,
+    workers: int = 1,
+    lift_config: dict[str, Any] | None = None,
+    checkpoint: str | None = None,
+    gripper: str | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Runs (or resumes) one policy's trials; returns all its records, in trial order.
+
+    Args:
+        out: The run's folder; this policy's records go to ``out/policy/trials.jsonl``.
+        policy: One of :data:`POLICIES`.
+        trials: Number of trials.
+        seed: Trial ``i`` uses seed ``seed + i``.
+        workers: Worker processes.
+        lift_config: :class:`~stablenode_policy.envs.LiftConfig` fields of the scene.
+        checkpoint: The model, for ``policy="checkpoint"``.
+        gripper: Override the model's gripper mode (``"privileged"``) or ``None``.
+        progress: Show a progress bar with the running success rate.
+    """
+    from tqdm.auto import tqdm
+
+    from stablenode_policy.lift_model import GRASP_HEIGHT
+
+    if policy not in POLICIES:
+        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+    for name, value, least in (("trials", trials, 1), ("workers", workers, 1), ("seed", seed, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"--{name} must be an int >= {least}, got {value!r}")
+    if policy == "checkpoint" and checkpoint is None:
+        raise ValueError("--policy checkpoint needs --checkpoint PATH")
+    lift_config = dict(lift_config or {})
+    from stablenode_policy.envs.lift import LiftConfig
+
+    scene = LiftConfig(**lift_config)  # validates
+    centre = (
+        sum(scene.x_range) / 2,
+        sum(scene.y_range) / 2,
+        GRASP_HEIGHT,
+    )
+    spec = {
+        "policy": policy,
+        "checkpoint": None if checkpoint is None else str(checkpoint),
+        "gripper": gripper,
+        "lift_config": lift_config,
+        "centre": centre,
+        "seed": seed,
+    }
+    folder = Path(out) / policy
+    folder.mkdir(parents=True, exist_ok=True)
+    settings_path = folder / "run.json"
+    if settings_path.exists():
+        saved = json.loads(settings_path.read_text())
+        if saved != json.loads(json.dumps(spec)):
+            raise ValueError(f"{settings_path} records other settings ({saved}); use another --out")
+    else:
+        settings_path.write_text(json.dumps(spec, indent=1) + "\n")
+    if policy == "checkpoint":  # fail here, not in every worker
+        _Learned(spec["checkpoint"], gripper)
+
+    log_path = folder / "trials.jsonl"
+    done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
+    pending = [i for i in range(trials) if i not in done]
+    successes = sum(r["success"] for r in done.values())
+    bar = tqdm(
+        total=trials, initial=len(done), desc=policy, disable=not progress, dynamic_ncols=True
+    )
+    if pending:
+        with _open_log(log_path) as log:
+
+            def write(record: dict[str, Any]) -> None:
+                nonlocal successes
+                if record["trial"] in done:
+                    return
+                done[record["trial"]] = record
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                os.fsync(log.fileno())
+                successes += bool(record["success"])
+                bar.update(1)
+                bar.set_postfix(success=f"{successes / len(done):.1%}")
+
+            _run_pool(spec, pending, seed, min(workers, len(pending)), write)
+    bar.close()
+    return [done[i] for i in range(trials)]
+
+
+def _run_pool(spec: dict[str, Any], pending: list[int], seed: int, n: int, write: Any) -> None:
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    todo = list(reversed(pending))
+    workers: dict[int, tuple[Any, Any]] = {}
+    running: dict[int, int | None] = {}
+    next_id = 0
+
+    def start() -> None:
+        nonlocal next_id
+        tasks = ctx.Queue()
+        proc = ctx.Process(target=_worker, args=(spec, tasks, results, next_id), daemon=True)
+        proc.start()
+        workers[next_id], running[next_id] = (proc, tasks), None
+        feed(next_id)
+        next_id += 1
+
+    def feed(wid: int) -> None:
+        proc, tasks = workers[wid]
+        if todo:
+            trial = todo.pop()
+            running[wid] = trial
+            tasks.put((trial, seed + trial))
+        else:
+            tasks.put(None)
+            running[wid] = None
+
+    try:
+        for _ in range(n):
+            start()
+        while any(p.is_alive() for p, _ in workers.values()) or todo:
+            try:
+                kind, wid, payload = results.get(timeout=0.5)
+            except queue.Empty:
+                for wid, (proc, _) in list(workers.items()):
+                    if proc.is_alive() or proc.exitcode is None:
+                        continue
+                    trial = running.pop(wid, None)
+                    del workers[wid]
+                    if trial is not None:
+                        write(_failed(trial, seed + trial, f"worker exited ({proc.exitcode})"))
+                    if todo:
+                        start()
+                continue
+            if kind == "done":
+                write(payload)
+                if wid in workers:
+                    feed(wid)
+    finally:
+        for proc, _ in workers.values():
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(timeout=5)
+
+
+# ---------------------------------------------------------------- reports
+
+
+def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str, Any]:
+    """Writes ``summary.json``, ``summary.md`` and the figures; returns the summary."""
+    out = Path(out)
+    rows = {}
+    for policy in policies:
+        records = [r for r in load_records(out / policy / "trials.jsonl") if r["trial"] < trials]
+        n = len(records)
+        k = sum(bool(r["success"]) for r in records)
+        lo, hi = wilson_interval(k, n)
+        steps = [r["steps"] for r in records if r["success"]]
+        seconds = [r["seconds"] for r in records if "seconds" in r]
+        rows[policy] = {
+            "trials": n,
+            "successes": k,
+            "success_rate": k / n if n else float("nan"),
+            "wilson95": [lo, hi],
+            "median_steps_to_success": float(np.median(steps)) if steps else None,
+            "mean_seconds_per_trial": float(np.mean(seconds)) if seconds else None,
+            "errors": sum(r.get("error") is not None for r in records),
+        }
+    (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
+    lines = [
+        "| policy | trials | success | 95% Wilson | median steps to success | errors |",
+        "|---|---|---|---|---|---|",
+    ]
+    for policy, row in rows.items():
+        steps = row["median_steps_to_success"]
+        lines.append(
+            f"| {policy} | {row['trials']} | {row['success_rate']:.2%} | "
+            f"{row['wilson95'][0]:.2%} - {row['wilson95'][1]:.2%} | "
+            f"{'-' if steps is None else f'{steps:.0f}'} | {row['errors']} |"
+        )
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    _figures(out, policies, trials)
+    return rows
+
+
+def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(policies), figsize=(4 * len(policies), 3.6), squeeze=False)
+    for ax, policy in zip(axes[0], policies, strict=True):
+        records = [r for r in load_records(out / policy / "trials.jsonl") if r["trial"] < trials]
+        cubes = np.array([r["cube"][:2] if "cube" in r else [np.nan] * 2 for r in records])
+        ok = np.array([bool(r["success"]) for r in records])
+        if len(records):
+            ax.scatter(*cubes[ok].T * 100, s=6, c="tab:green", label="lifted")
+            ax.scatter(*cubes[~ok].T * 100, s=10, c="tab:red", marker="x", label="failed")
+        ax.set_title(f"{policy}: {ok.mean() if len(ok) else float('nan'):.1%} of {len(ok)}")
+        ax.set_xlabel("cube x (cm)")
+        ax.set_ylabel("cube y (cm)")
+        ax.set_aspect("equal")
+        ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "success_map.png", dpi=120)
+    plt.close(fig)
+
+    with_paths = [
+        (policy, r)
+        for policy in policies
+        for r in load_records(out / policy / "trials.jsonl")
+        if r.get("executed") and r.get("planned")
+    ]
+    if not with_paths:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    for i, (policy, r) in enumerate(with_paths[: 2 * PATH_TRIALS]):
+        color = f"C{i % 10}"
+        planned, executed = np.array(r["planned"]), np.array(r["executed"])
+        for ax, (a, b) in zip(axes, ((0, 2), (0, 1)), strict=True):
+            ax.plot(planned[:, a], planned[:, b], "--", color=color, lw=1)
+            ax.plot(executed[:, a], executed[:, b], "-", color=color, lw=1.2)
+            ax.plot(*np.array(r["cube"])[[a, b]], "s", color=color, ms=5)
+        axes[0].plot([], [], "-", color=color, label=f"{policy} trial {r['trial']}")
+    axes[0].set(xlabel="x (m)", ylabel="z (m)", title="side view: planned -- / executed -")
+    axes[1].set(xlabel="x (m)", ylabel="y (m)", title="top view")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "paths.png", dpi=120)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- command line
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", type=Path, help="a `stablenode train` checkpoint")
+    p.add_argument(
+        "--policy",
+        default=None,
+        help="comma-separated, of checkpoint, blind, expert (default: all three with "
+        "--checkpoint, else blind,expert)",
+    )
+    p.add_argument("--trials", type=int, default=1000)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0, help="trial i uses seed SEED + i")
+    p.add_argument(
+        "--gripper", choices=("privileged", "learned"), help="default: the model's own mode"
+    )
+    p.add_argument(
+        "--rect",
+        type=float,
+        nargs=2,
+        metavar=("HALF_X", "HALF_Y"),
+        help="cube rectangle half-widths (default: the checkpoint's training rectangle, else "
+        "the paper's 0.03 0.02)",
+    )
+    p.add_argument("--horizon", type=int, default=200, help="control steps per trial")
+    p.add_argument("--out", type=Path, default=Path("eval/results/lift120"))
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    names = args.policy or ("checkpoint,blind,expert" if args.checkpoint else "blind,expert")
+    policies = [name.strip() for name in names.split(",") if name.strip()]
+    bad = [name for name in policies if name not in POLICIES]
+    if bad or not policies:
+        raise ValueError(f"--policy must name some of {', '.join(POLICIES)}; got {names!r}")
+    if args.horizon < 1:
+        raise ValueError(f"--horizon must be >= 1, got {args.horizon}")
+    lift_config: dict[str, Any] = {"horizon": args.horizon}
+    if args.rect is not None:
+        hx, hy = args.rect
+        if not (hx > 0 and hy > 0):
+            raise ValueError(f"--rect half-widths must be > 0, got {args.rect}")
+        lift_config |= {"x_range": [-hx, hx], "y_range": [-hy, hy]}
+    elif args.checkpoint is not None:
+        from stablenode_policy.eval.train_lift import dataset_rectangle
+
+        ckpt = load_checkpoint(args.checkpoint, kind="lift")
+        rect = dataset_rectangle(ckpt.get("env_args", {}))
+        lift_config |= {key: list(value) for key, value in rect.items()}
+    if "checkpoint" in policies and args.checkpoint is None:
+        raise ValueError("--policy checkpoint needs --checkpoint PATH")
+    for policy in policies:
+        evaluate(
+            args.out,
+            policy,
+            args.trials,
+            seed=args.seed,
+            workers=args.workers,
+            lift_config=lift_config,
+            checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+            gripper=args.gripper,
+            progress=not args.no_progress,
+        )
+    rows = summarize(args.out, policies, args.trials)
+    print((args.out / "summary.md").read_text(), end="")
+    for policy, row in rows.items():
+        lo, hi = row["wilson95"]
+        print(f"{policy}: {row['successes']}/{row['trials']} lifted ({lo:.1%} - {hi:.1%})")
+    print(f"figures: {args.out / 'success_map.png'}, {args.out / 'paths.png'}")
+    return 0

@@ -1,0 +1,304 @@
+r"""The paper's image-to-trajectory StableNODE for the picking task, and its training targets.
+
+Model (section "Image-to-trajectory generation"): a 4-layer :class:`ConvEncoder` maps the first
+84x84 frame to :math:`x_0 \in \mathbb{R}^d`; a nominal MLP with a :class:`ProductLyapunov` of
+five :class:`ConvexLyapunov` ICNNs evolves it (eq. 4); a 3-layer :class:`CouplingFlow` is
+:math:`\psi`; the output :math:`z` is the end-effector position and velocity (:math:`d = 6`).
+
+Attractors. The paper's five, :math:`z^*_0 = [0, 0, 0.82, 0, 0, 0]` and
+:math:`z^*_i = [\pm 0.025, \pm 0.015, 0.82, 0, 0, 0]`, sit at grasp height at the centre and
+near the corners of its :math:`0.06 \times 0.04` m cube rectangle. For another rectangle they
+are placed at the same fractions of its half-widths (:math:`0.025/0.03` and :math:`0.015/0.02`)
+around its centre, so the paper's rectangle gives the paper's attractors exactly.
+
+Two gripper variants:
+
+- ``"privileged"`` (the paper's): attractors at grasp height; the model learns each demo's
+  approach segment, from the first step up to the step its gripper starts closing. Grasping
+  is part of the transient; a privileged rule (the tracker's) closes the gripper near the cube
+  and lifts.
+- ``"learned"`` (image-only): a seventh output channel is the gripper command; the model learns
+  whole demos (approach, grasp, lift) and its attractors sit ``lift_height`` above the
+  rectangle with the gripper closed, so execution needs no simulator state.
+
+Normalization. Outputs are in model units: position :math:`(p - o) / \sigma_p` with ``o`` the
+rectangle's centre at grasp height and :math:`\sigma_p` = 0.1 m, velocity
+:math:`(dp/d\tau) / \sigma_v` in those units per unit of ODE time :math:`\tau`, which runs
+over :math:`[0, 1]` along each (resampled) demo. Attractors are mapped by the same formulae, so
+they stay where the paper puts them. ``steps_per_time`` converts ODE time to control steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from .dynamics import StableDynamics
+from .encoders import ConvEncoder
+from .flows import CouplingFlow
+from .lyapunov import ConvexLyapunov, ProductLyapunov
+from .model import SolverConfig, StableNODE
+from .nets import MLP
+
+__all__ = [
+    "GRASP_HEIGHT",
+    "GRIPPER_MODES",
+    "LiftModelConfig",
+    "OutputNormalization",
+    "approach_end",
+    "attractor_positions",
+    "build_lift_model",
+    "fit_normalization",
+    "prepare_targets",
+]
+
+#: World height of a resting cube's centre (table 0.8 m + half-size ~0.02 m): the paper's 0.82.
+GRASP_HEIGHT = 0.82
+GRIPPER_MODES = ("privileged", "learned")
+# The paper's attractor offsets as fractions of its rectangle's half-widths.
+_ATTRACTOR_FRACTIONS = (0.025 / 0.03, 0.015 / 0.02)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LiftModelConfig:
+    """Everything that defines a Lift StableNODE (saved in its checkpoints).
+
+    Attributes:
+        gripper: ``"privileged"`` (6 outputs, attractors at grasp height) or ``"learned"``
+            (7 outputs with the gripper channel, attractors at ``lift_height``).
+        x_range, y_range: the cube rectangle (world frame, metres) the attractors are placed in.
+        lift_height: height of the ``"learned"`` attractors above grasp height, metres.
+        samples: points per training trajectory, :math:`N_S`.
+        eps, s, alpha: eq. (4)'s :math:`\\epsilon`, :math:`s`, :math:`\\alpha`.
+        nominal_hidden, icnn_hidden, flow_hidden: hidden widths of the nominal MLP, of each
+            ICNN and of each coupling layer's conditioner.
+        flow_layers: coupling layers in :math:`\\psi`.
+        encoder_head, channels, strides: the :class:`ConvEncoder`'s head, convolution widths
+            and strides. The default is the keypoint head at fine resolution: the cube moves by
+            only ~6 pixels across the paper's rectangle in an 84x84 frame, and image
+            coordinates generalize from few demos. ``"linear"`` with ``(32, 32, 64, 64)`` and
+            stride 2 is the plain reading of the paper.
+        method, rtol, atol, step_size: the ODE solver (:class:`SolverConfig`). Default: Euler
+            steps of 1/24 (the spacing of the 25 training samples), in training and planning
+            alike: dopri5 grew stiff on this field during training (50 to 260 evaluations per
+            solve within 100 steps, 4 s a step on this machine) while Euler costs 24.
+        pos_scale: :math:`\\sigma_p`, metres per model unit.
+        velocity_rms: RMS of the demos' velocity channels in model units (sets
+            :math:`\\sigma_v`). The average Hausdorff distance weighs all channels alike; a
+            small value lets position, which decides the grasp, dominate the match, so that a
+            generated path that pauses at the hover point (zero velocity, like the demos'
+            pause there) is not nearly as good as one that descends to the cube.
+    """
+
+    gripper: str = "privileged"
+    x_range: tuple[float, float] = (-0.03, 0.03)
+    y_range: tuple[float, float] = (-0.02, 0.02)
+    lift_height: float = 0.1
+    samples: int = 25
+    eps: float = 1e-4
+    s: float = 10.0
+    alpha: float = 1.0
+    nominal_hidden: tuple[int, ...] = (128, 128)
+    icnn_hidden: tuple[int, ...] = (32, 32)
+    flow_hidden: tuple[int, ...] = (64, 64)
+    flow_layers: int = 3
+    encoder_head: str = "keypoints"
+    channels: tuple[int, ...] = (16, 16, 16, 16)
+    strides: tuple[int, ...] = (2, 2, 1, 1)
+    method: str = "euler"
+    rtol: float = 1e-3
+    atol: float = 1e-4
+    step_size: float | None = 1.0 / 24
+    pos_scale: float = 0.1
+    velocity_rms: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.gripper not in GRIPPER_MODES:
+            raise ValueError(f"gripper must be one of {GRIPPER_MODES}, got {self.gripper!r}")
+        for name in ("x_range", "y_range"):
+            lo, hi = (float(v) for v in getattr(self, name))
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+                raise ValueError(f"{name} must be a finite (low, high) with low < high")
+            object.__setattr__(self, name, (lo, hi))
+        for name in ("nominal_hidden", "icnn_hidden", "flow_hidden", "channels", "strides"):
+            object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
+        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 2:
+            raise ValueError(f"samples must be an int >= 2, got {self.samples!r}")
+        for name in ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        # Fail here, not at the first solve.
+        SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size)
+
+    @property
+    def dim(self) -> int:
+        """Latent and output dimension: 6, or 7 with the learned gripper channel."""
+        return 7 if self.gripper == "learned" else 6
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LiftModelConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise TypeError(f"unknown LiftModelConfig option(s) {unknown}")
+        return cls(**data)
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputNormalization:
+    """World frame to model units and back (see the module docstring).
+
+    Attributes:
+        offset: world position of the model's origin, shape ``(3,)``.
+        pos_scale: :math:`\\sigma_p`, metres per unit.
+        vel_scale: :math:`\\sigma_v`, position units per unit of ODE time, per unit.
+        steps_per_time: control steps per unit of ODE time.
+    """
+
+    offset: tuple[float, float, float]
+    pos_scale: float
+    vel_scale: float
+    steps_per_time: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> OutputNormalization:
+        return cls(
+            offset=tuple(float(v) for v in data["offset"]),
+            pos_scale=float(data["pos_scale"]),
+            vel_scale=float(data["vel_scale"]),
+            steps_per_time=float(data["steps_per_time"]),
+        )
+
+    def positions(self, z: np.ndarray) -> np.ndarray:
+        """World positions (metres) from model outputs ``(..., d)``: shape ``(..., 3)``."""
+        return np.asarray(z)[..., :3] * self.pos_scale + np.asarray(self.offset)
+
+    def encode(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        """Model units from world positions and ODE-time velocities (both ``(..., 3)``)."""
+        p = (np.asarray(pos) - np.asarray(self.offset)) / self.pos_scale
+        return np.concatenate([p, np.asarray(vel) / self.pos_scale / self.vel_scale], axis=-1)
+
+
+def attractor_positions(config: LiftModelConfig) -> np.ndarray:
+    """World positions of the five attractors, shape ``(5, 3)``: centre first, then corners."""
+    (x0, x1), (y0, y1) = config.x_range, config.y_range
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    ax = _ATTRACTOR_FRACTIONS[0] * (x1 - x0) / 2
+    ay = _ATTRACTOR_FRACTIONS[1] * (y1 - y0) / 2
+    height = GRASP_HEIGHT + (config.lift_height if config.gripper == "learned" else 0.0)
+    corners = [(cx + sx * ax, cy + sy * ay) for sx in (1, -1) for sy in (1, -1)]
+    return np.array([(cx, cy, height), *((x, y, height) for x, y in corners)])
+
+
+def _attractors_model_units(config: LiftModelConfig, norm: OutputNormalization) -> np.ndarray:
+    pos = attractor_positions(config)
+    z = norm.encode(pos, np.zeros_like(pos))
+    if config.gripper == "learned":
+        z = np.concatenate([z, np.ones((len(z), 1))], axis=1)  # gripper closed
+    return z
+
+
+def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> StableNODE:
+    """A fresh (untrained) Lift StableNODE; ``load_state_dict`` restores trained weights."""
+    d = config.dim
+    z_star = torch.as_tensor(_attractors_model_units(config, norm), dtype=torch.float32)
+    factors = [ConvexLyapunov(d, torch.zeros(d), config.icnn_hidden) for _ in range(len(z_star))]
+    dynamics = StableDynamics(
+        MLP(d, d, config.nominal_hidden),
+        ProductLyapunov(factors),
+        alpha=config.alpha,
+        eps=config.eps,
+        s=config.s,
+    )
+    return StableNODE(
+        dynamics,
+        encoder=ConvEncoder(
+            d, channels=config.channels, strides=config.strides, head=config.encoder_head
+        ),
+        flow=CouplingFlow(d, n_layers=config.flow_layers, hidden=config.flow_hidden),
+        attractors=z_star,
+        method=config.method,
+        rtol=config.rtol,
+        atol=config.atol,
+        step_size=config.step_size,
+    )
+
+
+def approach_end(gripper: np.ndarray) -> int:
+    """Index of the last open-gripper step before the gripper first closes (``T - 1`` if never).
+
+    Args:
+        gripper: a demo's gripper actions (-1 open, +1 close), shape ``(T,)``.
+    """
+    closed = np.flatnonzero(np.asarray(gripper) > 0)
+    return max(int(closed[0]) - 1, 0) if len(closed) else len(gripper) - 1
+
+
+def _segment(config: LiftModelConfig, gripper: np.ndarray) -> int:
+    """Number of steps of a demo the model learns."""
+    return approach_end(gripper) + 1 if config.gripper == "privileged" else len(gripper)
+
+
+def fit_normalization(
+    config: LiftModelConfig, eef_pos: Sequence[np.ndarray], gripper: Sequence[np.ndarray]
+) -> OutputNormalization:
+    """The normalization for ``config`` and these demos (velocity RMS ``config.velocity_rms``)."""
+    (x0, x1), (y0, y1) = config.x_range, config.y_range
+    offset = ((x0 + x1) / 2, (y0 + y1) / 2, GRASP_HEIGHT)
+    lengths = [_segment(config, g) for g in gripper]
+    if min(lengths) < 2:
+        raise ValueError(f"every demo needs >= 2 steps to learn; the shortest has {min(lengths)}")
+    norm = OutputNormalization(offset, config.pos_scale, 1.0, float(np.mean(lengths) - 1))
+    segments = zip(eef_pos, gripper, lengths, strict=True)
+    vel = np.concatenate([_resample(p[:n], g[:n], config.samples)[1] for p, g, n in segments])
+    rms = float(np.sqrt(np.mean((vel / config.pos_scale) ** 2)))
+    return dataclasses.replace(norm, vel_scale=rms / config.velocity_rms if rms > 0 else 1.0)
+
+
+def _resample(
+    pos: np.ndarray, grip: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` samples uniform in time over a demo segment: positions, ODE-time velocities
+    (central differences, time in [0, 1]) and the gripper channel."""
+    steps = np.arange(len(pos), dtype=np.float64)
+    tau = np.linspace(0.0, steps[-1], n)
+    p = np.stack([np.interp(tau, steps, pos[:, k]) for k in range(3)], axis=-1)
+    v = np.gradient(pos, axis=0) * (len(pos) - 1)  # dp/dtau with tau = step / (T - 1)
+    v = np.stack([np.interp(tau, steps, v[:, k]) for k in range(3)], axis=-1)
+    g = np.interp(tau, steps, grip)
+    return p, v, g
+
+
+def prepare_targets(
+    config: LiftModelConfig,
+    norm: OutputNormalization,
+    eef_pos: Sequence[np.ndarray],
+    gripper: Sequence[np.ndarray],
+) -> np.ndarray:
+    """Training trajectories in model units, shape ``(N, samples, dim)``.
+
+    Each demo's learned segment (see the module docstring) is resampled to ``samples``
+    points uniform in time.
+    """
+    out = []
+    for pos, grip in zip(eef_pos, gripper, strict=True):
+        n = _segment(config, grip)
+        if n < 2:
+            raise ValueError(f"a demo has {n} step(s) to learn; need >= 2")
+        p, v, g = _resample(np.asarray(pos[:n], np.float64), np.asarray(grip[:n]), config.samples)
+        z = norm.encode(p, v)
+        if config.gripper == "learned":
+            z = np.concatenate([z, g[:, None]], axis=-1)
+        out.append(z)
+    return np.stack(out)

@@ -1,0 +1,167 @@
+"""``StableNODEPolicy``: a trained Lift StableNODE as a drop-in Gymnasium policy.
+
+.. code-block:: python
+
+    policy = StableNODEPolicy.load("checkpoints/lift120.pt")
+    obs, info = env.reset(seed=0)          # env = gymnasium.make("StableNODE/Lift-v0")
+    policy.reset()
+    while True:
+        obs, reward, terminated, truncated, info = env.step(policy(obs))
+        if terminated or truncated:
+            break
+
+On the first call after :meth:`reset` the policy plans a whole end-effector path from
+``obs["agentview_image"]`` (the paper's one image of the initial scene); every call then returns
+the :class:`~stablenode_policy.envs.WaypointTracker`'s OSC_POSE action along that plan. Planned
+waypoints are the model's outputs at control-step times, ``tau_k = k / steps_per_time`` in ODE
+time, for ``plan_steps`` steps; afterwards the tracker holds the last one. A ``"privileged"``
+model (the paper's) closes the gripper near the cube from ``obs["cube_pos"]`` and lifts; a
+``"learned"`` model commands the gripper from its own gripper channel (its sign) and reads no
+simulator state but the end-effector pose.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint
+from .encoders import images_to_tensor
+from .lift_model import LiftModelConfig, OutputNormalization, build_lift_model
+from .model import StableNODE
+
+__all__ = ["PLAN_HORIZON", "StableNODEPolicy"]
+
+#: Default plan length in units of the demos' mean duration.
+PLAN_HORIZON = 2.0
+
+
+class StableNODEPolicy:
+    """Plans from the first frame with a Lift StableNODE, then tracks the plan.
+
+    Args:
+        model: A Lift StableNODE (:func:`~stablenode_policy.lift_model.build_lift_model`).
+        config: Its configuration.
+        norm: Its output normalization.
+        plan_steps: Waypoints per plan; default ``PLAN_HORIZON`` times the demos' mean length.
+        tracker_config: Gains of the tracker
+            (:class:`~stablenode_policy.envs.TrackerConfig`); default its defaults.
+    """
+
+    def __init__(
+        self,
+        model: StableNODE,
+        config: LiftModelConfig,
+        norm: OutputNormalization,
+        plan_steps: int | None = None,
+        tracker_config: Any = None,
+    ) -> None:
+        from .envs.tracker import WaypointTracker
+
+        self.model = model.eval()
+        self.config, self.norm = config, norm
+        if plan_steps is None:
+            plan_steps = math.ceil(PLAN_HORIZON * norm.steps_per_time)
+        if isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1:
+            raise ValueError(f"plan_steps must be a positive int, got {plan_steps!r}")
+        self.plan_steps = plan_steps
+        self.tracker = WaypointTracker(config.gripper, tracker_config)
+        self.image_size = model.encoder.image_size
+        self._planned = False
+        self.last_plan: np.ndarray | None = None
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike[str], plan_steps: int | None = None, tracker_config: Any = None
+    ) -> StableNODEPolicy:
+        """Restores a policy from a ``stablenode train`` checkpoint.
+
+        Raises:
+            FileNotFoundError: no such file.
+            CheckpointError: not a Lift checkpoint, truncated, missing keys or NaN weights.
+        """
+        from .checkpoint import CheckpointError
+
+        ckpt = load_checkpoint(path, kind="lift", require=("normalization",))
+        try:
+            config = LiftModelConfig.from_dict(ckpt["model_config"])
+            norm = OutputNormalization.from_dict(ckpt["normalization"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{path}: bad model_config or normalization: {e}") from None
+        model = build_lift_model(config, norm)
+        try:
+            model.load_state_dict(ckpt["state_dict"])
+        except RuntimeError as e:
+            raise CheckpointError(f"{path}: weights do not fit the model: {e}") from None
+        return cls(model, config, norm, plan_steps, tracker_config)
+
+    @property
+    def times(self) -> torch.Tensor:
+        """ODE times of the waypoints, shape ``(plan_steps + 1,)``."""
+        return torch.arange(self.plan_steps + 1, dtype=torch.float32) / self.norm.steps_per_time
+
+    def _check_images(self, images: Any) -> np.ndarray:
+        images = np.asarray(images)
+        size = self.image_size
+        if images.ndim == 3:
+            images = images[None]
+        if images.ndim != 4 or images.shape[1:] != (size, size, 3) or images.dtype != np.uint8:
+            raise ValueError(
+                f"images must be uint8 with shape ({size}, {size}, 3) or (B, {size}, {size}, 3), "
+                f"got {images.dtype} {images.shape}"
+            )
+        return images
+
+    def plan(self, images: Any, full: bool = False) -> np.ndarray:
+        """Plans for a batch of first frames.
+
+        Args:
+            images: uint8 frames, ``(H, W, 3)`` or ``(B, H, W, 3)``, upright.
+            full: Return every output channel instead of positions only.
+
+        Returns:
+            float64 ``(B, plan_steps + 1, 3)`` world-frame positions in metres; with ``full``,
+            ``(B, plan_steps + 1, d)``: positions, velocities in metres per control step, and
+            (``"learned"``) the gripper channel.
+        """
+        y = images_to_tensor(self._check_images(images), dtype=torch.float32)
+        with torch.no_grad():
+            z = self.model(y, self.times).double().numpy()
+        pos = self.norm.positions(z)
+        if not full:
+            return pos
+        vel = z[..., 3:6] * self.norm.vel_scale * self.norm.pos_scale / self.norm.steps_per_time
+        return np.concatenate([pos, vel, z[..., 6:]], axis=-1)
+
+    def reset(self) -> None:
+        """Forgets the plan; the next call plans from its observation's image."""
+        self._planned = False
+        self.last_plan = None
+
+    def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """The OSC_POSE action for this step, float32 ``(7,)``.
+
+        Args:
+            obs: A ``StableNODE/Lift-v0`` observation: ``agentview_image`` (read on the first
+                call after :meth:`reset`), ``robot0_eef_pos``, ``robot0_eef_quat`` and, for a
+                ``"privileged"`` model, ``cube_pos``.
+        """
+        if not isinstance(obs, Mapping):
+            raise TypeError(f"obs must be a dict of arrays, got {type(obs).__name__}")
+        if not self._planned:
+            if "agentview_image" not in obs:
+                raise ValueError(
+                    f"obs must contain 'agentview_image' to plan, got keys {sorted(obs)}"
+                )
+            plan = self.plan(obs["agentview_image"], full=True)[0]
+            gripper = None
+            if self.config.gripper == "learned":
+                gripper = np.where(plan[:, 6] > 0, 1.0, -1.0)
+            self.tracker.reset(plan[:, :3], gripper)
+            self.last_plan, self._planned = plan, True
+        return self.tracker(obs)

@@ -1,0 +1,344 @@
+"""The Lift StableNODE: attractors, normalization, training targets, checkpoints, the policy,
+and `stablenode train` with resume, on synthetic demonstrations (no simulator)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from stablenode_policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from stablenode_policy.cli import main as cli_main
+from stablenode_policy.datasets import RobomimicWriter, plan_lift
+from stablenode_policy.datasets.scripted import DemoStyle
+from stablenode_policy.encoders import ConvEncoder
+from stablenode_policy.lift_model import (
+    LiftModelConfig,
+    OutputNormalization,
+    approach_end,
+    attractor_positions,
+    build_lift_model,
+    fit_normalization,
+    prepare_targets,
+)
+from stablenode_policy.policy import StableNODEPolicy
+
+TINY = dict(nominal_hidden=(16,), icnn_hidden=(8,), flow_hidden=(8,), channels=(4, 4, 4, 4))
+NORM = OutputNormalization((0.0, 0.0, 0.82), 0.1, 1.5, 40.0)
+
+
+def synthetic_demos(n: int, seed: int = 0):
+    """Scripted plans (the demonstrator's own paths) towards random cubes, with gripper."""
+    rng = np.random.default_rng(seed)
+    paths, grippers, cubes = [], [], []
+    for _ in range(n):
+        cube = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.02, 0.02), 0.82])
+        start = np.array([-0.1, 0.0, 1.0]) + rng.normal(0, 0.005, 3)
+        pos, grip = plan_lift(start, cube, DemoStyle.sample(rng))
+        paths.append(pos)
+        grippers.append(grip)
+        cubes.append(cube)
+    return paths, grippers, np.array(cubes)
+
+
+def write_synthetic_file(path, n: int, seed: int = 0):
+    """A robomimic file whose frames mark the cube with a bright pixel block."""
+    paths, grippers, cubes = synthetic_demos(n, seed)
+    env_args = {
+        "env_name": "Lift",
+        "type": 1,
+        "env_kwargs": {},
+        "stablenode": {"lift_config": {"x_range": [-0.03, 0.03], "y_range": [-0.02, 0.02]}},
+    }
+    with RobomimicWriter(path, env_args) as writer:
+        for pos, grip, cube in zip(paths, grippers, cubes, strict=True):
+            T = len(pos)
+            frame = np.full((84, 84, 3), 200, np.uint8)
+            r, c = int(42 + 300 * cube[0]), int(42 + 300 * cube[1])
+            frame[r - 3 : r + 3, c - 3 : c + 3] = (180, 30, 40)
+            actions = np.zeros((T, 7))
+            actions[:, 6] = grip
+            obs = {"agentview_image": np.repeat(frame[None], T, 0), "robot0_eef_pos": pos}
+            writer.add_demo(
+                actions=actions,
+                states=np.zeros((T, 3)),
+                rewards=np.zeros(T),
+                dones=np.zeros(T),
+                obs=obs,
+                next_obs=obs,
+                model_file="<mujoco/>",
+            )
+        writer.close(valid_fraction=0.0)
+    return path
+
+
+# ------------------------------------------------------------------ attractors, normalization
+
+
+def test_paper_rectangle_gives_the_papers_attractors():
+    z = attractor_positions(LiftModelConfig())
+    expected = [[0, 0, 0.82]] + [[sx * 0.025, sy * 0.015, 0.82] for sx in (1, -1) for sy in (1, -1)]
+    np.testing.assert_allclose(z, expected, atol=1e-12)
+    wide = attractor_positions(LiftModelConfig(x_range=(-0.08, 0.08), y_range=(0.0, 0.1)))
+    np.testing.assert_allclose(wide[0], [0.0, 0.05, 0.82])
+    np.testing.assert_allclose(np.abs(wide[1:, 0]), 0.08 * 0.025 / 0.03)
+    learned = attractor_positions(LiftModelConfig(gripper="learned", lift_height=0.1))
+    np.testing.assert_allclose(learned[:, 2], 0.92)
+
+
+def test_normalization_round_trips_positions():
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-0.2, 1.0, (10, 3))
+    z = NORM.encode(pos, np.zeros_like(pos))
+    np.testing.assert_allclose(NORM.positions(z), pos, atol=1e-12)
+    assert OutputNormalization.from_dict(NORM.to_dict()) == NORM
+
+
+def test_model_puts_its_attractors_where_the_config_says():
+    config = LiftModelConfig(**TINY)
+    torch.manual_seed(0)
+    model = build_lift_model(config, NORM)
+    with torch.no_grad():
+        for p in model.flow.parameters():  # a non-identity flow
+            p.add_(0.1 * torch.randn_like(p))
+        model.sync_attractors()  # as every solve does
+        x_star = model.latent_attractors()
+        z = model.decode(x_star).double().numpy()
+        V = model.dynamics.lyapunov(x_star)
+    np.testing.assert_allclose(NORM.positions(z), attractor_positions(config), atol=1e-5)
+    np.testing.assert_allclose(z[:, 3:], 0.0, atol=1e-5)
+    assert torch.all(V.abs() < 1e-4)  # float32 round-off; V is O(1) between attractors
+
+
+def test_targets_cover_the_approach_segment():
+    paths, grippers, _ = synthetic_demos(3)
+    config = LiftModelConfig(samples=25)
+    norm = fit_normalization(config, paths, grippers)
+    targets = prepare_targets(config, norm, paths, grippers)
+    assert targets.shape == (3, 25, 6)
+    for z, pos, grip in zip(targets, paths, grippers, strict=True):
+        end = approach_end(grip)
+        assert grip[end] < 0 and grip[end + 1] > 0
+        np.testing.assert_allclose(norm.positions(z[[0, -1]]), pos[[0, end]], atol=1e-12)
+    # the configured velocity RMS, and the mean approach length sets the time scale
+    assert np.sqrt(np.mean(targets[..., 3:] ** 2)) == pytest.approx(config.velocity_rms, rel=1e-6)
+    lengths = [approach_end(g) + 1 for g in grippers]
+    assert norm.steps_per_time == pytest.approx(np.mean(lengths) - 1)
+
+    learned = LiftModelConfig(gripper="learned", samples=40)
+    z = prepare_targets(learned, fit_normalization(learned, paths, grippers), paths, grippers)
+    assert z.shape == (3, 40, 7)
+    np.testing.assert_allclose(z[:, 0, 6], -1.0)
+    np.testing.assert_allclose(z[:, -1, 6], 1.0)
+
+
+def test_a_demo_too_short_to_learn_is_an_error():
+    with pytest.raises(ValueError, match=">= 2 steps"):
+        fit_normalization(LiftModelConfig(), [np.zeros((3, 3))], [np.array([1.0, 1.0, 1.0])])
+
+
+def test_config_checks_and_round_trips():
+    config = LiftModelConfig(**TINY)
+    assert LiftModelConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(TypeError, match="unknown"):
+        LiftModelConfig.from_dict({**config.to_dict(), "bogus": 1})
+    for bad in (dict(gripper="magic"), dict(alpha=0.0), dict(samples=1), dict(method="bdf")):
+        with pytest.raises(ValueError):
+            LiftModelConfig(**bad)
+
+
+# ------------------------------------------------------------------ the keypoint encoder
+
+
+def test_keypoints_find_a_peak():
+    enc = ConvEncoder(6, strides=(2, 1, 1, 1), channels=(4, 4, 4, 2), head="keypoints")
+    h = torch.full((1, 2, 9, 9), -50.0)
+    h[0, 0, 2, 7] = 50.0  # row 2, column 7
+    h[0, 1, 6, 1] = 50.0
+    uv = enc.keypoints(h)[0]
+    grid = torch.linspace(-1, 1, 9)
+    torch.testing.assert_close(uv, torch.stack([grid[7], grid[1], grid[2], grid[6]]))
+    assert enc(torch.rand(3, 3, 84, 84)).shape == (3, 6)
+
+
+# ------------------------------------------------------------------ checkpoints
+
+
+def tiny_checkpoint(path, gripper="privileged"):
+    config = LiftModelConfig(gripper=gripper, **TINY)
+    torch.manual_seed(0)
+    model = build_lift_model(config, NORM)
+    save_checkpoint(
+        path,
+        "lift",
+        model_config=config.to_dict(),
+        state_dict=model.state_dict(),
+        normalization=NORM.to_dict(),
+    )
+    return model
+
+
+def test_checkpoint_round_trip_and_atomic_write(tmp_path):
+    path = tmp_path / "run" / "model.pt"
+    model = tiny_checkpoint(path)
+    ckpt = load_checkpoint(path, kind="lift")
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(ckpt["state_dict"][name], value)
+    assert sorted(os.listdir(path.parent)) == ["model.pt"]  # no temp file left
+    assert path.stat().st_mode & 0o044  # not private
+
+
+def test_bad_checkpoints_name_the_problem(tmp_path):
+    path = tmp_path / "model.pt"
+    tiny_checkpoint(path)
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        load_checkpoint(tmp_path / "nowhere.pt")
+    with pytest.raises(CheckpointError, match="'lasa' model was expected"):
+        load_checkpoint(path, kind="lasa")
+    with pytest.raises(CheckpointError, match="lacks \\['optimizer'\\]"):
+        load_checkpoint(path, require=("optimizer",))
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_checkpoint(truncated)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError, match="not a stablenode-policy checkpoint"):
+        load_checkpoint(other)
+    ckpt = load_checkpoint(path)
+    name = next(iter(ckpt["state_dict"]))
+    ckpt["state_dict"][name] = torch.full_like(ckpt["state_dict"][name], float("nan"))
+    fields = {k: v for k, v in ckpt.items() if k not in ("format", "version", "kind")}
+    save_checkpoint(tmp_path / "nan.pt", "lift", **fields)
+    with pytest.raises(CheckpointError, match=f"{name!r} holds NaN"):
+        load_checkpoint(tmp_path / "nan.pt")
+    assert cli_main(["evaluate", "--checkpoint", str(truncated), "--trials", "1"]) == 2
+
+
+# ------------------------------------------------------------------ the policy
+
+
+def obs_for(image):
+    return {
+        "agentview_image": image,
+        "robot0_eef_pos": np.array([-0.1, 0.0, 1.0]),
+        "robot0_eef_quat": np.array([1.0, 0.0, 0.0, 0.0]),
+        "robot0_gripper_qpos": np.zeros(2),
+        "cube_pos": np.array([0.0, 0.0, 0.83]),
+    }
+
+
+def test_policy_plans_in_batches_and_acts(tmp_path):
+    model = tiny_checkpoint(tmp_path / "model.pt")
+    policy = StableNODEPolicy.load(tmp_path / "model.pt")
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (3, 84, 84, 3), dtype=np.uint8)
+    plans = policy.plan(images)
+    assert plans.shape == (3, policy.plan_steps + 1, 3)
+    assert policy.plan_steps == int(np.ceil(2.0 * NORM.steps_per_time))
+    np.testing.assert_allclose(policy.plan(images[1]), plans[1:2], atol=1e-5)
+    # the plan starts where the model decodes the encoded image
+    from stablenode_policy.encoders import images_to_tensor
+
+    with torch.no_grad():
+        z0 = model.decode(model.encode(images_to_tensor(images))).double().numpy()
+    np.testing.assert_allclose(plans[:, 0], NORM.positions(z0), atol=1e-5)
+    full = policy.plan(images, full=True)
+    assert full.shape == (3, policy.plan_steps + 1, 6)
+
+    policy.reset()
+    action = policy(obs_for(images[0]))
+    assert action.shape == (7,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
+    np.testing.assert_allclose(policy.last_plan, full[0], atol=1e-5)
+
+
+def test_policy_rejects_bad_input(tmp_path):
+    tiny_checkpoint(tmp_path / "model.pt")
+    policy = StableNODEPolicy.load(tmp_path / "model.pt")
+    obs = obs_for(np.zeros((84, 84, 3), np.uint8))
+    with pytest.raises(ValueError, match="agentview_image"):
+        policy({k: v for k, v in obs.items() if k != "agentview_image"})
+    with pytest.raises(ValueError, match="uint8"):
+        policy({**obs, "agentview_image": np.zeros((84, 84, 3), np.float32)})
+    with pytest.raises(ValueError, match="84, 84, 3"):
+        policy.plan(np.zeros((64, 64, 3), np.uint8))
+    policy.reset()
+    policy(obs)
+    with pytest.raises(ValueError, match="robot0_eef_pos"):
+        policy({**obs, "robot0_eef_pos": np.zeros(2)})
+    save_checkpoint(tmp_path / "lasa.pt", "lasa", model_config={}, state_dict={})
+    with pytest.raises(CheckpointError, match="'lift' model was expected"):
+        StableNODEPolicy.load(tmp_path / "lasa.pt")
+
+
+def test_learned_gripper_policy_commands_its_own_gripper(tmp_path):
+    tiny_checkpoint(tmp_path / "model.pt", gripper="learned")
+    policy = StableNODEPolicy.load(tmp_path / "model.pt")
+    obs = obs_for(np.zeros((84, 84, 3), np.uint8))
+    del obs["cube_pos"]  # the learned variant reads no simulator state
+    policy.reset()
+    action = policy(obs)
+    assert policy.last_plan.shape[1] == 7
+    assert action[6] == (1.0 if policy.last_plan[0, 6] > 0 else -1.0)
+
+
+# ------------------------------------------------------------------ stablenode train
+
+
+def train_argv(data, out, steps, *extra):
+    return [
+        "train",
+        "--dataset",
+        str(data),
+        "--demos",
+        "4",
+        "--out",
+        str(out),
+        "--steps",
+        str(steps),
+        "--batch-size",
+        "3",
+        "--samples",
+        "8",
+        "--checkpoint-every",
+        "2",
+        "--no-progress",
+        *("--hidden", "16", "--icnn-hidden", "8", "--flow-hidden", "8"),
+        *("--channels", "4", "4", "4", "4"),
+        *extra,
+    ]
+
+
+def test_train_resumes_exactly(tmp_path):
+    data = write_synthetic_file(tmp_path / "demos.hdf5", 5)
+    assert cli_main(train_argv(data, tmp_path / "a", 4)) == 0
+    assert cli_main(train_argv(data, tmp_path / "b", 2)) == 0
+    # the same run asked for more steps is another run; with --resume it continues
+    assert cli_main(train_argv(data, tmp_path / "b", 4)) == 2
+    assert cli_main(train_argv(data, tmp_path / "b", 4, "--resume")) == 0
+    a = load_checkpoint(tmp_path / "a" / "model.pt", kind="lift")
+    b = load_checkpoint(tmp_path / "b" / "model.pt", kind="lift")
+    assert a["step"] == b["step"] == 4 and len(b["losses"]) == 4
+    np.testing.assert_allclose(a["losses"], b["losses"], rtol=1e-6)
+    for name, value in a["state_dict"].items():
+        torch.testing.assert_close(b["state_dict"][name], value)
+    assert a["dataset"]["names"] == [f"demo_{i}" for i in range(4)]
+    assert len(a["latent_range"]["low"]) == 6
+    assert "train" in a["command"] and a["revision"]
+    # another configuration cannot resume this run
+    assert cli_main(train_argv(data, tmp_path / "b", 6, "--resume", "--alpha", "0.5")) == 2
+    policy = StableNODEPolicy.load(tmp_path / "a" / "model.pt")
+    assert policy.plan(np.zeros((84, 84, 3), np.uint8)).shape[2] == 3
+
+
+def test_train_rejects_bad_options(tmp_path, capsys):
+    data = write_synthetic_file(tmp_path / "demos.hdf5", 2)
+    out = tmp_path / "run"
+    assert cli_main(train_argv(data, out, 1, "--demos", "3")) == 2
+    assert "holds only 2 demos" in capsys.readouterr().err
+    for bad in (("--alpha", "0"), ("--eps", "-1"), ("--batch-size", "0"), ("--steps", "-2")):
+        assert cli_main(train_argv(data, out, 1, *bad)) == 2
+    assert cli_main(train_argv(tmp_path / "missing.hdf5", out, 1)) == 2
+    assert not out.exists() or not (out / "model.pt").exists()
