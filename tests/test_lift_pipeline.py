@@ -1,0 +1,110 @@
+"""The main job end to end on the real simulator, tiny: collect -> train -> evaluate -> resume,
+and evaluation's fault tolerance (a trial that raises, a worker that dies, a killed run)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from stablenode_policy.checkpoint import load_checkpoint
+from stablenode_policy.cli import main as cli_main
+from stablenode_policy.eval.evaluate import FAULTS_ENV, load_records, wilson_interval
+
+pytestmark = pytest.mark.sim
+
+TINY_NETS = ["--hidden", "16", "--icnn-hidden", "8", "--flow-hidden", "8"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Two scripted demos and a StableNODE trained on them for a few steps."""
+    root = tmp_path_factory.mktemp("pipeline")
+    data = root / "demos.hdf5"
+    assert cli_main(["collect", "--demos", "2", "--out", str(data), "--no-progress"]) == 0
+    argv = ["train", "--dataset", str(data), "--demos", "2", "--out", str(root / "run")]
+    argv += ["--steps", "3", "--no-progress", *TINY_NETS]
+    assert cli_main(argv) == 0
+    return root, root / "run" / "model.pt"
+
+
+def evaluate_argv(out, *extra):
+    return ["evaluate", "--trials", "3", "--workers", "1", "--out", str(out), "--no-progress"]
+
+
+def test_collect_train_evaluate_resume(trained, capsys):
+    root, checkpoint = trained
+    ckpt = load_checkpoint(checkpoint, kind="lift")
+    assert ckpt["step"] == 3 and ckpt["dataset"]["demos"] == 2
+    assert ckpt["env_args"]["env_name"] == "Lift"
+    out = root / "eval"
+    argv = [*evaluate_argv(out), "--checkpoint", str(checkpoint), "--policy", "checkpoint,blind"]
+    assert cli_main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| checkpoint | 3 |" in printed and "| blind | 3 |" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"checkpoint", "blind"}
+    for policy in summary:
+        records = load_records(out / policy / "trials.jsonl")
+        assert [r["trial"] for r in records] == [0, 1, 2]
+        assert all(r["error"] is None and r["steps"] >= 1 for r in records)
+        assert [r["seed"] for r in records] == [0, 1, 2]
+        k = sum(r["success"] for r in records)
+        assert summary[policy]["successes"] == k
+        assert summary[policy]["wilson95"] == pytest.approx(list(wilson_interval(k, 3)))
+    assert (out / "success_map.png").stat().st_size > 0
+    assert (out / "paths.png").stat().st_size > 0
+    # the trained policy's records carry its plan and the executed path
+    first = load_records(out / "checkpoint" / "trials.jsonl")[0]
+    assert len(first["planned"][0]) == 3 and len(first["executed"]) == first["steps"] + 1
+
+    # A run stopped after two trials, mid-write of the third: resuming runs only the third.
+    log = out / "checkpoint" / "trials.jsonl"
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[:2]) + "\n" + lines[2][:20])
+    assert cli_main(argv) == 0
+    records = load_records(log)
+    assert [r["trial"] for r in records] == [0, 1, 2]
+    assert records[2]["cube"] == json.loads(lines[2])["cube"]  # same seed, same scene
+    assert records[2]["success"] == json.loads(lines[2])["success"]
+    # other settings on the same folder are refused
+    assert cli_main([*argv, "--seed", "5"]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
+    monkeypatch.setenv(FAULTS_ENV, "raise:0,kill:1")
+    out = tmp_path / "eval"
+    assert cli_main([*evaluate_argv(out), "--policy", "blind"]) == 0
+    records = {r["trial"]: r for r in load_records(out / "blind" / "trials.jsonl")}
+    assert sorted(records) == [0, 1, 2]
+    assert "injected fault" in records[0]["error"] and not records[0]["success"]
+    assert records[1]["error"] == "worker exited (17)"
+    assert records[2]["error"] is None
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["blind"]["errors"] == 2
+
+
+def test_a_killed_evaluation_resumes_without_duplicates(tmp_path):
+    out = tmp_path / "eval"
+    argv = [sys.executable, "-m", "stablenode_policy.cli", *evaluate_argv(out)]
+    argv[argv.index("3")] = "5"
+    argv += ["--policy", "expert"]
+    log = out / "expert" / "trials.jsonl"
+    proc = subprocess.Popen(argv, start_new_session=True, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(load_records(log)) < 2:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(load_records(log))
+    assert 2 <= done < 5, "the run should have been killed part-way"
+    assert subprocess.run(argv, stderr=subprocess.DEVNULL).returncode == 0
+    records = load_records(log)
+    assert sorted(r["trial"] for r in records) == [0, 1, 2, 3, 4]
+    assert all(r["success"] for r in records)  # the expert lifts the cube
