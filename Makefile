@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MPLBACKEND := Agg
 
-.PHONY: run test setup lint clean
+.PHONY: run demo test setup lint clean
 
 setup: $(STAMP)
 
@@ -23,7 +23,21 @@ $(STAMP): pyproject.toml Makefile
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
 	@touch $(STAMP)
 
+# The main job: 120 scripted demos -> train -> 1000-trial evaluation (the trained policy beside the
+# blind and expert baselines on the same trials). Each stage reuses what is already done: the
+# dataset if it exists, the checkpoint through --resume, the trials already in the JSONL.
+DATA := datasets/lift_scripted.hdf5
+RUN := runs/lift120
+RESULTS := eval/results/lift120
+TRAIN_FLAGS := --steps 3000 --lr 3e-3 --checkpoint-every 50
+
 run: $(STAMP)
+	@test -f $(DATA) || $(VENV)/bin/stablenode collect --demos 120 --seed 0 --out $(DATA)
+	$(VENV)/bin/stablenode train --dataset $(DATA) --demos 120 --out $(RUN) $(TRAIN_FLAGS) --resume
+	$(VENV)/bin/stablenode evaluate --checkpoint $(RUN)/model.pt --trials 1000 --workers 2 \
+		--seed 0 --out $(RESULTS)
+
+demo: $(STAMP)
 	$(VENV)/bin/stablenode demo --shape Angle --out runs/demo
 
 lint: $(STAMP)

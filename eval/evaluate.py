@@ -135,10 +135,13 @@ def _cube_yaw(env: Any) -> float:
     return float(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
-def run_trial(env: Any, policy: Any, trial: int, seed: int, keep_path: bool) -> dict[str, Any]:
-    """One episode; its record."""
+def run_trial(
+    env: Any, policy: Any, trial: int, seed: int, keep_path: bool, video: Path | None = None
+) -> dict[str, Any]:
+    """One episode; its record. With ``video``, every step is also rendered into that mp4."""
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed)
+    frames = [] if video is None else [_video_frame(env)]
     record: dict[str, Any] = {
         "trial": trial,
         "seed": seed,
@@ -154,6 +157,8 @@ def run_trial(env: Any, policy: Any, trial: int, seed: int, keep_path: bool) -> 
         obs, _, terminated, truncated, info = env.step(policy(obs))
         steps += 1
         path.append(obs["robot0_eef_pos"].copy())
+        if video is not None:
+            frames.append(_video_frame(env))
         if terminated or truncated:
             success = bool(info["is_success"])
             break
@@ -162,8 +167,32 @@ def run_trial(env: Any, policy: Any, trial: int, seed: int, keep_path: bool) -> 
         record["executed"] = np.round(np.array(path), 5).tolist()
         plan = policy.last_plan
         record["planned"] = None if plan is None else np.round(plan, 5).tolist()
+    if video is not None:
+        _write_video(video, frames, env.config.control_freq)
+        record["video"] = video.name
     record["error"] = None
     return record
+
+
+VIDEO_SIZE = 256
+
+
+def _video_frame(env: Any) -> Any:
+    from stablenode_policy.envs.lift import render_frame
+
+    return render_frame(env.sim_env, env.config.camera, VIDEO_SIZE)
+
+
+def _write_video(path: Path, frames: list[Any], fps: float) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(
+        str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (VIDEO_SIZE, VIDEO_SIZE)
+    )
+    for frame in frames:
+        writer.write(frame[..., ::-1])  # RGB -> BGR
+    writer.release()
 
 
 def _parse_faults() -> dict[int, str]:
@@ -195,7 +224,10 @@ def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> N
                 os._exit(17)
             if faults.get(trial) == "raise":
                 raise RuntimeError(f"injected fault in trial {trial}")
-            record = run_trial(env, policy, trial, seed, trial < PATH_TRIALS)
+            video = None
+            if trial < spec["video"]:
+                video = Path(spec["out"]) / "videos" / f"trial_{trial:04d}.mp4"
+            record = run_trial(env, policy, trial, seed, trial < PATH_TRIALS, video)
         except Exception as e:  # recorded, and the run goes on with a fresh env
             record = _failed(trial, seed, f"{type(e).__name__}: {e}")
             record["traceback"] = traceback.format_exc(limit=5)
@@ -252,6 +284,7 @@ def evaluate(
     lift_config: dict[str, Any] | None = None,
     checkpoint: str | None = None,
     gripper: str | None = None,
+    video: int = 0,
     progress: bool = True,
 ) -> list[dict[str, Any]]:
     """Runs (or resumes) one policy's trials; returns all its records, in trial order.
@@ -265,6 +298,8 @@ def evaluate(
         lift_config: :class:`~stablenode_policy.envs.LiftConfig` fields of the scene.
         checkpoint: The model, for ``policy="checkpoint"``.
         gripper: Override the model's gripper mode (``"privileged"``) or ``None``.
+        video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
+            (each step rendered, ~40 ms a frame).
         progress: Show a progress bar with the running success rate.
     """
     from tqdm.auto import tqdm
@@ -273,7 +308,9 @@ def evaluate(
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-    for name, value, least in (("trials", trials, 1), ("workers", workers, 1), ("seed", seed, 0)):
+    least_values = {"trials": 1, "workers": 1, "seed": 0, "video": 0}
+    for name, value in (("trials", trials), ("workers", workers), ("seed", seed), ("video", video)):
+        least = least_values[name]
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"--{name} must be an int >= {least}, got {value!r}")
     if policy == "checkpoint" and checkpoint is None:
@@ -298,6 +335,7 @@ def evaluate(
     folder = Path(out) / policy
     folder.mkdir(parents=True, exist_ok=True)
     settings_path = folder / "run.json"
+    run_spec = {**spec, "video": video, "out": str(folder)}
     if settings_path.exists():
         saved = json.loads(settings_path.read_text())
         if saved != json.loads(json.dumps(spec)):
@@ -329,7 +367,7 @@ def evaluate(
                 bar.update(1)
                 bar.set_postfix(success=f"{successes / len(done):.1%}")
 
-            _run_pool(spec, pending, seed, min(workers, len(pending)), write)
+            _run_pool(run_spec, pending, seed, min(workers, len(pending)), write)
     bar.close()
     return [done[i] for i in range(trials)]
 
@@ -452,9 +490,10 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
     fig.savefig(out / "success_map.png", dpi=120)
     plt.close(fig)
 
+    shown = ["checkpoint"] if "checkpoint" in policies else list(policies)
     with_paths = [
         (policy, r)
-        for policy in policies
+        for policy in shown
         for r in load_records(out / policy / "trials.jsonl")
         if r.get("executed") and r.get("planned")
     ]
@@ -503,6 +542,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "the paper's 0.03 0.02)",
     )
     p.add_argument("--horizon", type=int, default=200, help="control steps per trial")
+    p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
     p.add_argument("--out", type=Path, default=Path("eval/results/lift120"))
     p.add_argument("--no-progress", action="store_true")
 
@@ -541,6 +581,7 @@ def run(args: argparse.Namespace) -> int:
             lift_config=lift_config,
             checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             gripper=args.gripper,
+            video=args.video,
             progress=not args.no_progress,
         )
     rows = summarize(args.out, policies, args.trials)

@@ -99,10 +99,12 @@ class ICNN(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         r"""Evaluate :math:`g(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
-        h = F.softplus(self.W[0](x))
-        for U_raw, W in zip(self.U_raw[:-1], self.W[1:], strict=True):
-            h = F.softplus(F.linear(h, F.softplus(U_raw)) + W(x))
-        out = F.linear(h, F.softplus(self.U_raw[-1]))
+        # Index instead of slicing: slicing a ModuleList builds a new container on every call.
+        W, U_raw = self.W, self.U_raw
+        h = F.softplus(W[0](x))
+        for k in range(1, len(W)):
+            h = F.softplus(F.linear(h, F.softplus(U_raw[k - 1])) + W[k](x))
+        out = F.linear(h, F.softplus(U_raw[len(W) - 1]))
         if self.W_out is not None:
             out = out + self.W_out(x)
         return out.squeeze(-1)

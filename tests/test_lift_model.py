@@ -342,3 +342,31 @@ def test_train_rejects_bad_options(tmp_path, capsys):
         assert cli_main(train_argv(data, out, 1, *bad)) == 2
     assert cli_main(train_argv(tmp_path / "missing.hdf5", out, 1)) == 2
     assert not out.exists() or not (out / "model.pt").exists()
+
+
+def test_a_killed_training_resumes_from_its_last_checkpoint(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    data = write_synthetic_file(tmp_path / "demos.hdf5", 5)
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "stablenode_policy.cli", *train_argv(data, out, 400)]
+    argv[argv.index("--checkpoint-every") + 1] = "1"
+    proc = subprocess.Popen(argv, start_new_session=True, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (out / "model.pt").exists() and load_checkpoint(out / "model.pt")["step"] >= 3:
+            break
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    stopped = load_checkpoint(out / "model.pt", kind="lift")  # whole, never torn
+    assert 3 <= stopped["step"] < 400
+    assert not [p for p in os.listdir(out) if p != "model.pt" and not p.startswith(".")]
+    target = stopped["step"] + 2
+    assert cli_main(train_argv(data, out, target, "--resume")) == 0
+    resumed = load_checkpoint(out / "model.pt", kind="lift")
+    assert resumed["step"] == target and len(resumed["losses"]) == target
+    np.testing.assert_allclose(resumed["losses"][: stopped["step"]], stopped["losses"])

@@ -108,3 +108,47 @@ def test_a_killed_evaluation_resumes_without_duplicates(tmp_path):
     records = load_records(log)
     assert sorted(r["trial"] for r in records) == [0, 1, 2, 3, 4]
     assert all(r["success"] for r in records)  # the expert lifts the cube
+
+
+def test_video_of_a_trial(tmp_path):
+    import cv2
+
+    out = tmp_path / "eval"
+    argv = [*evaluate_argv(out), "--policy", "expert", "--video", "1"]
+    argv[argv.index("3")] = "1"
+    assert cli_main(argv) == 0
+    record = load_records(out / "expert" / "trials.jsonl")[0]
+    video = cv2.VideoCapture(str(out / "expert" / "videos" / record["video"]))
+    frames = 0
+    while video.read()[0]:
+        frames += 1
+    assert frames == record["steps"] + 1
+
+
+def test_out_of_range_options_are_refused(tmp_path, capsys):
+    out = tmp_path / "eval"
+    for bad, message in (
+        (("--trials", "0"), "--trials must be an int >= 1"),
+        (("--workers", "-1"), "--workers must be an int >= 1"),
+        (("--policy", "oracle"), "--policy must name some of"),
+        (("--policy", "checkpoint"), "needs --checkpoint"),
+    ):
+        argv = [*evaluate_argv(out), "--policy", "blind", *bad]
+        assert cli_main(argv) == 2
+        assert message in capsys.readouterr().err
+    assert not (out / "blind" / "trials.jsonl").exists()
+
+
+def test_a_killed_collect_leaves_the_previous_dataset(tmp_path):
+    path = tmp_path / "demos.hdf5"
+    path.write_bytes(b"the previous dataset")
+    argv = [sys.executable, "-m", "stablenode_policy.cli", "collect", "--demos", "50"]
+    argv += ["--out", str(path), "--force", "--no-progress"]
+    proc = subprocess.Popen(argv, start_new_session=True, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(tmp_path.glob(".demos.hdf5.*")):
+        time.sleep(0.2)
+    time.sleep(2.0)  # mid-collection
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert path.read_bytes() == b"the previous dataset"
