@@ -108,6 +108,7 @@ def train_lift(
 
     torch.manual_seed(train_config.seed)
     model = build_lift_model(config, norm)
+    model.encoder.set_input_mean(images)
     optimizer = torch.optim.Adam(model.parameters(), lr=train_config.lr)
     losses: list[float] = []
     start_step, elapsed = 0, 0.0
@@ -225,10 +226,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=float, default=1.0)
     p.add_argument(
         "--encoder",
-        choices=("keypoints", "linear"),
-        default="keypoints",
-        help="keypoints: spatial soft-argmax head, strides 2,1,1,1, 16 channels; linear: the "
-        "paper's plain CNN reading, stride 2, channels 32,32,64,64",
+        choices=("linear", "keypoints"),
+        default="linear",
+        help="linear: the paper's plain CNN, stride 2, channels 32,32,64,64; keypoints: a "
+        "spatial soft-argmax head, strides 2,2,1,1, 16 channels",
     )
     p.add_argument("--channels", type=int, nargs=4, help="the encoder's conv widths")
     p.add_argument("--hidden", type=int, nargs="+", help="nominal MLP widths (default 128 128)")
@@ -268,8 +269,8 @@ def run(args: argparse.Namespace) -> int:
         "alpha": args.alpha,
         "encoder_head": args.encoder,
     }
-    if args.encoder == "linear":
-        overrides |= {"channels": (32, 32, 64, 64), "strides": (2, 2, 2, 2)}
+    if args.encoder == "keypoints":
+        overrides |= {"channels": (16, 16, 16, 16), "strides": (2, 2, 1, 1)}
     for flag, field in (
         ("channels", "channels"),
         ("hidden", "nominal_hidden"),

@@ -20,6 +20,7 @@ def _default_headless_gl() -> None:
 
 _default_headless_gl()
 
+from .constraints import RegionLyapunov  # noqa: E402
 from .dynamics import DynamicsTerms, StableDynamics  # noqa: E402
 from .encoders import ConvEncoder, images_to_tensor  # noqa: E402
 from .flows import AffineCoupling, CouplingFlow, mlp_conditioner  # noqa: E402
@@ -51,6 +52,7 @@ __all__ = [
     "DynamicsTerms",
     "Lyapunov",
     "ProductLyapunov",
+    "RegionLyapunov",
     "SigmoidBlendLyapunov",
     "SolverConfig",
     "StableDynamics",

@@ -58,6 +58,10 @@ class ConvEncoder(nn.Module):
         channels: output channels of the four convolutions.
         strides: strides of the four convolutions.
         head: ``"linear"`` or ``"keypoints"``.
+        input_scale: the convolutions see ``(y - input_mean) * input_scale``. ``input_mean``
+            is a ``(3, H, W)`` buffer, zero until :meth:`set_input_mean` stores a mean image
+            (saved with the weights). Subtracting the training frames' mean image leaves what
+            differs between scenes (the cube, the arm's start pose) on a zero background.
     """
 
     def __init__(
@@ -67,6 +71,7 @@ class ConvEncoder(nn.Module):
         channels: tuple[int, ...] = (32, 32, 64, 64),
         strides: tuple[int, ...] = (2, 2, 2, 2),
         head: str = "linear",
+        input_scale: float = 1.0,
     ) -> None:
         super().__init__()
         for name, v in (("latent_dim", latent_dim), ("image_size", image_size)):
@@ -87,6 +92,12 @@ class ConvEncoder(nn.Module):
             if side < 1:
                 raise ValueError(f"image_size {image_size} is too small for strides {strides}")
         self.conv = nn.Sequential(*layers)
+        if isinstance(input_scale, bool) or not (
+            isinstance(input_scale, (int, float)) and input_scale > 0
+        ):
+            raise ValueError(f"input_scale must be a positive number, got {input_scale!r}")
+        self.input_scale = float(input_scale)
+        self.register_buffer("input_mean", torch.zeros(3, image_size, image_size))
         if head == "linear":
             self.head = nn.Linear(c_in * side * side, latent_dim)
         else:
@@ -109,10 +120,19 @@ class ConvEncoder(nn.Module):
                 f"ConvEncoder expects {expected}, got values in "
                 f"[{y.min().item():g}, {y.max().item():g}]"
             )
-        h = self.conv(y)
+        h = self.conv((y - self.input_mean) * self.input_scale)
         if self.head_kind == "linear":
             return self.head(h.flatten(1))
         return self.head(self.keypoints(h))
+
+    def set_input_mean(self, images: Tensor) -> None:
+        """Stores the mean of ``images`` ``(B, 3, H, W)`` (in ``[0, 1]``) as ``input_mean``."""
+        if images.ndim != 4 or tuple(images.shape[1:]) != tuple(self.input_mean.shape):
+            raise ValueError(
+                f"images must have shape (B, {', '.join(map(str, self.input_mean.shape))}), "
+                f"got {tuple(images.shape)}"
+            )
+        self.input_mean.copy_(images.mean(0))
 
     def keypoints(self, h: Tensor) -> Tensor:
         """Expected (u, v) image coordinates of each channel of feature maps ``h`` ``(B, C, S,

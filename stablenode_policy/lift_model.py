@@ -77,11 +77,13 @@ class LiftModelConfig:
         nominal_hidden, icnn_hidden, flow_hidden: hidden widths of the nominal MLP, of each
             ICNN and of each coupling layer's conditioner.
         flow_layers: coupling layers in :math:`\\psi`.
-        encoder_head, channels, strides: the :class:`ConvEncoder`'s head, convolution widths
-            and strides. The default is the keypoint head at fine resolution: the cube moves by
-            only ~6 pixels across the paper's rectangle in an 84x84 frame, and image
-            coordinates generalize from few demos. ``"linear"`` with ``(32, 32, 64, 64)`` and
-            stride 2 is the plain reading of the paper.
+        encoder_head, channels, strides, input_scale: the :class:`ConvEncoder`'s head,
+            convolution widths, strides and input scale. Default: the paper's plain 4-layer CNN
+            (stride 2, linear head) on frames minus the training frames' mean image, times 4.
+            The cube moves by only ~6 pixels across the paper's rectangle in an 84x84 frame;
+            on raw frames a CNN regressing the cube's position from 100 frames was still 15 mm
+            off on held-out frames after 300 steps, on mean-subtracted ones 1.0 mm after 50.
+            ``"keypoints"`` (spatial soft-argmax) is the alternative head.
         method, rtol, atol, step_size: the ODE solver (:class:`SolverConfig`). Default: Euler
             steps of 1/24 (the spacing of the 25 training samples), in training and planning
             alike: dopri5 grew stiff on this field during training (50 to 260 evaluations per
@@ -106,9 +108,10 @@ class LiftModelConfig:
     icnn_hidden: tuple[int, ...] = (32, 32)
     flow_hidden: tuple[int, ...] = (64, 64)
     flow_layers: int = 3
-    encoder_head: str = "keypoints"
-    channels: tuple[int, ...] = (16, 16, 16, 16)
-    strides: tuple[int, ...] = (2, 2, 1, 1)
+    encoder_head: str = "linear"
+    channels: tuple[int, ...] = (32, 32, 64, 64)
+    strides: tuple[int, ...] = (2, 2, 2, 2)
+    input_scale: float = 4.0
     method: str = "euler"
     rtol: float = 1e-3
     atol: float = 1e-4
@@ -128,7 +131,8 @@ class LiftModelConfig:
             object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
         if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 2:
             raise ValueError(f"samples must be an int >= 2, got {self.samples!r}")
-        for name in ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms"):
+        positive = ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms", "input_scale")
+        for name in positive:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -210,7 +214,9 @@ def _attractors_model_units(config: LiftModelConfig, norm: OutputNormalization) 
 
 
 def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> StableNODE:
-    """A fresh (untrained) Lift StableNODE; ``load_state_dict`` restores trained weights."""
+    """A fresh (untrained) Lift StableNODE; ``load_state_dict`` restores trained weights.
+
+    Training sets the encoder's input mean image (``model.encoder.set_input_mean``)."""
     d = config.dim
     z_star = torch.as_tensor(_attractors_model_units(config, norm), dtype=torch.float32)
     factors = [ConvexLyapunov(d, torch.zeros(d), config.icnn_hidden) for _ in range(len(z_star))]
@@ -224,7 +230,11 @@ def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> Stab
     return StableNODE(
         dynamics,
         encoder=ConvEncoder(
-            d, channels=config.channels, strides=config.strides, head=config.encoder_head
+            d,
+            channels=config.channels,
+            strides=config.strides,
+            head=config.encoder_head,
+            input_scale=config.input_scale,
         ),
         flow=CouplingFlow(d, n_layers=config.flow_layers, hidden=config.flow_hidden),
         attractors=z_star,

@@ -1,0 +1,456 @@
+"""``stablenode lasa-region``: a StableNODE confined to a region with an obstacle (the paper's
+Fig. 3b and its forward-invariance remark), trained on one LASA shape.
+
+The Lyapunov function is a :class:`~stablenode_policy.constraints.RegionLyapunov` around the
+LASA settings' convex ICNN candidate: an outer disk around the demos with one disk obstacle
+beside them, every wall at ``V = level``. Everything else is the StableNODE LASA setting of
+:mod:`stablenode_policy.eval.lasa_bench` (MLP nominal field, average Hausdorff loss, dopri5,
+``eps = 1e-5, alpha = 1e-3, s = 20``, demos normalized, attractor at the origin, trained up to
+1.5 times the mean demo duration); reproductions are scored there too (DTWD and discrete
+Frechet distance in mm, over twice the mean duration).
+
+Then 1000 random starts, uniform in the region, are integrated (dopri5, 1000 output samples
+over twice the mean demo duration) and every sample is checked against the region. For
+comparison the same starts are integrated with the same trained nominal field and the
+trained base candidate alone (no walls). Output: ``OUT/SHAPE.json`` and ``OUT/SHAPE.png``
+(V's contours, the region, its critical points, demos, reproductions, random-start paths).
+
+Default region, in the normalized units: the outer disk is centred on the demos' bounding box
+and 1.3 times as large as the farthest demo point from that centre. The obstacle has radius
+0.12 R; its centre is a grid point at least 0.05 R clear of every demo sample (and farther
+from the attractor), such that no demo passes behind it as seen from the attractor (where
+``V`` has a saddle, see :class:`~stablenode_policy.constraints.RegionLyapunov`), and among
+those the one closest to the demos, then to their centroid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from stablenode_policy.datasets.lasa import LasaShape, downsample, load_shape
+
+__all__ = [
+    "LASA_DYNAMICS",
+    "Region",
+    "add_arguments",
+    "default_region",
+    "fit_stablenode",
+    "run",
+    "sample_region",
+]
+
+# The StableNODE LASA settings of stablenode_policy.eval.lasa_bench.
+LASA_DYNAMICS: dict[str, float] = {"alpha": 1e-3, "eps": 1e-5, "s": 20.0}
+LASA_SOLVER: dict[str, float] = {"rtol": 1e-4, "atol": 1e-5}
+SHADOW_MARGIN = 0.15  # radians added to the obstacle's angular half-width
+
+Region = tuple[tuple[float, float], float, list[tuple[tuple[float, float], float]]]
+"""``(outer_center, outer_radius, [(obstacle_center, obstacle_radius), ...])``."""
+
+
+def fit_stablenode(
+    lyapunov: Any,
+    demos_n: np.ndarray,
+    times: np.ndarray,
+    horizon: float,
+    steps: int,
+    points: int = 100,
+    lr: float = 5e-3,
+    seed: int = 0,
+    progress: bool = True,
+    nominal: Any = None,
+) -> tuple[Any, list[float], float]:
+    """Train a StableNODE with the LASA settings and a given Lyapunov function.
+
+    Identity maps, ``nominal`` (default: the LASA MLP) plus the corrective term of eq. (4) with
+    :data:`LASA_DYNAMICS`, dopri5 at :data:`LASA_SOLVER`, the average Hausdorff loss on
+    ``points`` samples per demo, generated over ``[0, horizon]`` with ``points`` samples.
+
+    Arguments:
+        lyapunov: the candidate ``V`` (any :class:`~stablenode_policy.lyapunov.Lyapunov`).
+        demos_n: normalized demos ``(K, T, 2)``.
+        times: their times ``(K, T)``, from 0.
+        horizon: end of the generated time grid.
+        steps, points, lr, seed, progress: as in ``lasa_bench.train_lasa``.
+        nominal: the nominal field; ``None`` builds ``MLP(2, 2, (64, 64))``.
+
+    Returns:
+        ``(model, losses, train_seconds)``.
+    """
+    from stablenode_policy import MLP, StableDynamics, StableNODE
+    from stablenode_policy.train import TrainConfig, fit
+
+    nominal = MLP(2, 2, (64, 64)) if nominal is None else nominal
+    model = StableNODE(StableDynamics(nominal, lyapunov, **LASA_DYNAMICS), **LASA_SOLVER)
+    train_pos, _ = downsample(demos_n, times, points)
+    demos_t = torch.as_tensor(train_pos, dtype=torch.float32)
+    t = torch.linspace(0.0, horizon, points)
+    t0 = time.perf_counter()
+    config = TrainConfig(steps=steps, lr=lr, seed=seed)
+    losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=progress)
+    return model, losses, time.perf_counter() - t0
+
+
+def default_region(demos_n: np.ndarray, grid: int = 61) -> Region:
+    """The default region of the module docstring for normalized demos ``(K, T, 2)``."""
+    pts = np.concatenate([demos_n.reshape(-1, 2), np.zeros((1, 2))])
+    center = 0.5 * (pts.min(0) + pts.max(0))
+    R = 1.3 * float(np.linalg.norm(pts - center, axis=-1).max())
+    r, gap = 0.12 * R, 0.05 * R
+    xs = np.linspace(-R, R, grid)
+    cand = center + np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    sub = pts[::5]
+    clear = np.min(np.linalg.norm(cand[:, None] - sub[None], axis=-1), axis=1)
+    dist = np.linalg.norm(cand, axis=-1)  # to the attractor, the origin
+    ok = (clear >= r + gap) & (np.linalg.norm(cand - center, axis=-1) + r <= 0.9 * R)
+    ok &= dist >= 2 * (r + gap)
+    # No demo may pass behind the obstacle as seen from the attractor: V's saddle sits
+    # there, and a field trained through it stalls (see RegionLyapunov).
+    cos = (cand @ sub.T) / np.maximum(dist[:, None] * np.linalg.norm(sub, axis=-1), 1e-12)
+    half = np.arcsin(np.clip((r + gap) / np.maximum(dist, 1e-12), 0.0, 1.0)) + SHADOW_MARGIN
+    behind = (np.linalg.norm(sub, axis=-1)[None] > dist[:, None]) & (
+        np.arccos(np.clip(cos, -1.0, 1.0)) < half[:, None]
+    )
+    ok &= ~behind.any(1)
+    if not ok.any():
+        raise ValueError("no room for an obstacle beside these demos; give --obstacle X,Y,R")
+    # Beside the demos: the feasible point closest to them, then closest to their centroid.
+    key = np.round(clear[ok] / (0.02 * R)) + np.linalg.norm(cand[ok] - pts.mean(0), axis=-1) / R
+    c = cand[ok][np.argmin(key)]
+    return (float(center[0]), float(center[1])), R, [((float(c[0]), float(c[1])), r)]
+
+
+def sample_region(region: Any, n: int, seed: int = 0) -> Tensor:
+    """``n`` points uniform in a :class:`RegionLyapunov`'s region (rejection from the outer
+    disk's bounding box), shape ``(n, d)``, float32."""
+    gen = torch.Generator().manual_seed(seed)
+    o = region.outer_center.detach().float()
+    R = region.outer_radius
+    out: list[Tensor] = []
+    while sum(len(x) for x in out) < n:
+        x = o + R * (2 * torch.rand(4 * n + 16, region.dim, generator=gen) - 1)
+        out.append(x[region.contains(x)])
+    return torch.cat(out)[:n]
+
+
+def _integrate(model: Any, x0: Tensor, t: Tensor) -> Tensor:
+    with torch.no_grad():
+        return model(x0, t)
+
+
+def _parse_disk(text: str, flag: str) -> tuple[tuple[float, float], float]:
+    try:
+        x, y, r = (float(v) for v in text.split(","))
+    except ValueError as e:
+        raise ValueError(f"{flag} must be X,Y,R (three numbers), got {text!r}") from e
+    if not (np.isfinite([x, y, r]).all() and r > 0):
+        raise ValueError(f"{flag} must be finite with R > 0, got {text!r}")
+    return (x, y), r
+
+
+def train_region(
+    shape: LasaShape,
+    region: Region,
+    steps: int,
+    points: int = 100,
+    lr: float = 5e-3,
+    seed: int = 0,
+    level: float = 1e3,
+    width: float = 1.0,
+    progress: bool = True,
+) -> Any:
+    """Train the region-constrained StableNODE on one shape; returns a
+    :class:`~stablenode_policy.eval.lasa_bench.TrainedLasa` (for ``evaluate_lasa``)."""
+    from stablenode_policy import MLP, ConvexLyapunov
+    from stablenode_policy.constraints import RegionLyapunov
+    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, TrainedLasa, _duration
+
+    demos_n = shape.normalized()
+    torch.manual_seed(seed)
+    # Built in the order lasa_bench builds them, so the nominal field and V0 start from the
+    # same weights as the unconstrained LASA model of the same seed.
+    nominal = MLP(2, 2, (64, 64))
+    (o, R, obstacles) = region
+    V0 = ConvexLyapunov(2, torch.zeros(2))
+    V = RegionLyapunov(V0, o, R, obstacles, level=level, width=width)
+    inside = V.contains(torch.as_tensor(demos_n.reshape(-1, 2), dtype=torch.float32))
+    if not bool(inside.all()):
+        raise ValueError(
+            f"{int((~inside).sum())} demo samples lie outside the region; move or shrink the "
+            "obstacle, or enlarge the outer disk"
+        )
+    times = shape.times - shape.times[:, :1]
+    model, losses, train_s = fit_stablenode(
+        V,
+        demos_n,
+        times,
+        TRAIN_HORIZON * _duration(shape),
+        steps,
+        points,
+        lr,
+        seed,
+        progress,
+        nominal=nominal,
+    )
+
+    def reproduce(x0: np.ndarray, t_eval: np.ndarray) -> np.ndarray:
+        x0_t = torch.as_tensor(x0, dtype=torch.float32)
+        return _integrate(model, x0_t, torch.as_tensor(t_eval, dtype=torch.float32)).numpy()
+
+    settings = {
+        "steps": steps,
+        "lr": lr,
+        "seed": seed,
+        "points": points,
+        **LASA_DYNAMICS,
+        "solver": "dopri5",
+        **LASA_SOLVER,
+        "level": level,
+        "width": width,
+    }
+    return TrainedLasa("stablenode", shape, model, reproduce, train_s, losses, settings)
+
+
+def random_starts_check(model: Any, n: int, horizon: float, samples: int, seed: int) -> dict:
+    """Integrate ``n`` uniform starts in the model's region and check every output sample,
+    with and without the walls. Returns the record's ``random_starts`` entry and the paths."""
+    from stablenode_policy import StableDynamics, StableNODE
+
+    V = model.dynamics.lyapunov
+    x0 = sample_region(V, n, seed)
+    t = torch.linspace(0.0, horizon, samples)
+    wall0 = time.perf_counter()
+    paths = _integrate(model, x0, t)
+    seconds = time.perf_counter() - wall0
+    free = StableNODE(
+        StableDynamics(model.dynamics.nominal, V.base, **LASA_DYNAMICS), **LASA_SOLVER
+    )
+    free_paths = _integrate(free, x0, t)
+
+    def stats(p: Tensor) -> dict[str, Any]:
+        flat = p.reshape(-1, 2)
+        inside = V.contains(flat).reshape(p.shape[:2])
+        o = V.outer_center.to(flat)
+        beyond = (((flat - o) ** 2).sum(-1) >= V.outer_radius**2).reshape(p.shape[:2])
+        c, r = V.obstacle_centers.to(flat), V.obstacle_radii.to(flat)
+        hit = torch.zeros_like(beyond)
+        if len(r):
+            hit = (torch.cdist(flat, c) <= r).any(-1).reshape(p.shape[:2])
+        final = p[:, -1].norm(dim=-1)
+        return {
+            "stayed_inside_fraction": float(inside.all(1).float().mean()),
+            "left_outer_disk": int(beyond.any(1).sum()),
+            "entered_obstacle": int(hit.any(1).sum()),
+            "finite": bool(torch.isfinite(p).all()),
+            "median_final_distance": float(final.median()),
+            "within_0.05_of_attractor_fraction": float((final < 0.05).float().mean()),
+        }
+
+    H_min = float(V.clearance(paths.reshape(-1, 2)).min())
+    record = {
+        "n": n,
+        "seed": seed,
+        "samples": samples,
+        "horizon": horizon,
+        "constrained": {**stats(paths), "min_clearance_H": H_min, "seconds": seconds},
+        "without_walls": stats(free_paths),
+    }
+    return {"record": record, "x0": x0.numpy(), "paths": paths.numpy()}
+
+
+def _figure(trained: Any, repro_n: np.ndarray, paths: np.ndarray, critical: list, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
+
+    from stablenode_policy.eval.lyapunov_figures import draw_lyapunov
+
+    V = trained.model.dynamics.lyapunov
+    o, R = V.outer_center.detach().double().numpy(), V.outer_radius
+    m = 0.08 * R
+    extent = (o[0] - R - m, o[0] + R + m, o[1] - R - m, o[1] + R + m)
+    grid = 220
+    gx, gy = np.meshgrid(np.linspace(*extent[:2], grid), np.linspace(*extent[2:], grid))
+    pts = torch.as_tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
+    outside = ~V.contains(pts).numpy().reshape(gx.shape)
+
+    def walls(ax: Any) -> None:
+        ax.add_patch(Circle(o, R, fill=False, color="k", lw=1.6))
+        for c, r in zip(V.obstacle_centers.numpy(), V.obstacle_radii.numpy(), strict=True):
+            ax.add_patch(Circle(c, r, color="#555555", zorder=4))
+
+    demos = trained.shape.normalized()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.6), constrained_layout=True)
+    cs = draw_lyapunov(axes[0], V, extent, critical, mask=outside, grid=grid)
+    fig.colorbar(cs, ax=axes[0], shrink=0.8, label="V (levels: quantiles)")
+    walls(axes[0])
+    for k in range(len(demos)):
+        axes[0].plot(demos[k, :, 0], demos[k, :, 1], color="#e8483b", lw=2.0)
+        axes[0].plot(repro_n[k, :, 0], repro_n[k, :, 1], "--", color="white", lw=1.2)
+    axes[0].set_title("(a) V (contours), region, critical points (red), demos, reproductions")
+    ax = axes[1]
+    walls(ax)
+    for p in paths[:300]:
+        ax.plot(p[:, 0], p[:, 1], color="#2c7fb8", lw=0.4, alpha=0.6)
+    ax.plot(paths[:, 0, 0], paths[:, 0, 1], ".", color="k", ms=1.5)
+    ax.plot(0, 0, marker="*", color="#7CFC00", ms=15, mec="k", zorder=5)
+    ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal")
+    ax.set_title(f"(b) {len(paths)} random starts (black), 300 of their paths")
+    fig.suptitle(f"LASA {trained.shape.name}: StableNODE confined to a region")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_region(
+    shape_name: str,
+    out: str | Path,
+    steps: int,
+    points: int = 100,
+    lr: float = 5e-3,
+    seed: int = 0,
+    outer: tuple[tuple[float, float], float] | None = None,
+    obstacles: Sequence[tuple[tuple[float, float], float]] | None = None,
+    level: float = 1e3,
+    width: float = 1.0,
+    starts: int = 1000,
+    progress: bool = True,
+) -> tuple[Path, Path, dict[str, Any]]:
+    """Train, score, check the random starts and write ``OUT/SHAPE.json`` and ``.png``."""
+    from stablenode_policy.eval.lasa_bench import (
+        EVAL_HORIZON,
+        EVAL_SAMPLES,
+        _duration,
+        evaluate_lasa,
+    )
+    from stablenode_policy.eval.lyapunov_figures import critical_points
+
+    wall0 = time.perf_counter()
+    shape = load_shape(shape_name)
+    o_d, R_d, obs_d = default_region(shape.normalized())
+    o, R = outer if outer is not None else (o_d, R_d)
+    obs = list(obstacles) if obstacles is not None else obs_d
+    region: Region = (tuple(o), float(R), [(tuple(c), float(r)) for c, r in obs])
+    trained = train_region(shape, region, steps, points, lr, seed, level, width, progress)
+    repro_n, dtw, fd = evaluate_lasa(trained)
+    model = trained.model
+    V = model.dynamics.lyapunov
+    horizon = EVAL_HORIZON * _duration(shape)
+    check = random_starts_check(model, starts, horizon, EVAL_SAMPLES, seed)
+    # Critical points: from a grid over the region (Fig. 3b marks one behind the obstacle).
+    xs = np.linspace(-1, 1, 15) * R
+    grid = np.asarray(o) + np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    grid = grid[V.contains(torch.as_tensor(grid, dtype=torch.float32)).numpy()]
+    critical = critical_points(V, grid, keep=V.contains)
+    repro_inside = V.contains(torch.as_tensor(repro_n.reshape(-1, 2), dtype=torch.float32))
+
+    out = Path(out)
+    png = _figure(trained, repro_n, check["paths"], critical, out / f"{shape_name}.png")
+    record = {
+        "shape": shape_name,
+        "region": {
+            "units": "normalized",
+            "outer_center": list(region[0]),
+            "outer_radius": region[1],
+            "obstacles": [{"center": list(c), "radius": r} for c, r in region[2]],
+            "boundary_value_of_V": V.level,
+            "width": width,
+            "level_of_E": 1.0 / (LASA_DYNAMICS["s"] * LASA_DYNAMICS["alpha"]),
+            "invariance_guaranteed": V.guarantees_invariance(
+                LASA_DYNAMICS["alpha"], LASA_DYNAMICS["s"]
+            ),
+        },
+        "dtw_mm": dtw,
+        "frechet_mm": fd,
+        "median_dtw_mm": float(np.median(dtw)),
+        "median_frechet_mm": float(np.median(fd)),
+        "reproductions_inside": bool(repro_inside.all()),
+        "random_starts": check["record"],
+        "critical_points": [p.to_json() for p in critical],
+        "train_seconds": round(trained.train_seconds, 3),
+        "wall_seconds": round(time.perf_counter() - wall0, 3),
+        "final_loss": trained.losses[-1] if trained.losses else None,
+        "settings": trained.settings,
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    path = out / f"{shape_name}.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+    return path, png, record
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--shape", default="Angle", help="LASA shape name (default: Angle)")
+    p.add_argument("--steps", type=int, default=300, help="training steps (default: 300)")
+    p.add_argument("--points", type=int, default=100, help="training samples per demo")
+    p.add_argument("--lr", type=float, default=5e-3, help="Adam learning rate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--outer", default=None, help="outer disk X,Y,R in normalized units (default: automatic)"
+    )
+    p.add_argument(
+        "--obstacle",
+        action="append",
+        default=None,
+        help="obstacle disk X,Y,R in normalized units (write --obstacle=-0.5,0.2,0.1 when X is "
+        "negative); repeat for several (default: one, placed beside the demos)",
+    )
+    p.add_argument("--level", type=float, default=1e3, help="V on the walls (default: 1000)")
+    p.add_argument(
+        "--width", type=float, default=1.0, help="wall layer width per unit of V0 (default: 1)"
+    )
+    p.add_argument("--starts", type=int, default=1000, help="random starts in the region")
+    p.add_argument("--out", default="eval/results/lasa_region", help="folder for JSON and PNG")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.steps < 0:
+        raise ValueError(f"--steps must be >= 0, got {args.steps}")
+    if not 2 <= args.points <= 1000:
+        raise ValueError(f"--points must be in [2, 1000], got {args.points}")
+    if args.starts < 1:
+        raise ValueError(f"--starts must be >= 1, got {args.starts}")
+    outer = None if args.outer is None else _parse_disk(args.outer, "--outer")
+    obstacles = None
+    if args.obstacle is not None:
+        obstacles = [_parse_disk(text, "--obstacle") for text in args.obstacle]
+    torch.set_num_threads(1)
+    path, png, r = run_region(
+        args.shape,
+        args.out,
+        args.steps,
+        args.points,
+        args.lr,
+        args.seed,
+        outer,
+        obstacles,
+        args.level,
+        args.width,
+        args.starts,
+        progress=not args.no_progress,
+    )
+    c, w = r["random_starts"]["constrained"], r["random_starts"]["without_walls"]
+    print(
+        f"lasa-region {args.shape}: trained {args.steps} steps in {r['train_seconds']:.1f} s; "
+        f"median DTWD {r['median_dtw_mm']:.1f} mm, median FD {r['median_frechet_mm']:.2f} mm; "
+        f"{args.starts} random starts: {c['stayed_inside_fraction']:.3f} stayed inside "
+        f"(without the walls: {w['stayed_inside_fraction']:.3f}), "
+        f"{c['within_0.05_of_attractor_fraction']:.3f} ended within 0.05 of the attractor; "
+        f"{len(r['critical_points'])} critical point(s); {path}, {png}"
+    )
+    return 0
