@@ -221,6 +221,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=120, help="demos per step (N_B)")
     p.add_argument("--samples", type=int, default=25, help="points per trajectory (N_S)")
     p.add_argument("--k", type=float, default=15.0, help="initial-point weight of eq. (10)")
+    p.add_argument(
+        "--k-end",
+        type=float,
+        default=0.0,
+        help="weight of an end-point term |z(t_N) - z_d(t_N)|^2 (not in the paper; default 0)",
+    )
     p.add_argument("--eps", type=float, default=1e-4)
     p.add_argument("--s", type=float, default=10.0)
     p.add_argument("--alpha", type=float, default=1.0)
@@ -253,13 +259,20 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"--{name} must be a positive number, got {value}")
-    if not (math.isfinite(args.k) and args.k >= 0):
-        raise ValueError(f"--k must be >= 0, got {args.k}")
+    for name in ("k", "k_end"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
     _positive_int("--batch-size", args.batch_size)
     if args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
     config = TrainConfig(
-        steps=args.steps, lr=args.lr, batch_size=args.batch_size, k=args.k, seed=args.seed
+        steps=args.steps,
+        lr=args.lr,
+        batch_size=args.batch_size,
+        k=args.k,
+        k_end=args.k_end,
+        seed=args.seed,
     )
     overrides = {
         "gripper": args.gripper,

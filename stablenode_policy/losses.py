@@ -97,6 +97,7 @@ def trajectory_loss(
     k: float = 0.0,
     z0: Tensor | None = None,
     demo_mask: Tensor | None = None,
+    k_end: float = 0.0,
 ) -> Tensor:
     r"""Eq. (10), averaged over the batch: :math:`L_H[z, z^d] + k |z(t_0) - z^d(t_0)|^2`.
 
@@ -106,10 +107,20 @@ def trajectory_loss(
         k: weight of the initial-point term (0 for LASA, where :math:`z(t_0)` is given).
         z0: the generated initial point, ``(B, d)``; defaults to ``z[:, 0]``.
         demo_mask: optional bool ``(B, M)`` for padded demos.
+        k_end: weight of an end-point term :math:`k_e |z(t_N) - z^d(t_N)|^2` (not in the
+            paper; 0 leaves eq. (10) as it is): the generated trajectory's last sample against
+            the demo's last valid one.
     """
     loss = average_hausdorff(z, z_demo, target_mask=demo_mask)
     if k:
         loss = loss + k * initial_point_loss(z[:, 0] if z0 is None else z0, z_demo[:, 0])
+    if k_end:
+        if demo_mask is None:
+            end = z_demo[:, -1]
+        else:
+            last = demo_mask.long().sum(1).clamp(min=1) - 1
+            end = z_demo[torch.arange(z_demo.shape[0]), last]
+        loss = loss + k_end * initial_point_loss(z[:, -1], end)
     return loss.mean()
 
 

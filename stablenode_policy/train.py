@@ -34,6 +34,8 @@ class TrainConfig:
         lr: Adam learning rate.
         batch_size: demos per step (``N_B``); ``None`` uses all of them every step.
         k: weight of the initial-point term of eq. (10).
+        k_end: weight of an end-point term (not in the paper; see
+            :func:`~stablenode_policy.losses.trajectory_loss`).
         grad_clip: clip the global gradient norm to this value; ``None`` disables.
         seed: seed of the batch sampler.
         loss: ``"ahd"`` (eq. 8, time-invariant) or ``"mse"`` (time-aligned: the demos must
@@ -44,6 +46,7 @@ class TrainConfig:
     lr: float = 1e-3
     batch_size: int | None = None
     k: float = 0.0
+    k_end: float = 0.0
     grad_clip: float | None = 10.0
     seed: int = 0
     loss: str = "ahd"
@@ -57,8 +60,10 @@ class TrainConfig:
             isinstance(self.batch_size, int) and self.batch_size >= 1
         ):
             raise ValueError(f"batch_size must be None or an int >= 1, got {self.batch_size!r}")
-        if not (isinstance(self.k, (int, float)) and self.k >= 0):
-            raise ValueError(f"k must be >= 0, got {self.k!r}")
+        for name in ("k", "k_end"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value >= 0):
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be None or > 0, got {self.grad_clip!r}")
         if self.loss not in LOSSES:
@@ -136,7 +141,7 @@ def fit(
             if config.k:
                 loss = loss + config.k * initial_point_loss(z[:, 0], demos[idx, 0]).mean()
         else:
-            loss = trajectory_loss(z, demos[idx], k=config.k, demo_mask=mask)
+            loss = trajectory_loss(z, demos[idx], k=config.k, demo_mask=mask, k_end=config.k_end)
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"loss became {loss.item()} at step {step}")
         opt.zero_grad(set_to_none=True)

@@ -117,3 +117,16 @@ def test_mse_trajectory_loss_is_the_time_aligned_mean_squared_error():
     np.testing.assert_allclose(masked, ((a - b)[:, :4] ** 2).sum(-1).mean(), rtol=1e-12)
     with pytest.raises(ValueError, match="same shape"):
         mse_trajectory_loss(torch.zeros(1, 5, 2), torch.zeros(1, 6, 2))
+
+
+def test_end_point_term_uses_each_demos_last_valid_sample():
+    torch.manual_seed(0)
+    z, demo = torch.randn(3, 5, 2), torch.randn(3, 4, 2)
+    mask = torch.ones(3, 4, dtype=torch.bool)
+    mask[1, 2:] = False  # demo 1 has two valid samples
+    base = trajectory_loss(z, demo, demo_mask=mask)
+    ends = torch.stack([demo[0, -1], demo[1, 1], demo[2, -1]])
+    expected = base + 2.0 * ((z[:, -1] - ends) ** 2).sum(-1).mean()
+    torch.testing.assert_close(trajectory_loss(z, demo, demo_mask=mask, k_end=2.0), expected)
+    unmasked = trajectory_loss(z, demo) + 2.0 * ((z[:, -1] - demo[:, -1]) ** 2).sum(-1).mean()
+    torch.testing.assert_close(trajectory_loss(z, demo, k_end=2.0), unmasked)
