@@ -29,7 +29,7 @@ $(STAMP): pyproject.toml Makefile
 DATA := datasets/lift_scripted.hdf5
 RUN := runs/lift120
 RESULTS := eval/results/lift120
-TRAIN_FLAGS := --steps 2000 --lr 3e-3 --batch-size 40 --k-end 15 --checkpoint-every 50
+TRAIN_FLAGS := --steps 1000 --lr 3e-3 --batch-size 40 --k-end 15 --checkpoint-every 50
 
 run: $(STAMP)
 	@test -f $(DATA) || $(VENV)/bin/stablenode collect --demos 120 --seed 0 --out $(DATA)

@@ -324,11 +324,17 @@ def evaluate(
         sum(scene.y_range) / 2,
         GRASP_HEIGHT,
     )
-    spec = {
+    learned = policy == "checkpoint"
+    spec = {  # what decides a trial's outcome; the baselines' do not name the checkpoint
         "policy": policy,
-        "checkpoint": None if checkpoint is None else str(checkpoint),
-        "gripper": gripper,
-        "lift_config": lift_config,
+        "checkpoint": str(checkpoint) if learned else None,
+        "gripper": gripper if learned else None,
+        "lift_config": {
+            **lift_config,
+            "x_range": list(scene.x_range),
+            "y_range": list(scene.y_range),
+            "horizon": scene.horizon,
+        },
         "centre": centre,
         "seed": seed,
     }
