@@ -6,6 +6,11 @@ convex ICNN Lyapunov function at the attractor, the average Hausdorff loss, dopr
 state and a downsampled copy of the demos; reproductions are scored against the full
 1000-sample demos in millimetres. Training and scoring are those of ``stablenode lasa``
 (:func:`stablenode_policy.eval.lasa_bench.train_lasa`), so the two commands agree.
+
+Besides the figure and the JSON record, the trained model is saved as ``OUT/model.pt``, a
+checkpoint of kind ``"lasa"`` (:func:`stablenode_policy.lasa_model.build_lasa_model` restores
+it), for ``stablenode verify``. Its ``latent_range`` is the per-dimension range of the training
+demos, which for LASA's identity maps is the range of latent states seen in training.
 """
 
 from __future__ import annotations
@@ -26,14 +31,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", type=int, default=100, help="samples per demo used in training")
     p.add_argument("--lr", type=float, default=5e-3, help="Adam learning rate")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/demo", help="output folder for the figure and JSON")
+    p.add_argument(
+        "--out", default="runs/demo", help="output folder for the figure, JSON and model.pt"
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    from stablenode_policy.datasets.lasa import load_shape
+    from stablenode_policy.checkpoint import code_revision, save_checkpoint
+    from stablenode_policy.datasets.lasa import downsample, load_shape
     from stablenode_policy.eval.figures import plot_vector_fields
     from stablenode_policy.eval.lasa_bench import evaluate_lasa, train_lasa
+    from stablenode_policy.lasa_model import LasaModelConfig
 
     if args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
@@ -73,9 +82,40 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
     }
     (out / f"{args.shape}.json").write_text(json.dumps(record, indent=2))
+    train_pos, _ = downsample(demos_n, shape.times - shape.times[:, :1], args.points)
+    checkpoint = save_checkpoint(
+        out / "model.pt",
+        "lasa",
+        model_config=LasaModelConfig(
+            alpha=dyn.alpha,
+            eps=dyn.eps,
+            s=dyn.s,
+            rtol=trained.model.solver.rtol,
+            atol=trained.model.solver.atol,
+        ).to_dict(),
+        state_dict=trained.model.state_dict(),
+        latent_range={
+            "low": train_pos.reshape(-1, 2).min(0).tolist(),
+            "high": train_pos.reshape(-1, 2).max(0).tolist(),
+        },
+        shape=args.shape,
+        # Mean demo duration (ODE time units): how long a reproduction takes.
+        duration=float((shape.times[:, -1] - shape.times[:, 0]).mean()),
+        normalization={
+            "scale": shape.normalization.scale,
+            "offset": shape.normalization.offset.tolist(),
+        },
+        steps=args.steps,
+        points=args.points,
+        lr=args.lr,
+        seed=args.seed,
+        losses=losses,
+        train_seconds=trained.train_seconds,
+        revision=code_revision(),
+    )
     print(
         f"{args.shape}: trained {args.steps} steps in {trained.train_seconds:.1f} s; median DTWD "
         f"{record['median_dtw_mm']:.1f} mm, median FD {record['median_frechet_mm']:.2f} mm; "
-        f"figure {fig}"
+        f"figure {fig}; checkpoint {checkpoint}"
     )
     return 0

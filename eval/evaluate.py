@@ -209,8 +209,14 @@ def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> N
     torch.set_num_threads(1)
     faults = _parse_faults()
     env, policy = None, None
+    parent = os.getppid()
     while True:
-        task = tasks.get()
+        try:
+            task = tasks.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:  # the run was killed: do not linger as an orphan
+                break
+            continue
         if task is None:
             break
         trial, seed = task

@@ -37,6 +37,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "stablenode_policy.eval.evaluate",
         "headless Lift success-rate evaluation of a policy over many trials",
     ),
+    "verify": (
+        "stablenode_policy.eval.verify",
+        "check a trained model's stability certificate (Theorem 1) on sampled starts",
+    ),
 }
 
 

@@ -100,8 +100,13 @@ def test_a_killed_evaluation_resumes_without_duplicates(tmp_path):
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and len(load_records(log)) < 2:
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
+    import psutil
+
+    workers = psutil.Process(proc.pid).children(recursive=True)
+    os.kill(proc.pid, signal.SIGKILL)  # the main process only: its workers must not linger
     proc.wait()
+    _, alive = psutil.wait_procs(workers, timeout=30)
+    assert not alive, f"workers outlived the killed run: {alive}"
     done = len(load_records(log))
     assert 2 <= done < 5, "the run should have been killed part-way"
     assert subprocess.run(argv, stderr=subprocess.DEVNULL).returncode == 0
