@@ -94,8 +94,9 @@ def load_demos(
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        DemoFileError: The file is not HDF5, lacks a group or key, holds a frame of the wrong
-            size, an empty demo or a non-finite value; the message names file, demo and key.
+        DemoFileError: The file is not HDF5 or is truncated, lacks a group or key, holds a
+            frame of the wrong size, an empty demo or a non-finite value; the message names
+            file, demo and key.
     """
     import h5py
 
@@ -107,7 +108,11 @@ def load_demos(
     if max_demos is not None and (isinstance(max_demos, bool) or max_demos < 1):
         raise ValueError(f"max_demos must be a positive int or None, got {max_demos!r}")
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DemoFileError(f"{path}: cannot be read as HDF5 (truncated or damaged): {e}") from None
+    with f:
         if "data" not in f or not isinstance(f["data"], h5py.Group):
             raise DemoFileError(f"{path}: no 'data' group; not a robomimic dataset")
         data = f["data"]

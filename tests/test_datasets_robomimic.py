@@ -313,3 +313,18 @@ def test_real_copy_with_a_key_removed(collected, tmp_path):
         del f["data/demo_1/obs/robot0_eef_pos"]
     with pytest.raises(DemoFileError, match=r"broken\.hdf5: data/demo_1/obs/robot0_eef_pos"):
         load_demos(path)
+
+
+def test_truncated_file_and_too_short_demos_are_clear_errors(tmp_path, capsys):
+    path = write_tiny(tmp_path / "tiny.hdf5", steps=(3, 2))
+    truncated = tmp_path / "truncated.hdf5"
+    truncated.write_bytes(path.read_bytes()[:3000])
+    with pytest.raises(DemoFileError, match="truncated.hdf5"):
+        load_demos(truncated)
+    argv = ["train", "--dataset", str(truncated), "--demos", "1", "--out", str(tmp_path / "r")]
+    assert cli_main([*argv, "--no-progress"]) == 2
+    assert "truncated.hdf5" in capsys.readouterr().err
+    one = write_tiny(tmp_path / "one.hdf5", steps=(1,))
+    argv = ["train", "--dataset", str(one), "--demos", "1", "--out", str(tmp_path / "r")]
+    assert cli_main([*argv, "--no-progress"]) == 2
+    assert ">= 2 steps" in capsys.readouterr().err
