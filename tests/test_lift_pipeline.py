@@ -157,3 +157,16 @@ def test_a_killed_collect_leaves_the_previous_dataset(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert path.read_bytes() == b"the previous dataset"
+
+
+def test_the_same_seed_collects_the_same_demos(tmp_path):
+    import h5py
+    import numpy as np
+
+    paths = [tmp_path / f"run{i}.hdf5" for i in range(2)]
+    for path in paths:
+        argv = ["collect", "--demos", "1", "--seed", "3", "--out", str(path), "--no-progress"]
+        assert cli_main(argv) == 0
+    with h5py.File(paths[0], "r") as a, h5py.File(paths[1], "r") as b:
+        for key in ("actions", "states", "obs/agentview_image", "obs/robot0_eef_pos"):
+            np.testing.assert_array_equal(a[f"data/demo_0/{key}"][()], b[f"data/demo_0/{key}"][()])
