@@ -169,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     subject = load_subject(args.checkpoint, grid=args.grid)
     out = Path(args.out) if args.out is not None else Path(args.checkpoint).resolve().parent
-    report, detail = _verify(
+    report, detail = verify(
         subject.model,
         subject.latent_low,
         subject.latent_high,
@@ -182,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
         atol=args.atol,
         critical_tol=args.critical_tol,
         progress=not args.no_progress,
+        details=True,
     )
     report = {
         "checkpoint": str(args.checkpoint),
@@ -406,6 +407,18 @@ def check_decrease(model: StableNODE, x: Tensor, batch: int = 4096) -> dict[str,
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
+def _check_args(samples: int, box: float, horizon: float | None, rtol: float, atol: float) -> None:
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise ValueError(f"--samples must be an int >= 1, got {samples!r}")
+    if not (isinstance(box, (int, float)) and math.isfinite(box) and box > 0):
+        raise ValueError(f"--box must be a finite number > 0, got {box!r}")
+    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
+    for name, v in (("--rtol", rtol), ("--atol", atol)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+
 def verify(
     model: StableNODE,
     latent_low: np.ndarray,
@@ -422,7 +435,8 @@ def verify(
     rise_tol: float = RISE_TOL,
     decrease_tol: float = DECREASE_TOL,
     progress: bool = False,
-) -> dict[str, Any]:
+    details: bool = False,
+) -> dict[str, Any] | tuple[dict[str, Any], dict[str, Any]]:
     """Check Theorem 1 on a trained model (see the module docstring); the report as a dict.
 
     Arguments:
@@ -440,58 +454,12 @@ def verify(
             ``max(that value, level)``.
         decrease_tol: relative tolerance of the pointwise check.
         progress: show a progress bar (stderr).
+        details: also return the per-start arrays the figure is drawn from.
 
     Returns:
         The report: counts, fractions, extremes, settings, ``pass``, ``violations`` and the
-        one-line ``verdict``.
+        one-line ``verdict``; with ``details``, ``(report, arrays)``.
     """
-    return _verify(
-        model,
-        latent_low,
-        latent_high,
-        grid=grid,
-        samples=samples,
-        box=box,
-        horizon=horizon,
-        seed=seed,
-        rtol=rtol,
-        atol=atol,
-        critical_tol=critical_tol,
-        rise_tol=rise_tol,
-        decrease_tol=decrease_tol,
-        progress=progress,
-    )[0]
-
-
-def _check_args(samples: int, box: float, horizon: float | None, rtol: float, atol: float) -> None:
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise ValueError(f"--samples must be an int >= 1, got {samples!r}")
-    if not (isinstance(box, (int, float)) and math.isfinite(box) and box > 0):
-        raise ValueError(f"--box must be a finite number > 0, got {box!r}")
-    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
-    for name, v in (("--rtol", rtol), ("--atol", atol)):
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-
-
-def _verify(
-    model: StableNODE,
-    latent_low: np.ndarray,
-    latent_high: np.ndarray,
-    grid: np.ndarray | None = None,
-    *,
-    samples: int = 10_000,
-    box: float = 10.0,
-    horizon: float | None = None,
-    seed: int = 0,
-    rtol: float = 1e-4,
-    atol: float = 1e-5,
-    critical_tol: float = 1e-3,
-    rise_tol: float = RISE_TOL,
-    decrease_tol: float = DECREASE_TOL,
-    progress: bool = False,
-) -> tuple[dict[str, Any], dict[str, Any]]:
     _check_args(samples, box, horizon, rtol, atol)
     wall0 = time.perf_counter()
     d = model.dim
@@ -664,6 +632,8 @@ def _verify(
         "evaluations": r.evaluations,
         "wall_seconds": round(time.perf_counter() - wall0, 2),
     }
+    if not details:
+        return report
     detail = {"x_box": x_box, "x_grid": x_grid.float(), "result": r, "model": work, "check": check}
     return report, detail
 
