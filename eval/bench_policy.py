@@ -47,18 +47,6 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
     policy.policy.plan(images)
     batch_s = time.perf_counter() - t0
 
-    class Zero:
-        last_plan = None
-
-        def __init__(self, steps: int) -> None:
-            self.steps = steps
-
-        def reset(self, obs: dict) -> None:
-            pass
-
-        def __call__(self, obs: dict) -> np.ndarray:
-            return np.zeros(7, dtype=np.float32)
-
     policy_s, bare_s, successes = 0.0, 0.0, 0
     for i in range(trials):
         t0 = time.perf_counter()
@@ -66,17 +54,15 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
         policy_s += time.perf_counter() - t0
         successes += record["success"]
         # The same episode (seed) for the same number of steps at zero policy cost.
-        zero_env_steps = record["steps"]
         t0 = time.perf_counter()
         env.reset(seed=i)
-        for _ in range(zero_env_steps):
+        for _ in range(record["steps"]):
             env.step(np.zeros(7))
         bare_s += time.perf_counter() - t0
     env.close()
     return {
         "plan_latency_ms": 1000 * float(np.median(latencies)),
         "batch_1000_s": batch_s,
-        "batch_per_image_ms": batch_s,  # 1000 images: seconds equal ms per image
         "trials": trials,
         "successes": successes,
         "policy_trials_per_s": trials / policy_s,
@@ -95,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"planning latency, 1 image, 1 thread:   {r['plan_latency_ms']:.2f} ms (target < 10)")
     print(
         f"batched planning, 1000 images:          {r['batch_1000_s']:.2f} s "
-        f"({r['batch_per_image_ms']:.2f} ms per image)"
+        f"({r['batch_1000_s']:.2f} ms per image)"
     )
     print(
         f"evaluation, {r['trials']} trials ({r['successes']} lifted): "
