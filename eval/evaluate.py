@@ -94,16 +94,7 @@ class _Learned:
     def __init__(self, checkpoint: str, gripper: str | None) -> None:
         from stablenode_policy.policy import StableNODEPolicy
 
-        self.policy = StableNODEPolicy.load(checkpoint)
-        if gripper is not None and gripper != self.policy.tracker.mode:
-            from stablenode_policy.envs.tracker import WaypointTracker
-
-            if gripper == "learned":
-                raise ValueError("--gripper learned needs a model trained with --gripper learned")
-            self.policy.tracker = WaypointTracker(gripper, self.policy.tracker.config)
-            self.policy.config = type(self.policy.config).from_dict(
-                {**self.policy.config.to_dict(), "gripper": gripper}
-            )
+        self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper)
 
     @property
     def last_plan(self) -> np.ndarray | None:

@@ -51,6 +51,8 @@ class StableNODEPolicy:
         plan_steps: Waypoints per plan; default ``PLAN_HORIZON`` times the demos' mean length.
         tracker_config: Gains of the tracker
             (:class:`~stablenode_policy.envs.TrackerConfig`); default its defaults.
+        gripper: ``"privileged"`` runs a ``"learned"`` model with the privileged grasp rule;
+            default: the model's own mode.
     """
 
     def __init__(
@@ -60,6 +62,7 @@ class StableNODEPolicy:
         norm: OutputNormalization,
         plan_steps: int | None = None,
         tracker_config: Any = None,
+        gripper: str | None = None,
     ) -> None:
         from .envs.tracker import WaypointTracker
 
@@ -70,14 +73,20 @@ class StableNODEPolicy:
         if isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1:
             raise ValueError(f"plan_steps must be a positive int, got {plan_steps!r}")
         self.plan_steps = plan_steps
-        self.tracker = WaypointTracker(config.gripper, tracker_config)
+        if gripper == "learned" and config.gripper != "learned":
+            raise ValueError("gripper='learned' needs a model trained with --gripper learned")
+        self.tracker = WaypointTracker(gripper or config.gripper, tracker_config)
         self.image_size = model.encoder.image_size
         self._planned = False
         self.last_plan: np.ndarray | None = None
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike[str], plan_steps: int | None = None, tracker_config: Any = None
+        cls,
+        path: str | os.PathLike[str],
+        plan_steps: int | None = None,
+        tracker_config: Any = None,
+        gripper: str | None = None,
     ) -> StableNODEPolicy:
         """Restores a policy from a ``stablenode train`` checkpoint.
 
@@ -98,7 +107,7 @@ class StableNODEPolicy:
             model.load_state_dict(ckpt["state_dict"])
         except RuntimeError as e:
             raise CheckpointError(f"{path}: weights do not fit the model: {e}") from None
-        return cls(model, config, norm, plan_steps, tracker_config)
+        return cls(model, config, norm, plan_steps, tracker_config, gripper)
 
     @property
     def times(self) -> torch.Tensor:
@@ -160,7 +169,7 @@ class StableNODEPolicy:
                 )
             plan = self.plan(obs["agentview_image"], full=True)[0]
             gripper = None
-            if self.config.gripper == "learned":
+            if self.tracker.mode == "learned":
                 gripper = np.where(plan[:, 6] > 0, 1.0, -1.0)
             self.tracker.reset(plan[:, :3], gripper)
             self.last_plan, self._planned = plan, True
