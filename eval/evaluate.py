@@ -48,6 +48,7 @@ __all__ = [
 ]
 
 POLICIES = ("checkpoint", "blind", "expert")
+BACKENDS = ("processes", "ray")
 #: Trials whose planned and executed paths are stored in their records (for the figure).
 PATH_TRIALS = 4
 # Test hook: "raise:3,kill:5" makes trial 3 raise and the worker running trial 5 exit.
@@ -194,12 +195,59 @@ def _parse_faults() -> dict[int, str]:
     return faults
 
 
-def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> None:
-    import torch
+class TrialRunner:
+    """Runs trials one after another in one simulator and one policy, built on first use.
 
-    torch.set_num_threads(1)
-    faults = _parse_faults()
-    env, policy = None, None
+    Both backends use it, the local worker processes and the Ray actors, so a trial gives
+    the same record wherever it runs. A trial that raises is recorded as failed with its
+    message, and the env is rebuilt for the next one.
+    """
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        self.spec = spec
+        self.faults = {int(k): v for k, v in spec.get("faults", {}).items()}
+        self.env: Any = None
+        self.policy: Any = None
+
+    def run(self, trial: int, seed: int) -> dict[str, Any]:
+        spec = self.spec
+        try:
+            if self.env is None:
+                self.env = _make_env(spec)
+            if self.policy is None:
+                self.policy = _make_policy(spec)
+            if self.faults.get(trial) == "kill":
+                os._exit(17)
+            if self.faults.get(trial) == "raise":
+                raise RuntimeError(f"injected fault in trial {trial}")
+            video = None
+            if trial < spec["video"]:
+                video = Path(spec["out"]) / "videos" / f"trial_{trial:04d}.mp4"
+            return run_trial(self.env, self.policy, trial, seed, trial < PATH_TRIALS, video)
+        except Exception as e:  # recorded, and the run goes on with a fresh env
+            record = _failed(trial, seed, f"{type(e).__name__}: {e}")
+            record["traceback"] = traceback.format_exc(limit=5)
+            self.close()
+            return record
+
+    def run_batch(self, batch: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
+        """Records of ``(trial, seed)`` pairs, in order (one Ray task)."""
+        return [self.run(trial, seed) for trial, seed in batch]
+
+    def close(self) -> None:
+        if self.env is not None:
+            try:
+                self.env.close()
+            except Exception:
+                pass
+        self.env = None
+
+
+def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> None:
+    runner = TrialRunner(spec)
     parent = os.getppid()
     while True:
         try:
@@ -212,31 +260,8 @@ def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> N
             break
         trial, seed = task
         results.put(("start", worker_id, trial))
-        try:
-            if env is None:
-                env = _make_env(spec)
-            if policy is None:
-                policy = _make_policy(spec)
-            if faults.get(trial) == "kill":
-                os._exit(17)
-            if faults.get(trial) == "raise":
-                raise RuntimeError(f"injected fault in trial {trial}")
-            video = None
-            if trial < spec["video"]:
-                video = Path(spec["out"]) / "videos" / f"trial_{trial:04d}.mp4"
-            record = run_trial(env, policy, trial, seed, trial < PATH_TRIALS, video)
-        except Exception as e:  # recorded, and the run goes on with a fresh env
-            record = _failed(trial, seed, f"{type(e).__name__}: {e}")
-            record["traceback"] = traceback.format_exc(limit=5)
-            if env is not None:
-                try:
-                    env.close()
-                except Exception:
-                    pass
-            env = None
-        results.put(("done", worker_id, record))
-    if env is not None:
-        env.close()
+        results.put(("done", worker_id, runner.run(trial, seed)))
+    runner.close()
 
 
 def _failed(trial: int, seed: int, error: str) -> dict[str, Any]:
@@ -283,6 +308,9 @@ def evaluate(
     gripper: str | None = None,
     video: int = 0,
     progress: bool = True,
+    backend: str = "processes",
+    address: str | None = None,
+    trials_per_task: int = 8,
 ) -> list[dict[str, Any]]:
     """Runs (or resumes) one policy's trials; returns all its records, in trial order.
 
@@ -298,6 +326,11 @@ def evaluate(
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
         progress: Show a progress bar with the running success rate.
+        backend: ``"processes"`` (local worker processes) or ``"ray"`` (Ray tasks on
+            ``workers`` actors, each holding one simulator); the records are the same.
+        address: The Ray cluster to join (``"auto"``, ``"HOST:PORT"``); ``None`` starts a
+            local instance with ``workers`` CPUs on the loopback interface.
+        trials_per_task: Trials in one Ray task.
     """
     from tqdm.auto import tqdm
 
@@ -305,8 +338,18 @@ def evaluate(
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-    least_values = {"trials": 1, "workers": 1, "seed": 0, "video": 0}
-    for name, value in (("trials", trials), ("workers", workers), ("seed", seed), ("video", video)):
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if address is not None and backend != "ray":
+        raise ValueError("--address only applies to --backend ray")
+    least_values = {"trials": 1, "workers": 1, "seed": 0, "video": 0, "trials-per-task": 1}
+    for name, value in (
+        ("trials", trials),
+        ("workers", workers),
+        ("seed", seed),
+        ("video", video),
+        ("trials-per-task", trials_per_task),
+    ):
         least = least_values[name]
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"--{name} must be an int >= {least}, got {value!r}")
@@ -338,7 +381,7 @@ def evaluate(
     folder = Path(out) / policy
     folder.mkdir(parents=True, exist_ok=True)
     settings_path = folder / "run.json"
-    run_spec = {**spec, "video": video, "out": str(folder)}
+    run_spec = {**spec, "video": video, "out": str(folder), "faults": _parse_faults()}
     if settings_path.exists():
         saved = json.loads(settings_path.read_text())
         if saved != json.loads(json.dumps(spec)):
@@ -370,7 +413,11 @@ def evaluate(
                 bar.update(1)
                 bar.set_postfix(success=f"{successes / len(done):.1%}")
 
-            _run_pool(run_spec, pending, seed, min(workers, len(pending)), write)
+            n = min(workers, len(pending))
+            if backend == "ray":
+                _run_ray(run_spec, pending, seed, n, write, address, trials_per_task)
+            else:
+                _run_pool(run_spec, pending, seed, n, write)
     bar.close()
     return [done[i] for i in range(trials)]
 
@@ -428,6 +475,53 @@ def _run_pool(spec: dict[str, Any], pending: list[int], seed: int, n: int, write
             if proc.is_alive():
                 proc.terminate()
             proc.join(timeout=5)
+
+
+def _run_ray(
+    spec: dict[str, Any],
+    pending: list[int],
+    seed: int,
+    n: int,
+    write: Any,
+    address: str | None,
+    per_task: int,
+) -> None:
+    """The pending trials as Ray tasks of ``per_task`` trials on ``n`` actors, each holding one
+    simulator. An actor that dies is replaced; its task's trials are retried one per task,
+    so only the trial that kills its actor is recorded as failed (as with processes)."""
+    from stablenode_policy.eval.cluster import ray_session
+
+    with ray_session(address, n) as ray:
+        from ray.exceptions import RayActorError
+
+        actor_class = ray.remote(num_cpus=1)(TrialRunner)
+        todo = [
+            [(t, seed + t) for t in pending[i : i + per_task]]
+            for i in range(0, len(pending), per_task)
+        ]
+        todo.reverse()
+        in_flight: dict[Any, tuple[Any, list[tuple[int, int]]]] = {}
+        idle = [actor_class.remote(spec) for _ in range(n)]
+        while todo or in_flight:
+            while idle and todo:
+                actor, batch = idle.pop(), todo.pop()
+                in_flight[actor.run_batch.remote(batch)] = (actor, batch)
+            (ref,), _ = ray.wait(list(in_flight), num_returns=1)
+            actor, batch = in_flight.pop(ref)
+            try:
+                records = ray.get(ref)
+            except RayActorError as e:
+                ray.kill(actor)
+                idle.append(actor_class.remote(spec))
+                if len(batch) == 1:
+                    trial, trial_seed = batch[0]
+                    write(_failed(trial, trial_seed, f"worker exited ({type(e).__name__})"))
+                else:
+                    todo.extend([pair] for pair in reversed(batch))
+                continue
+            for record in records:
+                write(record)
+            idle.append(actor)
 
 
 # ---------------------------------------------------------------- reports
@@ -547,6 +641,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", type=int, default=200, help="control steps per trial")
     p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
     p.add_argument("--out", type=Path, default=Path("eval/results/lift120"))
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="processes",
+        help="local worker processes, or Ray tasks (pip install 'stablenode-policy[ray]')",
+    )
+    p.add_argument(
+        "--address",
+        help="with --backend ray: the cluster to join (auto, HOST:PORT); default: start a "
+        "local instance with --workers CPUs",
+    )
+    p.add_argument("--trials-per-task", type=int, default=8, help="with --backend ray")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -586,6 +692,9 @@ def run(args: argparse.Namespace) -> int:
             gripper=args.gripper,
             video=args.video,
             progress=not args.no_progress,
+            backend=args.backend,
+            address=args.address,
+            trials_per_task=args.trials_per_task,
         )
     rows = summarize(args.out, policies, args.trials)
     print((args.out / "summary.md").read_text(), end="")

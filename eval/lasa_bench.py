@@ -19,13 +19,17 @@ demos. Settings:
   module's RK4 integrator matches (tests check it).
 
 Reproductions run for twice the mean demo duration, with 1000 samples. One JSON record per
-(shape, method) under ``OUT/METHOD/SHAPE.json``; a pair with a record is skipped on re-run.
+(shape, method, seed) under ``OUT/METHOD/SHAPE.seedS.json``; one with a record is skipped on
+re-run. ``--backend ray`` runs one Ray task per (shape, method, seed), each on one torch
+thread like the local loop, so the records are the same; ``--seeds N`` adds the mean and
+spread over seeds to the summary.
 ``summary.md`` and ``boxplots.png`` summarize every record in ``OUT``.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -50,11 +54,14 @@ __all__ = [
     "parse_names",
     "run",
     "run_benchmark",
+    "run_pair",
+    "write_record",
     "summarize",
     "train_lasa",
 ]
 
 METHODS: tuple[str, ...] = ("stablenode", "dsd", "ef")
+BACKENDS: tuple[str, ...] = ("local", "ray")
 DEFAULT_STEPS: dict[str, int] = {"stablenode": 400, "dsd": 400, "ef": 600}
 DEFAULT_LR: dict[str, float] = {"stablenode": 5e-3, "dsd": 5e-3, "ef": 1e-3}
 TRAIN_HORIZON = 1.5  # generate (and train) up to this multiple of the mean demo duration
@@ -119,7 +126,7 @@ def train_lasa(
         fit_dsd,
         fit_ef,
     )
-    from stablenode_policy.train import TrainConfig, fit
+    from stablenode_policy.train import TrainConfig
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -146,10 +153,12 @@ def train_lasa(
         # Train past the demos' end: the extra points must stay at the attractor, so the loss
         # also penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
         t = torch.linspace(0.0, TRAIN_HORIZON * duration, points)
-        losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=progress)
+        losses, stopped = _fit_until_stiff(model, demos_t, t, config, progress)
         settings.update(
             points=points, alpha=1e-3, eps=1e-5, s=20.0, solver="dopri5", rtol=1e-4, atol=1e-5
         )
+        if stopped is not None:
+            settings["stopped_early"] = stopped
     elif method == "dsd":
         train_pos, _ = downsample(demos_n, times, points)
         dt = duration / (points - 1)
@@ -196,6 +205,37 @@ def train_lasa(
     return TrainedLasa(method, shape, model, reproduce, train_s, losses, settings)
 
 
+def _fit_until_stiff(
+    model: nn.Module, demos: torch.Tensor, t: torch.Tensor, config: Any, progress: bool
+) -> tuple[list[float], dict[str, Any] | None]:
+    """:func:`~stablenode_policy.train.fit` from each demo's first point. Training can make the
+    field so stiff that dopri5's step underflows (its evaluations per solve climb from hundreds
+    to thousands first). Then the model gets back the last weights whose solve succeeded and
+    training stops there; the second value says at which step and why (``None`` if it ran to
+    the end)."""
+    from stablenode_policy.train import fit
+
+    # (steps done, weights) of the last two steps: the next solve uses the last of them
+    weights = [(0, copy.deepcopy(model.state_dict()))]
+    losses: list[float] = []
+
+    def keep(step: int, loss: float) -> None:
+        losses.append(loss)
+        weights.append((step + 1, copy.deepcopy(model.state_dict())))
+        del weights[:-2]
+
+    try:
+        fit(model, demos[:, 0], demos, t, config, progress=progress, on_step=keep)
+    except AssertionError as e:  # torchdiffeq: "underflow in dt"
+        if "underflow" not in str(e) or len(weights) < 2:
+            raise
+        kept, state = weights[0]
+        model.load_state_dict(state)
+        model.eval()
+        return losses, {"failed_at_step": len(losses), "kept_step": kept, "error": str(e)}
+    return losses, None
+
+
 def evaluate_lasa(trained: TrainedLasa) -> tuple[np.ndarray, list[float], list[float]]:
     """Reproduce every demo from its initial point and score it in millimetres.
 
@@ -229,8 +269,55 @@ def parse_names(text: str, valid: Sequence[str], what: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def record_path(out: Path, shape: str, method: str) -> Path:
-    return out / method / f"{shape}.json"
+def record_path(out: Path, shape: str, method: str, seed: int) -> Path:
+    return out / method / f"{shape}.seed{seed}.json"
+
+
+def run_pair(
+    shape_name: str,
+    method: str,
+    steps: int | None = None,
+    points: int = 100,
+    seed: int = 0,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Train and score one (shape, method, seed); its record (one Ray task, or one step of
+    the local loop). It writes nothing: on a cluster the record comes back to the caller."""
+    torch.set_num_threads(1)
+    wall0 = time.perf_counter()
+    shape = load_shape(shape_name)
+    trained = train_lasa(method, shape, steps, points, seed=seed, progress=progress)
+    _, dtw, fd = evaluate_lasa(trained)
+    record = {
+        "shape": shape_name,
+        "method": method,
+        "dtw_mm": dtw,
+        "frechet_mm": fd,
+        "median_dtw_mm": float(np.median(dtw)),
+        "median_frechet_mm": float(np.median(fd)),
+        "train_seconds": round(trained.train_seconds, 3),
+        "wall_seconds": round(time.perf_counter() - wall0, 3),
+        "final_loss": trained.losses[-1] if trained.losses else None,
+        "seed": seed,
+        "settings": trained.settings,
+        "evaluation": {
+            "horizon_x_mean_duration": EVAL_HORIZON,
+            "samples": EVAL_SAMPLES,
+            "against": "full 1000-sample demos, mm",
+        },
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    return record
+
+
+def write_record(out: Path, record: dict[str, Any]) -> Path:
+    """Write ``record`` atomically to its :func:`record_path`; returns the path."""
+    path = record_path(out, record["shape"], record["method"], record["seed"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+    return path
 
 
 def run_benchmark(
@@ -239,50 +326,52 @@ def run_benchmark(
     out: str | Path,
     steps: int | None = None,
     points: int = 100,
-    seed: int = 0,
+    seeds: Sequence[int] = (0,),
     progress: bool = True,
+    backend: str = "local",
+    address: str | None = None,
+    workers: int = 2,
 ) -> list[Path]:
-    """Train and score every (shape, method) pair without a record yet; returns the records
-    written now. Records are written atomically, so an interrupted run leaves none half-done."""
+    """Train and score every (shape, method, seed) without a record yet; returns the records
+    written now. Records are written atomically, so an interrupted run leaves none half-done.
+
+    ``backend="local"`` runs them one after another in this process; ``"ray"`` runs one Ray
+    task per triple (on the cluster at ``address``, or on a local instance with ``workers``
+    CPUs). Each task trains on one torch thread, so the records are the same either way.
+    """
     from tqdm.auto import tqdm
 
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if address is not None and backend != "ray":
+        raise ValueError("--address only applies to --backend ray")
     out = Path(out)
-    pairs = [(s, m) for s in shapes for m in methods]
+    todo = [
+        (s, m, seed)
+        for seed in seeds
+        for s in shapes
+        for m in methods
+        if not record_path(out, s, m, seed).exists()
+    ]
+    bar = tqdm(total=len(todo), desc="lasa", disable=not progress, dynamic_ncols=True)
     written = []
-    bar = tqdm(pairs, desc="lasa", disable=not progress, dynamic_ncols=True)
-    for shape_name, method in bar:
-        path = record_path(out, shape_name, method)
-        bar.set_postfix(shape=shape_name, method=method)
-        if path.exists():
-            continue
-        wall0 = time.perf_counter()
-        shape = load_shape(shape_name)
-        trained = train_lasa(method, shape, steps, points, seed=seed, progress=progress)
-        _, dtw, fd = evaluate_lasa(trained)
-        record = {
-            "shape": shape_name,
-            "method": method,
-            "dtw_mm": dtw,
-            "frechet_mm": fd,
-            "median_dtw_mm": float(np.median(dtw)),
-            "median_frechet_mm": float(np.median(fd)),
-            "train_seconds": round(trained.train_seconds, 3),
-            "wall_seconds": round(time.perf_counter() - wall0, 3),
-            "final_loss": trained.losses[-1] if trained.losses else None,
-            "seed": seed,
-            "settings": trained.settings,
-            "evaluation": {
-                "horizon_x_mean_duration": EVAL_HORIZON,
-                "samples": EVAL_SAMPLES,
-                "against": "full 1000-sample demos, mm",
-            },
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(record, indent=2))
-        os.replace(tmp, path)
-        written.append(path)
+    if backend == "local":
+        for shape_name, method, seed in todo:
+            bar.set_postfix(shape=shape_name, method=method, seed=seed)
+            record = run_pair(shape_name, method, steps, points, seed, progress)
+            written.append(write_record(out, record))
+            bar.update(1)
+    else:
+        from stablenode_policy.eval.cluster import ray_session
+
+        with ray_session(address, workers) as ray:
+            task = ray.remote(num_cpus=1)(run_pair)
+            pending = [task.remote(s, m, steps, points, seed) for s, m, seed in todo]
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                written.append(write_record(out, ray.get(done[0])))
+                bar.update(1)
+    bar.close()
     return written
 
 
@@ -291,7 +380,7 @@ def load_records(out: str | Path) -> list[dict[str, Any]]:
     out = Path(out)
     records = []
     for method in METHODS:
-        for path in sorted((out / method).glob("*.json")):
+        for path in sorted((out / method).glob("*.seed*.json")):
             records.append(json.loads(path.read_text()))
     return records
 
@@ -326,6 +415,30 @@ def summarize(out: str | Path) -> tuple[Path, Path]:
             f"| {method} | {len(rs)} | {np.median(dtw):.1f} | {np.std(dtw):.1f} | "
             f"{np.median(fd):.2f} | {np.std(fd):.2f} | {train_s:.1f} |"
         )
+    seeds = sorted({r["seed"] for r in records})
+    if len(seeds) > 1:
+        lines += [
+            "",
+            f"Over {len(seeds)} seeds ({', '.join(map(str, seeds))}): the pooled median of each "
+            "seed, mean +- std over the seeds.",
+            "",
+            "| method | seeds | median DTWD | median FD |",
+            "|---|---:|---:|---:|",
+        ]
+        for method, rs in by_method.items():
+            per_seed = {}
+            for seed in seeds:
+                of_seed = [r for r in rs if r["seed"] == seed]
+                if of_seed:
+                    per_seed[seed] = [
+                        np.median(np.concatenate([r[key] for r in of_seed]))
+                        for key in ("dtw_mm", "frechet_mm")
+                    ]
+            dtw, fd = np.array(list(per_seed.values())).T
+            lines.append(
+                f"| {method} | {len(per_seed)} | {dtw.mean():.1f} +- {dtw.std():.1f} | "
+                f"{fd.mean():.2f} +- {fd.std():.2f} |"
+            )
     shapes = sorted({r["shape"] for r in records})
     lines += ["", f"Shapes: {', '.join(shapes) if shapes else '(none)'}", ""]
     md = out / "summary.md"
@@ -363,7 +476,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--points", type=int, default=100, help="training samples per demo")
     p.add_argument("--out", default="eval/results/lasa", help="folder for records and summary")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument(
+        "--seeds", type=int, default=1, help="train every pair with seeds SEED .. SEED+N-1"
+    )
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="one pair after another here, or one Ray task per (shape, method, seed) "
+        "(pip install 'stablenode-policy[ray]')",
+    )
+    p.add_argument(
+        "--address",
+        help="with --backend ray: the cluster to join (auto, HOST:PORT); default: start a "
+        "local instance with --workers CPUs",
+    )
+    p.add_argument("--workers", type=int, default=2, help="CPUs of a local Ray instance")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -374,6 +503,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
     if not 2 <= args.points <= 1000:
         raise ValueError(f"--points must be in [2, 1000], got {args.points}")
+    for name in ("seeds", "workers"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(1)
     written = run_benchmark(
         shapes,
@@ -381,11 +513,14 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         steps=args.steps,
         points=args.points,
-        seed=args.seed,
+        seeds=range(args.seed, args.seed + args.seeds),
         progress=not args.no_progress,
+        backend=args.backend,
+        address=args.address,
+        workers=args.workers,
     )
     md, png = summarize(args.out)
-    skipped = len(shapes) * len(methods) - len(written)
+    skipped = len(shapes) * len(methods) * args.seeds - len(written)
     print(f"lasa: {len(written)} pair(s) trained, {skipped} already done; {md}, {png}")
     print(md.read_text())
     return 0

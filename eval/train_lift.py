@@ -9,21 +9,33 @@ the per-dimension range of the training frames' latent initial states (``latent_
 ``--resume`` continues a stopped run from its last checkpoint exactly as if it had not stopped
 (batches are drawn per step from the seed). The cube rectangle the attractors are placed in is
 read from the dataset (``env_args["stablenode"]``), the paper's when the file does not say.
+
+``--device cuda`` trains on the GPU; checkpoints always hold CPU tensors, so a run resumes on
+either device. Launched by ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1), the command
+trains data-parallel (:func:`~stablenode_policy.train.fit`): the ``N`` processes split every
+batch, with ``gloo`` on the CPU and ``nccl`` on the GPU (rank ``r`` on ``cuda:LOCAL_RANK``),
+and only rank 0 writes the checkpoint and the TensorBoard log and prints.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import copy
 import dataclasses
 import math
+import os
 import shlex
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from stablenode_policy.train import rank_and_world
 
 __all__ = ["CHECKPOINT_NAME", "add_arguments", "dataset_rectangle", "run", "train_lift"]
 
@@ -55,6 +67,7 @@ def train_lift(
     tensorboard: bool = False,
     progress: bool = True,
     command: str = "",
+    device: str | torch.device = "cpu",
 ) -> Path:
     """Trains (or resumes) a Lift StableNODE; returns the checkpoint path.
 
@@ -70,6 +83,10 @@ def train_lift(
         tensorboard: Also log the loss to ``out/tensorboard``.
         progress: Show a progress bar.
         command: The command line, recorded in the checkpoint.
+        device: Where to train; the checkpoint holds CPU tensors whatever it is.
+
+    In an initialized ``torch.distributed`` group, call it on every rank with the same
+    arguments: all ranks train (and read the checkpoint to resume), rank 0 alone writes.
     """
     from stablenode_policy.checkpoint import code_revision, load_checkpoint, save_checkpoint
     from stablenode_policy.datasets import load_demos
@@ -83,6 +100,8 @@ def train_lift(
     )
     from stablenode_policy.train import TrainConfig, fit
 
+    rank = rank_and_world()[0]
+    device = torch.device(device)
     n_demos = _positive_int("--demos", n_demos)
     checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     train_config = train_config or TrainConfig(steps=1000, k=15.0, batch_size=120)
@@ -109,6 +128,8 @@ def train_lift(
     torch.manual_seed(train_config.seed)
     model = build_lift_model(config, norm)
     model.encoder.set_input_mean(images)
+    model.to(device)
+    images, targets, t = images.to(device), targets.to(device), t.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=train_config.lr)
     losses: list[float] = []
     start_step, elapsed = 0, 0.0
@@ -134,11 +155,14 @@ def train_lift(
         norm = OutputNormalization.from_dict(ckpt["normalization"])
         start_step, losses = int(ckpt["step"]), list(ckpt["losses"])
         elapsed = float(ckpt.get("train_seconds", 0.0))
-        if start_step >= train_config.steps:
+    # Every rank has read the checkpoint before rank 0 may replace it.
+    _barrier()
+    if start_step >= train_config.steps:
+        if rank == 0:
             print(f"{path}: already trained for {start_step} steps")
-            return path
+        return path
 
-    writer = _tensorboard_writer(out) if tensorboard else None
+    writer = _tensorboard_writer(out) if tensorboard and rank == 0 else None
     t_start = time.perf_counter()
 
     def save(step: int) -> None:
@@ -148,8 +172,8 @@ def train_lift(
             path,
             "lift",
             model_config=config.to_dict(),
-            state_dict=model.state_dict(),
-            optimizer=optimizer.state_dict(),
+            state_dict=_to_cpu(model.state_dict()),
+            optimizer=_to_cpu(optimizer.state_dict()),
             normalization=norm.to_dict(),
             train_config=dataclasses.asdict(train_config),
             step=step,
@@ -167,7 +191,7 @@ def train_lift(
         losses.append(loss)
         if writer is not None:
             writer.add_scalar("loss", loss, step)
-        if (step + 1) % checkpoint_every == 0 or step + 1 == train_config.steps:
+        if rank == 0 and ((step + 1) % checkpoint_every == 0 or step + 1 == train_config.steps):
             save(step + 1)
 
     fit(
@@ -183,9 +207,67 @@ def train_lift(
     )
     if writer is not None:
         writer.close()
-    if start_step >= train_config.steps:  # nothing ran
+    if start_step >= train_config.steps and rank == 0:  # nothing ran
         save(start_step)
+    # The last checkpoint is written before any rank returns its path.
+    _barrier()
     return path
+
+
+def _barrier() -> None:
+    if rank_and_world()[1] > 1:
+        torch.distributed.barrier()
+
+
+def _to_cpu(value: Any) -> Any:
+    """``value`` (a state dict, nested dicts and lists) with every tensor on the CPU."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, dict):
+        out = copy.copy(value)  # keeps a state dict's class and its _metadata (versions)
+        for key, item in value.items():
+            out[key] = _to_cpu(item)
+        return out
+    if isinstance(value, (list, tuple)):
+        return type(value)(_to_cpu(v) for v in value)
+    return value
+
+
+@contextlib.contextmanager
+def _process_group(device: str) -> Iterator[torch.device]:
+    """Joins the ``torchrun`` job that launched this process, if any (``WORLD_SIZE`` > 1),
+    for the duration; yields the device this process trains on."""
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "--device cuda, but torch.cuda.is_available() is False: no usable GPU, or a "
+            f"CPU-only torch build ({torch.__version__}); use --device cpu"
+        )
+    try:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    except ValueError:
+        raise ValueError(
+            f"WORLD_SIZE and LOCAL_RANK must be ints (torchrun sets them), got "
+            f"{os.environ.get('WORLD_SIZE')!r} and {os.environ.get('LOCAL_RANK')!r}"
+        ) from None
+    dist = torch.distributed
+    if world <= 1 or (dist.is_available() and dist.is_initialized()):  # one process, or joined
+        yield torch.device(device)
+        return
+    if not dist.is_available():
+        raise ValueError(f"WORLD_SIZE {world}, but this torch build has no torch.distributed")
+    if device == "cuda":
+        if local_rank >= torch.cuda.device_count():
+            raise ValueError(
+                f"LOCAL_RANK {local_rank}, but this machine has {torch.cuda.device_count()} "
+                "GPUs: run at most one process per GPU (--nproc-per-node)"
+            )
+        torch.cuda.set_device(local_rank)
+    torch.distributed.init_process_group("nccl" if device == "cuda" else "gloo")
+    try:
+        yield torch.device("cuda", local_rank) if device == "cuda" else torch.device("cpu")
+    finally:
+        torch.distributed.destroy_process_group()
 
 
 def _jsonable(value: Any) -> Any:
@@ -243,6 +325,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flow-hidden", type=int, nargs="+", help="coupling widths (default 64 64)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument(
+        "--device",
+        choices=("cpu", "cuda"),
+        default="cpu",
+        help="where to train; under torchrun with cuda, each process uses cuda:LOCAL_RANK",
+    )
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     p.add_argument("--force", action="store_true", help="start over, replacing OUT/model.pt")
@@ -295,19 +383,23 @@ def run(args: argparse.Namespace) -> int:
             if min(widths) < 1:
                 raise ValueError(f"--{flag.replace('_', '-')} widths must be >= 1, got {widths}")
             overrides[field] = tuple(widths)
-    path = train_lift(
-        args.dataset,
-        args.out,
-        args.demos,
-        overrides,
-        config,
-        resume=args.resume,
-        force=args.force,
-        checkpoint_every=args.checkpoint_every,
-        tensorboard=args.tensorboard,
-        progress=not args.no_progress,
-        command=shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
-    )
+    with _process_group(args.device) as device:
+        path = train_lift(
+            args.dataset,
+            args.out,
+            args.demos,
+            overrides,
+            config,
+            resume=args.resume,
+            force=args.force,
+            checkpoint_every=args.checkpoint_every,
+            tensorboard=args.tensorboard,
+            progress=not args.no_progress,
+            command=shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
+            device=device,
+        )
+        if rank_and_world()[0] != 0:
+            return 0
     from stablenode_policy.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(path, kind="lift")

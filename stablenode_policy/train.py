@@ -5,6 +5,10 @@ demonstrated trajectory plus ``k`` times the squared initial-point error (``k = 
 where the initial point is given exactly by the identity input map). ``loss="mse"`` swaps the
 Hausdorff term for the time-aligned mean squared error, which the Deep Stable Dynamics baseline
 trains with.
+
+Under ``torchrun`` (an initialized ``torch.distributed`` process group of ``W > 1`` ranks) the
+same loop trains data-parallel: every rank draws the same batch and trains on its share of it,
+and the steps equal those of one process up to float round-off.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from tqdm.auto import tqdm
 from .losses import initial_point_loss, mse_trajectory_loss, trajectory_loss
 from .model import StableNODE
 
-__all__ = ["TrainConfig", "fit", "LOSSES"]
+__all__ = ["TrainConfig", "fit", "LOSSES", "rank_and_world"]
 
 LOSSES = ("ahd", "mse")
 
@@ -105,6 +109,12 @@ def fit(
     ``(config.seed, step)``, so a run resumed at any step continues exactly as the
     uninterrupted run would.
 
+    In a ``torch.distributed`` process group of ``W > 1`` ranks (call ``fit`` on every rank,
+    with the same model, data and config), each rank draws the same batch and augmentation,
+    runs the model (wrapped in ``DistributedDataParallel``) on its shard ``idx[rank::W]`` and
+    gets the gradient of the full-batch loss; ``on_step`` and the returned losses see the
+    full-batch loss on every rank, and only rank 0 shows the progress bar.
+
     Returns:
         The loss of every step run.
     """
@@ -119,13 +129,20 @@ def fit(
     batch = n if config.batch_size is None else min(config.batch_size, n)
     if isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0:
         raise ValueError(f"start_step must be an int >= 0, got {start_step!r}")
+    rank, world = rank_and_world()
+    if world > 1 and world > batch:
+        raise ValueError(
+            f"{world} processes cannot share batches of {batch} demos: every process needs at "
+            f"least one; use a batch size >= {world} or at most {batch} processes"
+        )
+    net = model if world == 1 else _data_parallel(model)
     opt = optimizer or torch.optim.Adam(model.parameters(), lr=config.lr)
     losses: list[float] = []
     model.train()
     bar = tqdm(
         range(start_step, config.steps),
         desc="train",
-        disable=not progress,
+        disable=not progress or rank != 0,
         dynamic_ncols=True,
         initial=start_step,
         total=config.steps,
@@ -134,7 +151,11 @@ def fit(
         gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step)
         idx = torch.randperm(n, generator=gen)[:batch] if batch < n else torch.arange(n)
         y = inputs[idx] if augment is None else augment(inputs[idx], gen)
-        z = model(y, t)
+        if world > 1:
+            # The whole batch is drawn and augmented on every rank, so the random draws are
+            # those of one process; each rank then trains on its share.
+            idx, y = idx[rank::world], y[rank::world]
+        z = net(y, t)
         mask = None if demo_mask is None else demo_mask[idx]
         if config.loss == "mse":
             loss = mse_trajectory_loss(z, demos[idx], demo_mask=mask)
@@ -142,16 +163,46 @@ def fit(
                 loss = loss + config.k * initial_point_loss(z[:, 0], demos[idx, 0]).mean()
         else:
             loss = trajectory_loss(z, demos[idx], k=config.k, demo_mask=mask, k_end=config.k_end)
-        if not math.isfinite(loss.item()):
-            raise FloatingPointError(f"loss became {loss.item()} at step {step}")
+        if world == 1:
+            objective, value = loss, loss.item()
+        else:
+            # Both losses are means over demos, so the full-batch loss is the sum over ranks of
+            # share_r * (shard mean)_r with share_r = len(shard_r) / batch. DDP averages the
+            # ranks' gradients, (1/W) sum_r grad(W share_r mean_r) = sum_r share_r grad(mean_r):
+            # exactly the full-batch gradient, for any split (batch % W != 0 included).
+            share = len(idx) / batch
+            total = loss.detach() * share
+            torch.distributed.all_reduce(total, op=torch.distributed.ReduceOp.SUM)
+            objective, value = loss * (world * share), total.item()
+        if not math.isfinite(value):  # the same value on every rank: all stop together
+            raise FloatingPointError(f"loss became {value} at step {step}")
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        objective.backward()
         if config.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         opt.step()
-        losses.append(loss.item())
+        losses.append(value)
         bar.set_postfix(loss=f"{losses[-1]:.4f}", nfe=model.nfe)
         if on_step is not None:
             on_step(step, losses[-1])
     model.eval()
     return losses
+
+
+def rank_and_world() -> tuple[int, int]:
+    """This process's rank and the world size of the ``torch.distributed`` group; ``(0, 1)``
+    outside one."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _data_parallel(model: StableNODE) -> torch.nn.parallel.DistributedDataParallel:
+    device = next(model.parameters()).device
+    # Buffers are synced from rank 0 once, here, not before every forward: none changes in
+    # training except the Lyapunov attractors, which every solve recomputes (with a graph)
+    # from the synced flow weights, and an in-place broadcast must leave alone.
+    return torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=None if device.type == "cpu" else [device], forward_sync_buffers=False
+    )

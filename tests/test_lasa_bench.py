@@ -23,7 +23,7 @@ def test_writes_one_record_per_shape_and_method(bench):
     out, _ = bench
     for method in METHODS:
         for shape in SHAPES:
-            r = json.loads((out / method / f"{shape}.json").read_text())
+            r = json.loads((out / method / f"{shape}.seed3.json").read_text())
             assert (r["shape"], r["method"], r["seed"]) == (shape, method, 3)
             assert r["settings"]["steps"] == 2
             for key in ("dtw_mm", "frechet_mm"):
@@ -43,8 +43,8 @@ def test_summary_table_and_boxplots(bench):
     assert [row.split("|")[1].strip() for row in rows[1:]] == list(METHODS)
     for row in rows[1:]:
         assert row.split("|")[2].strip() == "2"  # shapes done
-    r = json.loads((out / "dsd" / "Angle.json").read_text())
-    both = r["dtw_mm"] + json.loads((out / "dsd" / "Sine.json").read_text())["dtw_mm"]
+    r = json.loads((out / "dsd" / "Angle.seed3.json").read_text())
+    both = r["dtw_mm"] + json.loads((out / "dsd" / "Sine.seed3.json").read_text())["dtw_mm"]
     assert f"| dsd | 2 | {np.median(both):.1f} |" in md
     png = (out / "boxplots.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5_000
@@ -58,6 +58,28 @@ def test_rerun_skips_finished_pairs(bench, capsys):
     assert main(argv) == 0
     assert "0 pair(s) trained, 6 already done" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in paths} == before
+
+
+def test_ray_tasks_give_the_local_records_and_seeds_are_summarized(tmp_path):
+    """One Ray task per (shape, method, seed) on a real local instance (loopback, 2 CPUs):
+    the same records as the local loop; two seeds give the spread over seeds."""
+    argv = ["lasa", "--shapes", "Angle", "--steps", "2", "--points", "20", "--seeds", "2"]
+    argv += ["--no-progress"]
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    assert main([*argv, "--out", str(local)]) == 0
+    assert main([*argv, "--out", str(on_ray), "--backend", "ray", "--workers", "2"]) == 0
+    for method in METHODS:
+        by_seed = []
+        for seed in (0, 1):
+            want = json.loads((local / method / f"Angle.seed{seed}.json").read_text())
+            got = json.loads((on_ray / method / f"Angle.seed{seed}.json").read_text())
+            assert got["seed"] == seed
+            assert (got["dtw_mm"], got["frechet_mm"]) == (want["dtw_mm"], want["frechet_mm"])
+            by_seed.append(got["dtw_mm"])
+        assert by_seed[0] != by_seed[1]
+    md = (on_ray / "summary.md").read_text()
+    assert "Over 2 seeds (0, 1)" in md
+    assert all(f"| {method} | 2 | " in md for method in METHODS)
 
 
 @pytest.mark.parametrize(
@@ -75,3 +97,30 @@ def test_parse_names():
     assert parse_names(" ef, dsd ,ef", METHODS, "method") == ["ef", "dsd"]
     with pytest.raises(ValueError, match="valid"):
         parse_names(",", METHODS, "method")
+
+
+def test_a_solver_underflow_keeps_the_last_weights_that_solved(monkeypatch):
+    """Step k's solve uses the weights after k steps; when it underflows, training stops with
+    the weights after k - 1 steps (whose solve, step k - 1, succeeded)."""
+    import torch
+
+    import stablenode_policy.train
+    from stablenode_policy.eval.lasa_bench import _fit_until_stiff
+
+    model = torch.nn.Linear(1, 1)
+    torch.nn.init.zeros_(model.weight)
+
+    def fake_fit(model, inputs, demos, t, config, progress, on_step):
+        for step in range(10):
+            if step == 3:
+                raise AssertionError("underflow in dt 0.0")
+            with torch.no_grad():
+                model.weight += 1.0  # the optimizer step
+            on_step(step, 10.0 - step)
+
+    monkeypatch.setattr(stablenode_policy.train, "fit", fake_fit)
+    losses, stopped = _fit_until_stiff(model, torch.zeros(1, 2, 1), torch.zeros(2), None, False)
+    assert model.weight.item() == 2.0
+    assert losses == [10.0, 9.0, 8.0]  # the last is the loss of the weights kept
+    assert stopped["failed_at_step"] == 3 and stopped["kept_step"] == 2
+    assert "underflow" in stopped["error"]

@@ -33,8 +33,9 @@ def trained(tmp_path_factory):
     return root, root / "run" / "model.pt"
 
 
-def evaluate_argv(out, *extra):
-    return ["evaluate", "--trials", "3", "--workers", "1", "--out", str(out), "--no-progress"]
+def evaluate_argv(out, trials=3, workers=1):
+    argv = ["evaluate", "--trials", str(trials), "--workers", str(workers), "--out", str(out)]
+    return [*argv, "--no-progress"]
 
 
 def test_collect_train_evaluate_resume(trained, capsys):
@@ -90,10 +91,44 @@ def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
     assert summary["blind"]["errors"] == 2
 
 
+def _without_timing(records):
+    records = sorted(records, key=lambda r: r["trial"])  # in the order trials finished
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in records]
+
+
+def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained):
+    """A real local Ray instance (loopback, 2 CPUs) against the worker processes: the same
+    trials give the same records; a run begun locally is finished on Ray without repeats."""
+    root, checkpoint = trained
+    policies = ["--checkpoint", str(checkpoint), "--policy", "checkpoint,blind"]
+    local, mixed = root / "local", root / "mixed"
+    assert cli_main([*evaluate_argv(local, trials=4, workers=2), *policies]) == 0
+    assert cli_main([*evaluate_argv(mixed, trials=2), *policies]) == 0
+    ray_argv = [*evaluate_argv(mixed, trials=4, workers=2), *policies, "--backend", "ray"]
+    assert cli_main([*ray_argv, "--trials-per-task", "2"]) == 0
+    for policy in ("checkpoint", "blind"):
+        want = load_records(local / policy / "trials.jsonl")
+        got = load_records(mixed / policy / "trials.jsonl")
+        assert sorted(r["trial"] for r in got) == [0, 1, 2, 3]
+        assert _without_timing(got) == _without_timing(want)
+
+
+def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path, monkeypatch):
+    monkeypatch.setenv(FAULTS_ENV, "raise:0,kill:1")
+    out = tmp_path / "eval"
+    argv = [*evaluate_argv(out), "--policy", "blind", "--backend", "ray"]
+    assert cli_main([*argv, "--trials-per-task", "3"]) == 0  # the kill hits mid-task
+    records = load_records(out / "blind" / "trials.jsonl")
+    assert sorted(r["trial"] for r in records) == [0, 1, 2]
+    by_trial = {r["trial"]: r for r in records}
+    assert "injected fault" in by_trial[0]["error"]
+    assert by_trial[1]["error"].startswith("worker exited")
+    assert by_trial[2]["error"] is None and by_trial[2]["steps"] > 0
+
+
 def test_a_killed_evaluation_resumes_without_duplicates(tmp_path):
     out = tmp_path / "eval"
-    argv = [sys.executable, "-m", "stablenode_policy.cli", *evaluate_argv(out)]
-    argv[argv.index("3")] = "5"
+    argv = [sys.executable, "-m", "stablenode_policy.cli", *evaluate_argv(out, trials=5)]
     argv += ["--policy", "expert"]
     log = out / "expert" / "trials.jsonl"
     proc = subprocess.Popen(argv, start_new_session=True, stderr=subprocess.DEVNULL)
@@ -119,8 +154,7 @@ def test_video_of_a_trial(tmp_path):
     import cv2
 
     out = tmp_path / "eval"
-    argv = [*evaluate_argv(out), "--policy", "expert", "--video", "1"]
-    argv[argv.index("3")] = "1"
+    argv = [*evaluate_argv(out, trials=1), "--policy", "expert", "--video", "1"]
     assert cli_main(argv) == 0
     record = load_records(out / "expert" / "trials.jsonl")[0]
     video = cv2.VideoCapture(str(out / "expert" / "videos" / record["video"]))
@@ -137,6 +171,8 @@ def test_out_of_range_options_are_refused(tmp_path, capsys):
         (("--workers", "-1"), "--workers must be an int >= 1"),
         (("--policy", "oracle"), "--policy must name some of"),
         (("--policy", "checkpoint"), "needs --checkpoint"),
+        (("--address", "auto"), "--address only applies to --backend ray"),
+        (("--backend", "ray", "--trials-per-task", "0"), "--trials-per-task must be"),
     ):
         argv = [*evaluate_argv(out), "--policy", "blind", *bad]
         assert cli_main(argv) == 2
