@@ -7,6 +7,7 @@ that are asked for it import it.
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator
 from typing import Any
 
@@ -37,6 +38,10 @@ def ray_session(address: str | None, num_cpus: int) -> Iterator[Any]:
     }
     if address is None:
         kwargs |= {"num_cpus": num_cpus, "_node_ip_address": "127.0.0.1"}
+        # Ray runs its workers at nice 15 by default; here they do all the work, as the local
+        # worker processes do at this process's priority, so they keep it (read by the raylet
+        # this starts; a cluster's own setting is left alone).
+        os.environ.setdefault("RAY_worker_niceness", "0")
     else:
         kwargs["address"] = address
     ray.init(**kwargs)

@@ -51,6 +51,7 @@ __all__ = [
     "TrainedLasa",
     "add_arguments",
     "evaluate_lasa",
+    "mean_duration",
     "parse_names",
     "run",
     "run_benchmark",
@@ -94,7 +95,8 @@ class TrainedLasa:
     settings: dict[str, Any]
 
 
-def _duration(shape: LasaShape) -> float:
+def mean_duration(shape: LasaShape) -> float:
+    """The mean duration of a shape's demos (seconds)."""
     return float((shape.times[:, -1] - shape.times[:, 0]).mean())
 
 
@@ -118,7 +120,6 @@ def train_lasa(
         seed: seeds the weights and the batch sampler.
         progress: show a training progress bar.
     """
-    from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
     from stablenode_policy.baselines import (
         EuclideanizingFlow,
         build_dsd,
@@ -126,6 +127,7 @@ def train_lasa(
         fit_dsd,
         fit_ef,
     )
+    from stablenode_policy.lasa_model import LasaModelConfig, build_lasa_model
     from stablenode_policy.train import TrainConfig
 
     if method not in METHODS:
@@ -137,7 +139,7 @@ def train_lasa(
     torch.manual_seed(seed)
     demos_n = shape.normalized()  # (7, 1000, 2) in [-1, 1]^2, attractor at 0
     times = shape.times - shape.times[:, :1]
-    duration = _duration(shape)
+    duration = mean_duration(shape)
     settings: dict[str, Any] = {"steps": steps, "lr": lr, "seed": seed}
     config = TrainConfig(steps=steps, lr=lr, seed=seed)
     f32 = torch.float32
@@ -145,18 +147,14 @@ def train_lasa(
     t0 = time.perf_counter()
     if method == "stablenode":
         train_pos, _ = downsample(demos_n, times, points)
-        dyn = StableDynamics(
-            MLP(2, 2, (64, 64)), ConvexLyapunov(2, torch.zeros(2)), alpha=1e-3, eps=1e-5, s=20.0
-        )
-        model: nn.Module = StableNODE(dyn, rtol=1e-4, atol=1e-5)
+        lasa_config = LasaModelConfig()  # the paper's settings
+        model: nn.Module = build_lasa_model(lasa_config)
         demos_t = torch.as_tensor(train_pos, dtype=f32)
         # Train past the demos' end: the extra points must stay at the attractor, so the loss
         # also penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
         t = torch.linspace(0.0, TRAIN_HORIZON * duration, points)
         losses, stopped = _fit_until_stiff(model, demos_t, t, config, progress)
-        settings.update(
-            points=points, alpha=1e-3, eps=1e-5, s=20.0, solver="dopri5", rtol=1e-4, atol=1e-5
-        )
+        settings.update(points=points, **lasa_config.to_dict())
         if stopped is not None:
             settings["stopped_early"] = stopped
     elif method == "dsd":
@@ -247,7 +245,7 @@ def evaluate_lasa(trained: TrainedLasa) -> tuple[np.ndarray, list[float], list[f
     from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
 
     shape = trained.shape
-    t_eval = np.linspace(0.0, EVAL_HORIZON * _duration(shape), EVAL_SAMPLES)
+    t_eval = np.linspace(0.0, EVAL_HORIZON * mean_duration(shape), EVAL_SAMPLES)
     repro_n = trained.reproduce(shape.normalized()[:, 0], t_eval)
     repro_mm = shape.normalization.invert(repro_n)
     dtw = [dtw_distance(r, d) for r, d in zip(repro_mm, shape.positions, strict=True)]

@@ -173,7 +173,7 @@ def train_region(
     :class:`~stablenode_policy.eval.lasa_bench.TrainedLasa` (for ``evaluate_lasa``)."""
     from stablenode_policy import MLP, ConvexLyapunov
     from stablenode_policy.constraints import RegionLyapunov
-    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, TrainedLasa, _duration
+    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, TrainedLasa, mean_duration
 
     demos_n = shape.normalized()
     torch.manual_seed(seed)
@@ -194,7 +194,7 @@ def train_region(
         V,
         demos_n,
         times,
-        TRAIN_HORIZON * _duration(shape),
+        TRAIN_HORIZON * mean_duration(shape),
         steps,
         points,
         lr,
@@ -333,8 +333,8 @@ def run_region(
     from stablenode_policy.eval.lasa_bench import (
         EVAL_HORIZON,
         EVAL_SAMPLES,
-        _duration,
         evaluate_lasa,
+        mean_duration,
     )
     from stablenode_policy.eval.lyapunov_figures import critical_points
 
@@ -348,7 +348,7 @@ def run_region(
     repro_n, dtw, fd = evaluate_lasa(trained)
     model = trained.model
     V = model.dynamics.lyapunov
-    horizon = EVAL_HORIZON * _duration(shape)
+    horizon = EVAL_HORIZON * mean_duration(shape)
     check = random_starts_check(model, starts, horizon, EVAL_SAMPLES, seed)
     # Critical points: from a grid over the region (Fig. 3b marks one behind the obstacle).
     xs = np.linspace(-1, 1, 15) * R

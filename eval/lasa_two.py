@@ -116,7 +116,7 @@ def _train(
     progress: bool,
 ) -> tuple[Any, list[float], float]:
     from stablenode_policy import MLP, ConvexLyapunov, SigmoidBlendLyapunov
-    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, _duration
+    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, mean_duration
     from stablenode_policy.eval.lasa_region import fit_stablenode
 
     torch.manual_seed(seed)
@@ -125,7 +125,7 @@ def _train(
     V = SigmoidBlendLyapunov(v1, v2, gamma=gamma, form=form)
     demos_n = np.concatenate([s.normalized() for s in shapes])
     times = np.concatenate([s.times - s.times[:, :1] for s in shapes])
-    horizon = TRAIN_HORIZON * max(_duration(s) for s in shapes)
+    horizon = TRAIN_HORIZON * max(mean_duration(s) for s in shapes)
     return fit_stablenode(
         V, demos_n, times, horizon, steps, points, lr, seed, progress, nominal=nominal
     )
@@ -174,7 +174,7 @@ def run_two(
 ) -> tuple[Path, dict[str, Any]]:
     """Train, score and draw; writes the three files of the module docstring."""
     from stablenode_policy.eval.figures import plot_vector_fields
-    from stablenode_policy.eval.lasa_bench import TrainedLasa, _duration, evaluate_lasa
+    from stablenode_policy.eval.lasa_bench import TrainedLasa, evaluate_lasa, mean_duration
     from stablenode_policy.eval.lyapunov_figures import critical_points
 
     wall0 = time.perf_counter()
@@ -196,7 +196,7 @@ def run_two(
             x = model(torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(t_eval))
         return x.numpy().astype(np.float64)
 
-    settle_t = np.array([0.0, SETTLE_HORIZON * max(_duration(s) for s in shapes)], np.float32)
+    settle_t = np.array([0.0, SETTLE_HORIZON * max(mean_duration(s) for s in shapes)], np.float32)
     per_shape, repro_all = [], []
     for k, shape in enumerate(shapes):
         trained = TrainedLasa("stablenode", shape, model, reproduce, train_s, losses, {})
