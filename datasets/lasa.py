@@ -39,6 +39,7 @@ __all__ = [
     "Normalization",
     "downsample",
     "load_shape",
+    "subsample",
 ]
 
 SINGLE_SHAPES: tuple[str, ...] = (
@@ -221,6 +222,48 @@ def downsample(positions: np.ndarray, times: np.ndarray, n: int) -> tuple[np.nda
         raise ValueError(f"n must be an integer with 2 <= n <= T = {T}, got {n!r}")
     idx = np.rint(np.linspace(0, T - 1, int(n))).astype(np.intp)
     return positions[..., idx, :], times[..., idx]
+
+
+def subsample(
+    positions: np.ndarray, times: np.ndarray, n: int, mode: str = "uniform", seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Keep ``n`` samples of every demo, always including its first and last.
+
+    ``mode="uniform"`` is :func:`downsample`. ``mode="irregular"`` keeps, for each demo on its
+    own, the first and last sample and ``n - 2`` others drawn at random without replacement
+    (seeded by ``seed``), in time order: irregularly spaced data, different for every demo.
+
+    Arguments:
+        positions: shape ``(K, T, d)``.
+        times: shape ``(K, T)``.
+        n: samples to keep, ``2 <= n <= T``.
+        mode: ``"uniform"`` or ``"irregular"``.
+        seed: the random draw of ``"irregular"``.
+
+    Returns:
+        ``(positions, times)``, shapes ``(K, n, d)`` and ``(K, n)``.
+    """
+    if mode == "uniform":
+        return downsample(positions, times, n)
+    if mode != "irregular":
+        raise ValueError(f"mode must be 'uniform' or 'irregular', got {mode!r}")
+    positions, times = np.asarray(positions), np.asarray(times)
+    if positions.ndim != 3 or times.shape != positions.shape[:2]:
+        raise ValueError(
+            f"positions must be (K, T, d) and times (K, T), got {positions.shape}, {times.shape}"
+        )
+    T = positions.shape[1]
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 2 <= n <= T:
+        raise ValueError(f"n must be an integer with 2 <= n <= T = {T}, got {n!r}")
+    rng = np.random.default_rng(seed)
+    idx = np.stack(
+        [
+            np.concatenate([[0], np.sort(rng.choice(np.arange(1, T - 1), n - 2, False)), [T - 1]])
+            for _ in range(positions.shape[0])
+        ]
+    ).astype(np.intp)
+    rows = np.arange(positions.shape[0])[:, None]
+    return positions[rows, idx], times[rows, idx]
 
 
 def _check_points(x: np.ndarray, name: str) -> np.ndarray:

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stablenode_policy.datasets.lasa import SHAPES, LasaShape, downsample, load_shape
+from stablenode_policy.datasets.lasa import SHAPES, LasaShape, downsample, load_shape, subsample
 
 __all__ = [
     "METHODS",
@@ -58,6 +58,8 @@ __all__ = [
     "run_pair",
     "write_record",
     "summarize",
+    "summarize_sampling",
+    "parse_sampling",
     "train_lasa",
 ]
 
@@ -108,6 +110,7 @@ def train_lasa(
     lr: float | None = None,
     seed: int = 0,
     progress: bool = True,
+    sampling: tuple[str, int] | None = None,
 ) -> TrainedLasa:
     """Train one method on one LASA shape with the settings of the module docstring.
 
@@ -119,6 +122,10 @@ def train_lasa(
         lr: Adam learning rate; ``None`` uses the method's default.
         seed: seeds the weights and the batch sampler.
         progress: show a training progress bar.
+        sampling: ``(mode, n)``: every method trains on ``n`` samples per demo, uniformly
+            spaced or at random times (``mode`` ``"uniform"`` or ``"irregular"``, see
+            :func:`~stablenode_policy.datasets.lasa.subsample`); ``None``: ``stablenode`` and
+            ``dsd`` train on ``points`` uniform samples and ``ef`` on the full demos.
     """
     from stablenode_policy.baselines import (
         EuclideanizingFlow,
@@ -143,10 +150,18 @@ def train_lasa(
     settings: dict[str, Any] = {"steps": steps, "lr": lr, "seed": seed}
     config = TrainConfig(steps=steps, lr=lr, seed=seed)
     f32 = torch.float32
+    if sampling is None:
+        data_pos, data_t = downsample(demos_n, times, points)
+        ef_pos, ef_t = demos_n, times
+    else:
+        mode, n = sampling
+        data_pos, data_t = subsample(demos_n, times, n, mode, seed)
+        ef_pos, ef_t = data_pos, data_t
+        settings["sampling"] = f"{mode}:{n}"
 
     t0 = time.perf_counter()
     if method == "stablenode":
-        train_pos, _ = downsample(demos_n, times, points)
+        train_pos = data_pos
         lasa_config = LasaModelConfig()  # the paper's settings
         model: nn.Module = build_lasa_model(lasa_config)
         demos_t = torch.as_tensor(train_pos, dtype=f32)
@@ -158,19 +173,21 @@ def train_lasa(
         if stopped is not None:
             settings["stopped_early"] = stopped
     elif method == "dsd":
-        train_pos, _ = downsample(demos_n, times, points)
-        dt = duration / (points - 1)
-        extra = math.ceil((TRAIN_HORIZON - 1.0) * (points - 1))
-        pad = np.repeat(train_pos[:, -1:], extra, axis=1)
-        demos_t = torch.as_tensor(np.concatenate([train_pos, pad], axis=1), dtype=f32)
-        t = dt * torch.arange(points + extra, dtype=f32)
+        n = data_pos.shape[1]
+        dt = duration / (n - 1)
+        extra = math.ceil((TRAIN_HORIZON - 1.0) * (n - 1))
+        mask = None
+        if sampling is None or sampling[0] == "uniform":
+            pad = np.repeat(data_pos[:, -1:], extra, axis=1)
+            demos_t = torch.as_tensor(np.concatenate([data_pos, pad], axis=1), dtype=f32)
+            t = dt * torch.arange(n + extra, dtype=f32)
+        else:
+            demos_t, t, mask = _on_common_times(data_pos, data_t, duration, dt, extra)
         model = build_dsd(2, step_size=dt)
-        losses = fit_dsd(model, demos_t, t, config, progress=progress)
-        settings.update(points=points, alpha=1e-3, eps=0.0, solver="euler", step_size=dt)
+        losses = fit_dsd(model, demos_t, t, config, progress=progress, demo_mask=mask)
+        settings.update(points=n, alpha=1e-3, eps=0.0, solver="euler", step_size=dt)
     else:
-        x, x_dot = finite_difference_velocities(
-            demos_n, times, n=EF_SAMPLES, smooth_sigma=EF_SMOOTH
-        )
+        x, x_dot = finite_difference_velocities(ef_pos, ef_t, n=EF_SAMPLES, smooth_sigma=EF_SMOOTH)
         model = EuclideanizingFlow(2)
         losses = fit_ef(
             model,
@@ -201,6 +218,32 @@ def train_lasa(
         return out.numpy().astype(np.float64)
 
     return TrainedLasa(method, shape, model, reproduce, train_s, losses, settings)
+
+
+def _on_common_times(
+    positions: np.ndarray, times: np.ndarray, duration: float, dt: float, extra: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Demos sampled at different times, for DSD's time-aligned loss: each demo's times
+    rescaled to ``duration``, laid on the union of all of them plus ``extra`` steps of ``dt``
+    past the end (where every demo holds its end point); a mask marks each demo's own times.
+    Returns ``(demos (K, U, d), t (U,), mask (K, U))``."""
+    # float32 first, so that times distinct here stay distinct as the solver's times
+    tau = ((times - times[:, :1]) * (duration / (times[:, -1:] - times[:, :1]))).astype(np.float32)
+    pad_t = (duration + dt * np.arange(1, extra + 1)).astype(np.float32)
+    grid = np.union1d(tau.ravel(), pad_t)
+    demos = np.zeros((positions.shape[0], grid.size, positions.shape[2]))
+    mask = np.zeros((positions.shape[0], grid.size), dtype=bool)
+    pad_cols = np.searchsorted(grid, pad_t)
+    for k in range(positions.shape[0]):
+        cols = np.searchsorted(grid, tau[k])
+        demos[k, cols], mask[k, cols] = positions[k], True
+        demos[k, pad_cols], mask[k, pad_cols] = positions[k, -1], True
+    f32 = torch.float32
+    return (
+        torch.as_tensor(demos, dtype=f32),
+        torch.as_tensor(grid, dtype=f32),
+        torch.from_numpy(mask),
+    )
 
 
 def _fit_until_stiff(
@@ -278,13 +321,16 @@ def run_pair(
     points: int = 100,
     seed: int = 0,
     progress: bool = False,
+    sampling: tuple[str, int] | None = None,
 ) -> dict[str, Any]:
     """Train and score one (shape, method, seed); its record (one Ray task, or one step of
     the local loop). It writes nothing: on a cluster the record comes back to the caller."""
     torch.set_num_threads(1)
     wall0 = time.perf_counter()
     shape = load_shape(shape_name)
-    trained = train_lasa(method, shape, steps, points, seed=seed, progress=progress)
+    trained = train_lasa(
+        method, shape, steps, points, seed=seed, progress=progress, sampling=sampling
+    )
     _, dtw, fd = evaluate_lasa(trained)
     record = {
         "shape": shape_name,
@@ -297,6 +343,7 @@ def run_pair(
         "wall_seconds": round(time.perf_counter() - wall0, 3),
         "final_loss": trained.losses[-1] if trained.losses else None,
         "seed": seed,
+        "sampling": None if sampling is None else f"{sampling[0]}:{sampling[1]}",
         "settings": trained.settings,
         "evaluation": {
             "horizon_x_mean_duration": EVAL_HORIZON,
@@ -308,8 +355,34 @@ def run_pair(
     return record
 
 
+def sampling_folder(out: Path, sampling: tuple[str, int] | None) -> Path:
+    """Where the records of one ``--sampling`` go: ``OUT/MODE-N``, or ``OUT`` without one."""
+    return out if sampling is None else out / f"{sampling[0]}-{sampling[1]}"
+
+
+def parse_sampling(text: str) -> list[tuple[str, int]]:
+    """``"uniform:20,irregular:50"`` to ``[("uniform", 20), ("irregular", 50)]``."""
+    specs = []
+    for item in filter(None, (i.strip() for i in text.split(","))):
+        mode, _, n = item.partition(":")
+        if mode not in ("uniform", "irregular") or not n.isdigit() or not 2 <= int(n) <= 1000:
+            raise ValueError(
+                f"--sampling takes uniform:N or irregular:N with 2 <= N <= 1000 (comma-"
+                f"separated), got {item!r}"
+            )
+        specs.append((mode, int(n)))
+    if not specs:
+        raise ValueError(f"--sampling names no sampling: {text!r}")
+    return list(dict.fromkeys(specs))
+
+
 def write_record(out: Path, record: dict[str, Any]) -> Path:
-    """Write ``record`` atomically to its :func:`record_path`; returns the path."""
+    """Write ``record`` atomically to its :func:`record_path` (under its sampling's folder);
+    returns the path."""
+    sampling = record.get("sampling")
+    if sampling is not None:
+        mode, _, n = sampling.partition(":")
+        out = sampling_folder(out, (mode, int(n)))
     path = record_path(out, record["shape"], record["method"], record["seed"])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
@@ -329,6 +402,7 @@ def run_benchmark(
     backend: str = "local",
     address: str | None = None,
     workers: int = 2,
+    samplings: Sequence[tuple[str, int] | None] = (None,),
 ) -> list[Path]:
     """Train and score every (shape, method, seed) without a record yet; returns the records
     written now. Records are written atomically, so an interrupted run leaves none half-done.
@@ -345,18 +419,19 @@ def run_benchmark(
         raise ValueError("--address only applies to --backend ray")
     out = Path(out)
     todo = [
-        (s, m, seed)
+        (s, m, seed, sampling)
+        for sampling in samplings
         for seed in seeds
         for s in shapes
         for m in methods
-        if not record_path(out, s, m, seed).exists()
+        if not record_path(sampling_folder(out, sampling), s, m, seed).exists()
     ]
     bar = tqdm(total=len(todo), desc="lasa", disable=not progress, dynamic_ncols=True)
     written = []
     if backend == "local":
-        for shape_name, method, seed in todo:
+        for shape_name, method, seed, sampling in todo:
             bar.set_postfix(shape=shape_name, method=method, seed=seed)
-            record = run_pair(shape_name, method, steps, points, seed, progress)
+            record = run_pair(shape_name, method, steps, points, seed, progress, sampling)
             written.append(write_record(out, record))
             bar.update(1)
     else:
@@ -364,7 +439,10 @@ def run_benchmark(
 
         with ray_session(address, workers) as ray:
             task = ray.remote(num_cpus=1)(run_pair)
-            pending = [task.remote(s, m, steps, points, seed) for s, m, seed in todo]
+            pending = [
+                task.remote(s, m, steps, points, seed, False, sampling)
+                for s, m, seed, sampling in todo
+            ]
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 written.append(write_record(out, ray.get(done[0])))
@@ -459,6 +537,65 @@ def summarize(out: str | Path) -> tuple[Path, Path]:
     return md, png
 
 
+def summarize_sampling(out: str | Path, samplings: Sequence[tuple[str, int]]) -> tuple[Path, Path]:
+    """Accuracy against samples per demo: ``OUT/sampling.md`` (each method's pooled median
+    DTWD and FD for every sampling) and ``OUT/sampling.png`` (both against ``N``, uniform
+    solid, irregular dashed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    medians: dict[tuple[str, str, int], tuple[float, float, int]] = {}
+    for mode, n in samplings:
+        by_method: dict[str, list[dict[str, Any]]] = {}
+        for r in load_records(sampling_folder(out, (mode, n))):
+            by_method.setdefault(r["method"], []).append(r)
+        for method, rs in by_method.items():
+            dtw = np.median(np.concatenate([r["dtw_mm"] for r in rs]))
+            fd = np.median(np.concatenate([r["frechet_mm"] for r in rs]))
+            medians[method, mode, n] = (float(dtw), float(fd), len(rs))
+    methods = [m for m in METHODS if any(k[0] == m for k in medians)]
+    head = " | ".join(f"{m} DTWD" for m in methods) + " | " + " | ".join(f"{m} FD" for m in methods)
+    lines = [
+        "# LASA: accuracy against samples per demo",
+        "",
+        "Every method trained on N samples per demo (uniformly spaced, or at random sorted "
+        "times), scored against the full 1000-sample demos: median DTWD and FD (mm) pooled "
+        "over the demos of the shapes done (in brackets: how many shapes).",
+        "",
+        f"| sampling | N | {head} |",
+        "|---|---:|" + "---:|" * (2 * len(methods)),
+    ]
+    for mode, n in sorted(samplings):
+        cells = []
+        for i in (0, 1):
+            for m in methods:
+                v = medians.get((m, mode, n))
+                cells.append("-" if v is None else f"{v[i]:.{1 if i == 0 else 2}f} ({v[2]})")
+        lines.append(f"| {mode} | {n} | " + " | ".join(cells) + " |")
+    md = out / "sampling.md"
+    out.mkdir(parents=True, exist_ok=True)
+    md.write_text("\n".join(lines) + "\n")
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), constrained_layout=True)
+    for ax, i, label in zip(axes, (0, 1), ("median DTWD (mm)", "median FD (mm)"), strict=True):
+        for c, m in enumerate(methods):
+            for mode, style in (("uniform", "-o"), ("irregular", "--s")):
+                ns = sorted(n for (mm, md_, n) in medians if mm == m and md_ == mode)
+                if ns:
+                    ys = [medians[m, mode, n][i] for n in ns]
+                    ax.plot(ns, ys, style, color=f"C{c}", label=f"{m} {mode}", ms=4)
+        ax.set(xscale="log", xlabel="samples per demo N", ylabel=label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    png = out / "sampling.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return md, png
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shapes", default="all", help="'all' (30 shapes) or names, e.g. Angle,Sine")
     p.add_argument(
@@ -491,6 +628,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "local instance with --workers CPUs",
     )
     p.add_argument("--workers", type=int, default=2, help="CPUs of a local Ray instance")
+    p.add_argument(
+        "--sampling",
+        help="comma-separated uniform:N or irregular:N: every method trains on N samples per "
+        "demo (evenly spaced, or at random times), records under OUT/MODE-N, and "
+        "OUT/sampling.md and sampling.png compare them (default: the benchmark's settings)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -501,6 +644,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
     if not 2 <= args.points <= 1000:
         raise ValueError(f"--points must be in [2, 1000], got {args.points}")
+    samplings = [None] if args.sampling is None else parse_sampling(args.sampling)
     for name in ("seeds", "workers"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -516,9 +660,15 @@ def run(args: argparse.Namespace) -> int:
         backend=args.backend,
         address=args.address,
         workers=args.workers,
+        samplings=samplings,
     )
-    md, png = summarize(args.out)
-    skipped = len(shapes) * len(methods) * args.seeds - len(written)
+    if args.sampling is None:
+        md, png = summarize(args.out)
+    else:
+        for sampling in samplings:
+            summarize(sampling_folder(Path(args.out), sampling))
+        md, png = summarize_sampling(args.out, samplings)
+    skipped = len(shapes) * len(methods) * args.seeds * len(samplings) - len(written)
     print(f"lasa: {len(written)} pair(s) trained, {skipped} already done; {md}, {png}")
     print(md.read_text())
     return 0

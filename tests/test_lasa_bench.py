@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from stablenode_policy.cli import main
+from stablenode_policy.datasets.lasa import downsample
 from stablenode_policy.eval.lasa_bench import METHODS, parse_names
 
 SHAPES = ("Angle", "Sine")
@@ -124,3 +125,42 @@ def test_a_solver_underflow_keeps_the_last_weights_that_solved(monkeypatch):
     assert losses == [10.0, 9.0, 8.0]  # the last is the loss of the weights kept
     assert stopped["failed_at_step"] == 3 and stopped["kept_step"] == 2
     assert "underflow" in stopped["error"]
+
+
+def test_irregular_subsample_keeps_the_ends_in_time_order_and_differs_per_demo():
+    from stablenode_policy.datasets.lasa import subsample
+
+    rng = np.random.default_rng(0)
+    times = np.cumsum(rng.uniform(0.01, 0.02, (3, 50)), axis=1)
+    positions = np.stack([times, -times], axis=-1)
+    pos, t = subsample(positions, times, 8, "irregular", seed=1)
+    assert pos.shape == (3, 8, 2) and t.shape == (3, 8)
+    np.testing.assert_array_equal(t[:, 0], times[:, 0])
+    np.testing.assert_array_equal(t[:, -1], times[:, -1])
+    assert (np.diff(t, axis=1) > 0).all()  # distinct samples, in time order
+    np.testing.assert_array_equal(pos[..., 0], t)  # positions travel with their times
+    assert len({tuple(np.searchsorted(times[k], t[k])) for k in range(3)}) > 1
+    np.testing.assert_array_equal(subsample(positions, times, 8, "irregular", seed=1)[1], t)
+    np.testing.assert_array_equal(
+        subsample(positions, times, 8, "uniform")[1], downsample(positions, times, 8)[1]
+    )
+    with pytest.raises(ValueError, match="mode"):
+        subsample(positions, times, 8, "random")
+
+
+def test_sampling_runs_every_method_on_n_samples_and_compares_them(tmp_path, capsys):
+    argv = ["lasa", "--shapes", "Angle", "--steps", "2", "--out", str(tmp_path)]
+    argv += ["--sampling", "uniform:10,irregular:10", "--no-progress"]
+    assert main(argv) == 0
+    for folder in ("uniform-10", "irregular-10"):
+        for method in METHODS:
+            r = json.loads((tmp_path / folder / method / "Angle.seed0.json").read_text())
+            assert r["sampling"] == folder.replace("-", ":")
+            assert len(r["dtw_mm"]) == 7  # scored against all 7 full demos
+        dsd = json.loads((tmp_path / folder / "dsd" / "Angle.seed0.json").read_text())
+        assert dsd["settings"]["points"] == 10
+    md = (tmp_path / "sampling.md").read_text()
+    assert "| uniform | 10 |" in md and "| irregular | 10 |" in md
+    assert (tmp_path / "sampling.png").stat().st_size > 5_000
+    assert main([*argv[:-3], "--sampling", "uniform:1", "--no-progress"]) == 2
+    assert "uniform:N or irregular:N" in capsys.readouterr().err

@@ -69,6 +69,7 @@ def fit_dsd(
     t: Tensor,
     config: TrainConfig,
     progress: bool = True,
+    demo_mask: Tensor | None = None,
 ) -> list[float]:
     """Train ``model`` on demos sampled at the times ``t`` with the time-aligned MSE.
 
@@ -79,10 +80,12 @@ def fit_dsd(
         t: ``(T,)`` sample times, starting at the initial time.
         config: optimization settings; its ``loss`` is replaced by ``"mse"``.
         progress: show a progress bar.
+        demo_mask: optional bool ``(N, T)``: the times at which each demo has a sample (for
+            demos sampled at different times, laid on the union of their times).
 
     Returns:
         The loss of every step.
     """
     if config.loss != "mse":
         config = dataclasses.replace(config, loss="mse")
-    return fit(model, demos[:, 0], demos, t, config, progress=progress)
+    return fit(model, demos[:, 0], demos, t, config, demo_mask=demo_mask, progress=progress)
