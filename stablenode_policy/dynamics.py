@@ -98,13 +98,13 @@ class StableDynamics(nn.Module):
         if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.dim:
             shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ValueError(f"StableDynamics expects x with shape (B, {self.dim}), got {shape}")
-        keep_graph = torch.is_grad_enabled()
-        with torch.enable_grad():
-            x_ = x if x.requires_grad else x.detach().requires_grad_(True)
-            V = self.lyapunov(x_)
-            (grad_V,) = torch.autograd.grad(V.sum(), x_, create_graph=keep_graph)
-        if not keep_graph:
-            V = V.detach()
+        if torch.is_grad_enabled():  # training: grad V by autograd, its graph kept
+            with torch.enable_grad():
+                x_ = x if x.requires_grad else x.detach().requires_grad_(True)
+                V = self.lyapunov(x_)
+                (grad_V,) = torch.autograd.grad(V.sum(), x_, create_graph=True)
+        else:  # a solve that does not train (planning, evaluation): no graph needed
+            V, grad_V = self.lyapunov.value_and_grad(x)
         f = self.nominal(x)
         L = (grad_V * f).sum(-1) + self.alpha * V
         L_ = L.unsqueeze(-1)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -109,6 +109,28 @@ class ICNN(nn.Module):
             out = out + self.W_out(x)
         return out.squeeze(-1)
 
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        r""":math:`g(x)` ``(B,)`` and :math:`\nabla g(x)` ``(B, d)`` by one hand-written
+        backward pass (the chain rule through the layers; softplus' = sigmoid), a few matrix
+        products instead of autograd's graph: what planning calls at every solver step."""
+        W, U_raw = self.W, self.U_raw
+        U = [F.softplus(u) for u in U_raw]
+        pre = [W[0](x)]
+        h = F.softplus(pre[0])
+        for k in range(1, len(W)):
+            pre.append(F.linear(h, U[k - 1]) + W[k](x))
+            h = F.softplus(pre[-1])
+        out = F.linear(h, U[-1]).squeeze(-1)
+        delta = U[-1] * torch.sigmoid(pre[-1])  # d out / d pre_K, (B, w_K)
+        grad = delta @ W[-1].weight
+        for k in range(len(W) - 1, 0, -1):
+            delta = (delta @ U[k - 1]) * torch.sigmoid(pre[k - 1])
+            grad = grad + delta @ W[k - 1].weight
+        if self.W_out is not None:
+            out = out + self.W_out(x).squeeze(-1)
+            grad = grad + self.W_out.weight
+        return out, grad
+
 
 class Lyapunov(nn.Module):
     """Base class: a candidate Lyapunov function with a ``(K, d)`` tensor of ``attractors``.
@@ -158,6 +180,16 @@ class Lyapunov(nn.Module):
     @attractors.setter
     def attractors(self, value: Tensor) -> None:
         raise NotImplementedError
+
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        r""":math:`V(x)` ``(B,)`` and :math:`\nabla V(x)` ``(B, d)``, without a graph to the
+        weights (for solves that do not train). By autograd here; the ICNN-based classes
+        override it with a hand-written gradient."""
+        with torch.enable_grad():
+            x_ = x.detach().requires_grad_(True)
+            V = self(x_)
+            (grad,) = torch.autograd.grad(V.sum(), x_)
+        return V.detach(), grad
 
     def _check_attractors(self, value: Tensor, k: int) -> Tensor:
         if not isinstance(value, Tensor):
@@ -252,6 +284,18 @@ class ConvexLyapunov(Lyapunov):
         # The Bregman divergence is >= 0 by convexity; the clamp only removes round-off.
         bregman = torch.clamp(self.g(x) - g_c - dx @ dg_c, min=0.0)
         return bregman + self.q * (dx * dx).sum(-1)
+
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        _check_input(x, self.dim, type(self).__name__)
+        with torch.no_grad():
+            c, g_c, dg_c = self._memo("anchor", x, lambda: self._anchor(x))
+            dx = x - c
+            g, dg = self.g.value_and_grad(x)
+            raw = g - g_c - dx @ dg_c
+            # clamp's derivative, as autograd takes it: 1 where raw >= 0
+            d_bregman = torch.where((raw >= 0).unsqueeze(-1), dg - dg_c, torch.zeros_like(dg))
+            V = torch.clamp(raw, min=0.0) + self.q * (dx * dx).sum(-1)
+            return V, d_bregman + 2 * self.q * dx
 
 
 class SigmoidBlendLyapunov(Lyapunov):
@@ -387,3 +431,71 @@ class ProductLyapunov(Lyapunov):
         _check_input(x, self.dim, type(self).__name__)
         D = self._memo("scales", x, lambda: self.scales().to(x))
         return (self.factors(x) / D).prod(-1)
+
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        r"""The product rule, :math:`\nabla V = \sum_i \nabla r_i \prod_{j \ne i} r_j` with
+        :math:`r_i = V_i / D_i` (no division by a factor, so exact at the attractors)."""
+        _check_input(x, self.dim, type(self).__name__)
+        with torch.no_grad():
+            D = self._memo("scales", x, lambda: self.scales().to(x))
+            stacked = self._memo("stacked", x, lambda: self._stacked(x))
+            if stacked is not None:
+                V_i, dV_i = _stacked_convex_value_and_grad(stacked, x)
+            else:
+                parts = [v.value_and_grad(x) for v in self.vs]
+                V_i = torch.stack([V for V, _ in parts], dim=-1)
+                dV_i = torch.stack([g for _, g in parts], dim=1)
+            r = V_i / D  # (B, K)
+            dr = dV_i / D[:, None]  # (B, K, d)
+            K = r.shape[-1]
+            eye = torch.eye(K, dtype=torch.bool, device=x.device)
+            others = torch.where(eye, torch.ones_like(r[:, None, :]), r[:, None, :]).prod(-1)
+            return r.prod(-1), (others.unsqueeze(-1) * dr).sum(1)
+
+    def _stacked(self, like: Tensor) -> dict[str, Any] | None:
+        """The factors' weights stacked along a first axis of size K, when every factor is a
+        :class:`ConvexLyapunov` with the same ICNN widths (then one batched matrix product
+        serves all K networks); ``None`` otherwise."""
+        vs = list(self.vs)
+        if not all(type(v) is ConvexLyapunov for v in vs):
+            return None
+        if len({v.g.hidden for v in vs}) != 1:
+            return None
+        anchors = [v._anchor(like) for v in vs]
+        n = len(vs[0].g.W)
+        return {
+            "W": [torch.stack([v.g.W[k].weight for v in vs]).to(like) for k in range(n)],
+            "b": [torch.stack([v.g.W[k].bias for v in vs]).to(like) for k in range(n)],
+            "U": [torch.stack([F.softplus(v.g.U_raw[k]) for v in vs]).to(like) for k in range(n)],
+            "c": torch.stack([a[0] for a in anchors]),  # (K, d)
+            "g_c": torch.stack([a[1].reshape(()) for a in anchors]),  # (K,)
+            "dg_c": torch.stack([a[2].reshape(-1) for a in anchors]),  # (K, d)
+            "q": torch.tensor([v.q for v in vs], dtype=like.dtype, device=like.device),
+        }
+
+
+def _stacked_convex_value_and_grad(st: dict[str, Any], x: Tensor) -> tuple[Tensor, Tensor]:
+    """:meth:`ConvexLyapunov.value_and_grad` of K factors at once from
+    :meth:`ProductLyapunov._stacked` weights: ``(B, K)`` values and ``(B, K, d)`` gradients."""
+    W, b, U = st["W"], st["b"], st["U"]
+    K = W[0].shape[0]
+    xk = x.unsqueeze(0).expand(K, -1, -1)  # (K, B, d)
+    pre = [torch.baddbmm(b[0].unsqueeze(1), xk, W[0].transpose(1, 2))]
+    h = F.softplus(pre[0])
+    for k in range(1, len(W)):
+        skip = torch.baddbmm(b[k].unsqueeze(1), xk, W[k].transpose(1, 2))
+        pre.append(torch.bmm(h, U[k - 1].transpose(1, 2)) + skip)
+        h = F.softplus(pre[-1])
+    g = torch.bmm(h, U[-1].transpose(1, 2)).squeeze(-1)  # (K, B)
+    delta = U[-1] * torch.sigmoid(pre[-1])  # (K, B, w)
+    dg = torch.bmm(delta, W[-1])
+    for k in range(len(W) - 1, 0, -1):
+        delta = torch.bmm(delta, U[k - 1]) * torch.sigmoid(pre[k - 1])
+        dg = dg + torch.bmm(delta, W[k - 1])
+    dx = x.unsqueeze(0) - st["c"].unsqueeze(1)  # (K, B, d)
+    raw = g - st["g_c"].unsqueeze(1) - (dx * st["dg_c"].unsqueeze(1)).sum(-1)
+    d_bregman = torch.where((raw >= 0).unsqueeze(-1), dg - st["dg_c"].unsqueeze(1), 0.0)
+    q = st["q"].view(K, 1)
+    V = torch.clamp(raw, min=0.0) + q * (dx * dx).sum(-1)
+    grad = d_bregman + 2 * q.unsqueeze(-1) * dx
+    return V.transpose(0, 1), grad.transpose(0, 1)

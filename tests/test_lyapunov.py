@@ -176,3 +176,53 @@ def test_cached_terms_give_the_same_values_and_gradients():
     for g1, g2 in zip(grads_plain, grads_cached, strict=True):
         assert torch.allclose(g1, g2, rtol=1e-10, atol=1e-12)
     assert P._cache is None and all(v._cache is None for v in P.vs)
+
+
+def _autograd_value_and_grad(fn, x):
+    x_ = x.detach().requires_grad_(True)
+    V = fn(x_)
+    (grad,) = torch.autograd.grad(V.sum(), x_)
+    return V.detach(), grad
+
+
+@pytest.mark.parametrize("affine_output", [True, False])
+def test_icnn_hand_written_gradient_equals_autograd(affine_output):
+    torch.manual_seed(0)
+    g = ICNN(3, (16, 8, 4), affine_output=affine_output).double()
+    x = 3 * torch.randn(64, 3, dtype=torch.float64)
+    value, grad = g.value_and_grad(x)
+    want_value, want_grad = _autograd_value_and_grad(g, x)
+    torch.testing.assert_close(value, want_value, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(grad, want_grad, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_product_and_convex_hand_written_gradients_equal_autograd(normalize):
+    """Away from and exactly at the attractors (where factors vanish), float64."""
+    torch.manual_seed(1)
+    centres = torch.randn(5, 6, dtype=torch.float64)
+    vs = [ConvexLyapunov(6, c, (16, 16)).double() for c in centres]
+    product = ProductLyapunov(vs, normalize=normalize).double()
+    x = torch.cat([2 * torch.randn(40, 6, dtype=torch.float64), centres])
+    for fn in (vs[0], product):
+        value, grad = fn.value_and_grad(x)
+        want_value, want_grad = _autograd_value_and_grad(fn, x)
+        torch.testing.assert_close(value, want_value, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(grad, want_grad, rtol=1e-9, atol=1e-12)
+    # zero at the attractors up to round-off (forward() is exactly zero there)
+    assert product.value_and_grad(centres)[0].abs().max() < 1e-12
+
+
+def test_a_solve_without_autograd_uses_the_same_field():
+    from stablenode_policy import MLP, StableDynamics
+
+    torch.manual_seed(2)
+    vs = [ConvexLyapunov(2, c, (8, 8)) for c in torch.randn(3, 2)]
+    dyn = StableDynamics(MLP(2, 2, (16,)), ProductLyapunov(vs), alpha=1.0, eps=1e-4, s=10.0)
+    x = 2 * torch.randn(100, 2)
+    with torch.no_grad():
+        fast = dyn.terms(x)
+    slow = dyn.terms(x.clone().requires_grad_(True))
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b.detach(), rtol=1e-4, atol=1e-6)
+    assert (fast.L > 0).any() and (fast.L <= 0).any()  # both branches of u exercised
