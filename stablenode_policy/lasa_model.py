@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from .checkpoint import ConfigDict
 from .dynamics import StableDynamics
 from .lyapunov import ConvexLyapunov
 from .model import SolverConfig, StableNODE
@@ -32,7 +33,7 @@ __all__ = ["LasaModelConfig", "build_lasa_model"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LasaModelConfig:
+class LasaModelConfig(ConfigDict):
     """Everything that defines a LASA StableNODE (saved in its checkpoints).
 
     Attributes:
@@ -67,17 +68,6 @@ class LasaModelConfig:
         if isinstance(self.eps, bool) or not isinstance(self.eps, (int, float)) or self.eps < 0:
             raise ValueError(f"eps must be a number >= 0, got {self.eps!r}")
         SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> LasaModelConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise TypeError(f"unknown LasaModelConfig option(s) {unknown}")
-        return cls(**data)
 
 
 def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) -> StableNODE:

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .checkpoint import ConfigDict
 from .dynamics import StableDynamics
 from .encoders import ConvEncoder
 from .flows import CouplingFlow
@@ -64,7 +65,7 @@ _ATTRACTOR_FRACTIONS = (0.025 / 0.03, 0.015 / 0.02)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class LiftModelConfig:
+class LiftModelConfig(ConfigDict):
     """Everything that defines a Lift StableNODE (saved in its checkpoints).
 
     Attributes:
@@ -143,17 +144,6 @@ class LiftModelConfig:
     def dim(self) -> int:
         """Latent and output dimension: 6, or 7 with the learned gripper channel."""
         return 7 if self.gripper == "learned" else 6
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> LiftModelConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise TypeError(f"unknown LiftModelConfig option(s) {unknown}")
-        return cls(**data)
 
 
 @dataclasses.dataclass(frozen=True)
