@@ -43,7 +43,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from stablenode_policy.datasets.lasa import SHAPES, LasaShape, downsample, load_shape, subsample
+from stablenode_policy.datasets.lasa import (
+    SHAPES,
+    SINGLE_SHAPES,
+    LasaShape,
+    downsample,
+    load_shape,
+    subsample,
+)
 
 __all__ = [
     "METHODS",
@@ -529,7 +536,7 @@ def summarize(out: str | Path) -> tuple[Path, Path]:
         data = [np.concatenate([r[key] for r in by_method[m]]) for m in names]
         if data:
             ax.boxplot(data, tick_labels=names)
-        ax.set(ylabel=label, title=label.split(" (")[0])
+        ax.set(ylabel=label, title=label.split(" (")[0], yscale="log")
         ax.grid(axis="y", alpha=0.3)
     png = out / "boxplots.png"
     fig.savefig(png, dpi=110)
@@ -587,7 +594,7 @@ def summarize_sampling(out: str | Path, samplings: Sequence[tuple[str, int]]) ->
                 if ns:
                     ys = [medians[m, mode, n][i] for n in ns]
                     ax.plot(ns, ys, style, color=f"C{c}", label=f"{m} {mode}", ms=4)
-        ax.set(xscale="log", xlabel="samples per demo N", ylabel=label)
+        ax.set(xscale="log", yscale="log", xlabel="samples per demo N", ylabel=label)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     png = out / "sampling.png"
@@ -597,7 +604,11 @@ def summarize_sampling(out: str | Path, samplings: Sequence[tuple[str, int]]) ->
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--shapes", default="all", help="'all' (30 shapes) or names, e.g. Angle,Sine")
+    p.add_argument(
+        "--shapes",
+        default="all",
+        help="'all' (30 shapes), 'single' (the 26 single patterns) or names, e.g. Angle,Sine",
+    )
     p.add_argument(
         "--methods", default=",".join(METHODS), help=f"comma-separated: {', '.join(METHODS)}"
     )
@@ -638,7 +649,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    shapes = parse_names(args.shapes, SHAPES, "shape(s)")
+    if args.shapes.strip() == "single":
+        shapes = list(SINGLE_SHAPES)
+    else:
+        shapes = parse_names(args.shapes, SHAPES, "shape(s)")
     methods = parse_names(args.methods, METHODS, "method(s)")
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
