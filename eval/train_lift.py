@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import dataclasses
 import math
 import os
@@ -172,8 +171,8 @@ def train_lift(
             path,
             "lift",
             model_config=config.to_dict(),
-            state_dict=_to_cpu(model.state_dict()),
-            optimizer=_to_cpu(optimizer.state_dict()),
+            state_dict=model.state_dict(),
+            optimizer=optimizer.state_dict(),
             normalization=norm.to_dict(),
             train_config=dataclasses.asdict(train_config),
             step=step,
@@ -217,20 +216,6 @@ def train_lift(
 def _barrier() -> None:
     if rank_and_world()[1] > 1:
         torch.distributed.barrier()
-
-
-def _to_cpu(value: Any) -> Any:
-    """``value`` (a state dict, nested dicts and lists) with every tensor on the CPU."""
-    if isinstance(value, torch.Tensor):
-        return value.detach().cpu()
-    if isinstance(value, dict):
-        out = copy.copy(value)  # keeps a state dict's class and its _metadata (versions)
-        for key, item in value.items():
-            out[key] = _to_cpu(item)
-        return out
-    if isinstance(value, (list, tuple)):
-        return type(value)(_to_cpu(v) for v in value)
-    return value
 
 
 @contextlib.contextmanager

@@ -15,6 +15,7 @@ renamed over it, so a run killed mid-write leaves the previous checkpoint intact
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import subprocess
@@ -86,13 +87,28 @@ def code_revision() -> str:
     return rev + ("+dirty" if dirty else "")
 
 
+def _to_cpu(value: Any) -> Any:
+    """``value`` (a state dict, nested dicts and lists) with every tensor on the CPU."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu()
+    if isinstance(value, dict):
+        out = copy.copy(value)  # keeps a state dict's class and its _metadata (versions)
+        for key, item in value.items():
+            out[key] = _to_cpu(item)
+        return out
+    if isinstance(value, (list, tuple)):
+        return type(value)(_to_cpu(v) for v in value)
+    return value
+
+
 def save_checkpoint(path: str | os.PathLike[str], kind: str, **fields: Any) -> Path:
     """Writes a checkpoint atomically.
 
     Args:
         path: Target file; its folder is created.
         kind: Model kind, checked again by :func:`load_checkpoint`.
-        fields: ``model_config`` and ``state_dict`` (required) and any other entries.
+        fields: ``model_config`` and ``state_dict`` (required) and any other entries;
+            tensors are saved on the CPU, so the file loads on any machine.
 
     Returns:
         The path written.
@@ -102,7 +118,7 @@ def save_checkpoint(path: str | os.PathLike[str], kind: str, **fields: Any) -> P
         raise TypeError(f"save_checkpoint needs {missing}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": FORMAT, "version": VERSION, "kind": kind, **fields}
+    payload = {"format": FORMAT, "version": VERSION, "kind": kind, **_to_cpu(fields)}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
