@@ -152,11 +152,17 @@ class Lyapunov(nn.Module):
         return state
 
     @contextlib.contextmanager
-    def cached(self) -> Iterator[None]:
-        """Memoize the parameter-only terms of this function and its parts until exit."""
+    def cached(self, store: dict | None = None) -> Iterator[None]:
+        """Memoize the parameter-only terms of this function and its parts until exit.
+
+        Arguments:
+            store: a dict that keeps the memo beyond this block, so a later ``cached(store)``
+                reuses it; only valid while the parameters and attractors do not change (what
+                :meth:`StableNODE.freeze <stablenode_policy.model.StableNODE.freeze>` ensures).
+        """
         parts = [m for m in self.modules() if isinstance(m, Lyapunov)]
-        for m in parts:
-            m._cache = {}
+        for i, m in enumerate(parts):
+            m._cache = {} if store is None else store.setdefault(i, {})
         try:
             yield
         finally:
@@ -461,7 +467,7 @@ class ProductLyapunov(Lyapunov):
             return None
         if len({v.g.hidden for v in vs}) != 1:
             return None
-        anchors = [v._anchor(like) for v in vs]
+        anchors = [v._memo("anchor", like, lambda v=v: v._anchor(like)) for v in vs]
         n = len(vs[0].g.W)
         return {
             "W": [torch.stack([v.g.W[k].weight for v in vs]).to(like) for k in range(n)],

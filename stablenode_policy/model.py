@@ -111,6 +111,7 @@ class StableNODE(nn.Module):
         else:
             self.z_star = None
         self.nfe = 0  # function evaluations of the last solve
+        self._frozen: dict | None = None  # the memo of freeze(), None when not frozen
         self.sync_attractors()
 
     @property
@@ -140,18 +141,94 @@ class StableNODE(nn.Module):
         if self.z_star is not None:
             self.dynamics.lyapunov.attractors = self.latent_attractors()
 
+    @property
+    def frozen(self) -> bool:
+        """Whether :meth:`freeze` is in effect."""
+        return self._frozen is not None
+
+    def freeze(self) -> StableNODE:
+        r"""Take the weights as fixed from now on, for solves that do not train (planning).
+
+        The latent attractors :math:`\psi^{-1}(Z_e)` and the Lyapunov function's
+        parameter-only terms (:math:`g(c)`, :math:`\nabla g(c)`, a product's scales, stacked
+        weights) are computed once, by the next solve, and reused by every solve after it
+        instead of being recomputed per solve. A solve with autograd on raises while frozen;
+        :meth:`unfreeze`, ``train()`` and ``load_state_dict`` end it. Changing the weights
+        in any other way while frozen leaves those terms stale. Returns ``self``.
+        """
+        if self._frozen is None:
+            self._frozen = {}
+        return self
+
+    def unfreeze(self) -> StableNODE:
+        """End :meth:`freeze`: every solve recomputes its parameter-only terms. Returns ``self``."""
+        self._frozen = None
+        return self
+
+    def train(self, mode: bool = True) -> StableNODE:
+        if mode:
+            self.unfreeze()
+        return super().train(mode)
+
+    def load_state_dict(self, *args: object, **kwargs: object) -> object:
+        self.unfreeze()
+        return super().load_state_dict(*args, **kwargs)
+
     def integrate(self, x0: Tensor, t: Tensor) -> Tensor:
         """Solve from ``x0`` ``(B, d)`` at times ``t`` ``(T,)``; returns ``(B, T, d)``."""
         t = self._check_times(t, x0)
-        self.sync_attractors()
-        cfg = self.solver
-        options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
-        kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
+        store = self._frozen
+        if store is not None and torch.is_grad_enabled():
+            raise RuntimeError(
+                "this StableNODE is frozen (freeze()); solve under torch.no_grad(), or call "
+                "unfreeze() (or train()) before training it"
+            )
+        if not store:  # not frozen, or frozen and this is the first solve
+            self.sync_attractors()
         self.dynamics.nfe = 0
-        with self.dynamics.lyapunov.cached():
-            x = self._odeint(x0, t, kwargs)
+        with self.dynamics.lyapunov.cached(store):
+            cfg = self.solver
+            if cfg.method == "euler" and not cfg.adjoint:
+                x = self._euler(x0, t)
+            else:
+                options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
+                kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
+                x = self._odeint(x0, t, kwargs).transpose(0, 1)
         self.nfe = self.dynamics.nfe
-        return x.transpose(0, 1)
+        return x
+
+    def _euler(self, x0: Tensor, t: Tensor) -> Tensor:
+        """Explicit Euler on torchdiffeq's grid, with its linear interpolation at the output
+        times, operation for operation (so the same numbers); ``(B, T, d)``.
+
+        The grid runs from ``t[0]`` in steps of ``step_size`` (or is ``t`` itself), its last
+        point moved to ``t[-1]``; a Python loop without the solver's per-step machinery."""
+        h = self.solver.step_size
+        if h is None:
+            grid = t
+        else:
+            n = int(torch.ceil((t[-1] - t[0]) / h + 1).item())
+            grid = torch.arange(0, n, dtype=t.dtype, device=t.device) * h + t[0]
+            grid[-1] = t[-1]
+        dts = (grid[1:] - grid[:-1]).unbind()
+        grid_s, t_s = grid.tolist(), t.tolist()
+        # Filled in place, as torchdiffeq does, so that backward sums in the same order.
+        out = torch.empty(len(t_s), *x0.shape, dtype=x0.dtype, device=x0.device)
+        out[0] = x0
+        j, y0 = 1, x0
+        for i, dt in enumerate(dts):
+            t0, t1 = grid_s[i], grid_s[i + 1]
+            y1 = y0 + dt * self.dynamics(grid[i], y0)
+            while j < len(t_s) and t1 >= t_s[j]:
+                if t_s[j] == t0:
+                    out[j] = y0
+                elif t_s[j] == t1:
+                    out[j] = y1
+                else:
+                    out[j] = y0 + (t[j] - grid[i]) / (grid[i + 1] - grid[i]) * (y1 - y0)
+                j += 1
+            y0 = y1
+        return out.transpose(0, 1)
 
     def _odeint(self, x0: Tensor, t: Tensor, kwargs: dict) -> Tensor:
         cfg = self.solver

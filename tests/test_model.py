@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -146,3 +148,68 @@ def test_trained_model_can_be_deep_copied_and_state_dict_round_trips():
     y, t = torch.rand(2, 3, 84, 84), torch.linspace(0, 0.5, 4)
     with torch.no_grad():
         assert torch.allclose(clone(y, t), model(y, t)) and torch.allclose(fresh(y, t), model(y, t))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("step_size", [None, 1 / 24, 0.07])
+def test_euler_loop_is_torchdiffeqs_euler_to_the_bit(dtype, step_size):
+    # The model's own fixed-step loop replaces torchdiffeq's for "euler": the same grid, steps
+    # and linear interpolation, so the same solution and the same gradients, bit for bit.
+    import torchdiffeq
+
+    model = _image_model().to(dtype)
+    model.solver = SolverConfig(method="euler", step_size=step_size)
+    y = torch.rand(3, 3, 84, 84, dtype=dtype)
+    # Output times on the grid (as training uses them) and between its points (as planning).
+    for t in (torch.linspace(0, 1, 25, dtype=dtype), torch.arange(30, dtype=dtype) / 17):
+        x0 = model.encode(y)
+        mine = model.integrate(x0, t)
+        grads_mine = torch.autograd.grad(mine.square().sum(), list(model.parameters()))
+        options = {} if step_size is None else {"step_size": step_size}
+        x0 = model.encode(y)
+        with model.dynamics.lyapunov.cached():
+            model.sync_attractors()
+            ref = torchdiffeq.odeint(model.dynamics, x0, t, method="euler", options=options)
+        grads_ref = torch.autograd.grad(ref.square().sum(), list(model.parameters()))
+        assert torch.equal(mine, ref.transpose(0, 1))
+        assert all(torch.equal(a, b) for a, b in zip(grads_mine, grads_ref, strict=True))
+        assert model.nfe == (len(t) - 1 if step_size is None else math.ceil(t[-1] / step_size))
+
+
+def test_frozen_model_plans_the_same_and_computes_its_constant_terms_once(monkeypatch):
+    model = _image_model()
+    model.solver = SolverConfig(method="euler", step_size=0.05)
+    y, t = torch.rand(2, 3, 84, 84), torch.linspace(0, 1, 11)
+    with torch.no_grad():
+        free, free_one = model(y, t), model(y[:1], t)
+    calls = {"sync": 0, "anchor": 0}
+    sync, anchor = model.sync_attractors, ConvexLyapunov._anchor
+
+    def counted_sync():
+        calls["sync"] += 1
+        sync()
+
+    def counted_anchor(self, like):
+        calls["anchor"] += 1
+        return anchor(self, like)
+
+    monkeypatch.setattr(model, "sync_attractors", counted_sync)
+    monkeypatch.setattr(ConvexLyapunov, "_anchor", counted_anchor)
+    assert model.freeze() is model and model.frozen
+    with torch.no_grad():
+        first, second = model(y, t), model(y[:1], t)
+    assert torch.equal(first, free) and torch.equal(second, free_one)
+    # One latent placement and one anchor per factor (5), for both solves together.
+    assert calls == {"sync": 1, "anchor": 5}
+    with pytest.raises(RuntimeError, match="frozen"):
+        model(y, t)  # autograd on: a frozen model does not train
+    # Whatever may change the weights ends it: train(), load_state_dict(), unfreeze().
+    assert not model.train().frozen
+    model.eval().freeze()
+    other = _perturb(_image_model(), seed=5)
+    other.solver = model.solver
+    model.load_state_dict(other.state_dict())
+    assert not model.frozen
+    with torch.no_grad():
+        assert torch.equal(model.freeze()(y, t), other(y, t))
+    assert not model.unfreeze().frozen
