@@ -2,9 +2,14 @@
 
 Each attempt resets the scene with its own seed, draws a :class:`DemoStyle`, and runs the
 :class:`ScriptedLiftExpert` until the cube is lifted (robosuite's success check) or the horizon
-passes; failed attempts are discarded. Stepping never renders: a successful demo is replayed
-from its recorded MuJoCo states afterwards to render one upright ``agentview`` frame per step
-(the same frames a rendering rollout would give), so discarded attempts cost no rendering.
+passes; failed attempts are discarded. A successful demo goes on recording until the scripted
+lift is complete (its full ``lift_height``), so the whole grasp-and-lift is in it for a model
+that learns the gripper (``--stop-at-success`` ends it at the success step instead, as
+robomimic's human demos do; the steps before are the same either way). Stepping never
+renders: a successful demo is replayed from its recorded MuJoCo states afterwards to render
+one upright ``agentview`` frame per step (the same frames a rendering rollout would give), so
+discarded attempts cost no rendering. ``--workers N`` runs attempts in N processes and writes
+the same demos.
 
 Example::
 
@@ -15,8 +20,11 @@ Example::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import multiprocessing as mp
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,9 +102,17 @@ def _low_dim(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def _run_attempt(
-    sim_env: Any, expert: ScriptedLiftExpert, style: DemoStyle, seed: int, horizon: int
+    sim_env: Any,
+    expert: ScriptedLiftExpert,
+    style: DemoStyle,
+    seed: int,
+    horizon: int,
+    through_lift: bool = True,
 ) -> dict[str, Any] | None:
-    """One scripted episode; its record, or ``None`` if the cube was not lifted."""
+    """One scripted episode; its record, or ``None`` if the cube was not lifted.
+
+    It ends at the success step, or with ``through_lift`` at the first success step at or
+    after the end of the expert's plan (the top of the lift), within ``horizon`` steps."""
     seed_episode_rng(sim_env, np.random.default_rng(seed))
     raw = sim_env.reset()
     expert.reset(raw["cube_pos"], style)
@@ -108,8 +124,8 @@ def _run_attempt(
         actions.append(action)
         rewards.append(reward)
         obs.append(_low_dim(raw))
-        # Stop at success, as robomimic's human demos do.
-        if sim_env._check_success():
+        lifting = through_lift and expert.tracker.step_count < len(expert.plan[0])
+        if sim_env._check_success() and not lifting:
             final_state = sim_env.sim.get_state().flatten()
             return {
                 "states": np.array(states),
@@ -131,6 +147,67 @@ def _replay_frames(sim_env: Any, states: np.ndarray, config: LiftConfig) -> np.n
     return frames
 
 
+class _Attempts:
+    """Runs scripted attempts in one simulator and returns what a demo needs, or ``None``."""
+
+    def __init__(self, config: LiftConfig, through_lift: bool) -> None:
+        from stablenode_policy.envs.lift import make_lift_env
+
+        self.config, self.through_lift = config, through_lift
+        self.sim_env = make_lift_env(config)
+        self.expert = ScriptedLiftExpert()
+
+    def __call__(self, attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
+        episode_seed, style = attempt
+        record = _run_attempt(
+            self.sim_env, self.expert, style, episode_seed, self.config.horizon, self.through_lift
+        )
+        if record is None:
+            return None
+        # Read per demo: a hard-resetting config rebuilds the model every episode.
+        record["model_file"] = self.sim_env.sim.model.get_xml()
+        states = np.vstack([record["states"], record["final_state"]])
+        record["frames"] = _replay_frames(self.sim_env, states, self.config)
+        return record
+
+    def close(self) -> None:
+        close_sim_env(self.sim_env)
+
+
+_WORKER_ATTEMPTS: _Attempts | None = None
+
+
+def _worker_init(config: LiftConfig, through_lift: bool) -> None:
+    global _WORKER_ATTEMPTS
+    _WORKER_ATTEMPTS = _Attempts(config, through_lift)
+
+
+def _worker_attempt(attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
+    assert _WORKER_ATTEMPTS is not None
+    return _WORKER_ATTEMPTS(attempt)
+
+
+@contextlib.contextmanager
+def _attempt_results(
+    attempts: list[tuple[int, DemoStyle]], config: LiftConfig, through_lift: bool, workers: int
+) -> Iterator[Iterator[dict[str, Any] | None]]:
+    """Each attempt's result, in attempt order, from one simulator or ``workers`` processes."""
+    if workers == 1:
+        runner = _Attempts(config, through_lift)
+        try:
+            yield map(runner, attempts)
+        finally:
+            runner.close()
+        return
+    ctx = mp.get_context("spawn")
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(config, through_lift))
+    try:
+        yield pool.imap(_worker_attempt, attempts)
+    finally:
+        pool.terminate()
+        pool.join()
+
+
 def collect_demos(
     out: str | os.PathLike[str],
     n_demos: int,
@@ -140,6 +217,8 @@ def collect_demos(
     valid_fraction: float = 0.1,
     max_attempts: int | None = None,
     progress: bool = True,
+    through_lift: bool = True,
+    workers: int = 1,
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos into ``out`` (robomimic schema).
 
@@ -151,12 +230,20 @@ def collect_demos(
         valid_fraction: Share of demos in ``mask/valid``.
         max_attempts: Give up after this many episodes; default ``2 * n_demos + 10``.
         progress: Show a tqdm progress bar.
+        through_lift: Record each demo until the scripted lift is complete; ``False`` stops
+            at the success step (the module docstring).
+        workers: Processes running attempts, each with its own simulator. Attempt ``i`` has
+            the same seed and style whatever the number, and demos are kept in attempt order,
+            so the file's demos are the same for any ``workers`` (with the default fixed
+            ``scene_seed``).
 
     Returns:
         :class:`CollectSummary`.
     """
     if isinstance(n_demos, bool) or not isinstance(n_demos, int) or n_demos < 1:
         raise ValueError(f"n_demos must be a positive int, got {n_demos!r}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
     if not 0 <= valid_fraction < 1:  # checked now, not after an hour of collecting
         raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction!r}")
     config = config or LiftConfig()
@@ -165,37 +252,24 @@ def collect_demos(
         raise ValueError(f"max_attempts must be >= n_demos = {n_demos}, got {max_attempts!r}")
     from tqdm import tqdm
 
-    from stablenode_policy.envs.lift import make_lift_env
-
-    sim_env = make_lift_env(config)
-    expert = ScriptedLiftExpert()
     rng = np.random.default_rng(seed)
+    # Drawn in the order a one-by-one loop draws them: attempt i's seed, then its style.
+    plan = [(int(rng.integers(2**31)), DemoStyle.sample(rng)) for _ in range(max_attempts)]
     attempts = 0
     bar = tqdm(total=n_demos, desc="collect", unit="demo", disable=not progress)
+    args = env_args(config, demonstrator="ScriptedLiftExpert", seed=seed, through_lift=through_lift)
     try:
-        with RobomimicWriter(
-            out, env_args(config, demonstrator="ScriptedLiftExpert", seed=seed)
-        ) as w:
-            while len(w.names) < n_demos:
-                if attempts >= max_attempts:
-                    raise ValueError(
-                        f"only {len(w.names)} of {attempts} scripted attempts lifted the cube "
-                        f"(max_attempts={max_attempts}); is the rectangle x_range="
-                        f"{config.x_range}, y_range={config.y_range} within reach?"
-                    )
+        with (
+            RobomimicWriter(out, args) as w,
+            _attempt_results(plan, config, through_lift, workers) as results,
+        ):
+            for record in results:
                 attempts += 1
-                episode_seed = int(rng.integers(2**31))
-                style = DemoStyle.sample(rng)
-                record = _run_attempt(sim_env, expert, style, episode_seed, config.horizon)
                 bar.set_postfix(attempts=attempts)
                 if record is None:
                     continue
                 T = len(record["actions"])
-                # Read per demo: a hard-resetting config rebuilds the model every episode.
-                model_file = sim_env.sim.model.get_xml()
-                frames = _replay_frames(
-                    sim_env, np.vstack([record["states"], record["final_state"]]), config
-                )
+                frames = record["frames"]
                 steps = record["obs"]
                 obs = {k: np.stack([o[k] for o in steps[:-1]]) for k in steps[0]}
                 next_obs = {k: np.stack([o[k] for o in steps[1:]]) for k in steps[0]}
@@ -209,14 +283,21 @@ def collect_demos(
                     dones=dones,
                     obs=obs,
                     next_obs=next_obs,
-                    model_file=model_file,
+                    model_file=record["model_file"],
                 )
                 bar.update(1)
+                if len(w.names) == n_demos:
+                    break
+            if len(w.names) < n_demos:
+                raise ValueError(
+                    f"only {len(w.names)} of {attempts} scripted attempts lifted the cube "
+                    f"(max_attempts={max_attempts}); is the rectangle x_range="
+                    f"{config.x_range}, y_range={config.y_range} within reach?"
+                )
             path = w.close(valid_fraction=valid_fraction, seed=seed)
             total = w.total
     finally:
         bar.close()
-        close_sim_env(sim_env)
     return CollectSummary(path=path, demos=n_demos, attempts=attempts, total_samples=total)
 
 
@@ -243,6 +324,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--horizon", type=int, default=200, help="steps before an attempt fails")
     parser.add_argument("--valid-fraction", type=float, default=0.1, help="share in mask/valid")
+    parser.add_argument(
+        "--stop-at-success",
+        action="store_true",
+        help="end each demo at the success step (default: record the scripted lift to its top)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="processes, one simulator each (same demos)"
+    )
     parser.add_argument("--force", action="store_true", help="replace an existing --out file")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -273,6 +362,8 @@ def run(args: argparse.Namespace) -> int:
         config=config,
         valid_fraction=args.valid_fraction,
         progress=not args.no_progress,
+        through_lift=not args.stop_at_success,
+        workers=args.workers,
     )
     print(
         f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "

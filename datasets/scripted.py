@@ -4,8 +4,9 @@ Each demonstration draws a :class:`DemoStyle` (hover height, speed profile, late
 pauses, grasp offset, path noise, lift height) and plans a path through four phases: approach a
 hover point above the cube along a curved, time-warped minimum-jerk path; pause; descend;
 close the gripper and wait; lift. :class:`ScriptedLiftExpert` tracks that plan with the same
-control law as :class:`~stablenode_policy.envs.WaypointTracker` in ``"learned"`` mode (the
-plan's own gripper channel), so a demonstration looks like what a trained policy would produce.
+control law as :class:`~stablenode_policy.envs.WaypointTracker` in ``"timed"`` mode (the
+plan's own gripper channel, in time), so a demonstration looks like what a trained policy would
+produce.
 
 The expert knows the true cube position. It plans from the one given to ``reset`` and, while
 observations carry ``cube_pos``, replans on the live reading until the gripper closes: the cube
@@ -168,7 +169,7 @@ class ScriptedLiftExpert:
     def __init__(
         self, tracker_config: TrackerConfig | None = None, replan_tolerance: float = 0.001
     ) -> None:
-        self.tracker = WaypointTracker("learned", tracker_config)
+        self.tracker = WaypointTracker("timed", tracker_config)
         self.replan_tolerance = replan_tolerance
         self.style = DemoStyle()
         self._cube: np.ndarray | None = None

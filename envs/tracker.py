@@ -24,6 +24,7 @@ import numpy as np
 __all__ = [
     "POSITION_SCALE",
     "ROTATION_SCALE",
+    "TRACKER_MODES",
     "TrackerConfig",
     "WaypointTracker",
     "rotation_error",
@@ -34,6 +35,8 @@ __all__ = [
 POSITION_SCALE = 0.05
 #: Radians of OSC goal rotation per unit of rotation action.
 ROTATION_SCALE = 0.5
+#: How the gripper is commanded (:class:`WaypointTracker`).
+TRACKER_MODES = ("privileged", "learned", "timed")
 
 
 @dataclass(frozen=True)
@@ -168,22 +171,30 @@ class WaypointTracker:
         position read from the simulator) the gripper closes while the path is still
         followed for ``close_steps`` steps, then the hand lifts straight up by
         ``lift_height`` from where it is. A plan's gripper channel is ignored.
-        ``"learned"``: the gripper follows the plan's channel, ``gripper[t]`` at step ``t``;
-        no simulator state beyond the end-effector pose is read. After the plan's last step
-        the tracker holds its last waypoint and gripper value.
+        ``"learned"`` (image-only): the same rule with the plan's own closing point, the first
+        waypoint whose gripper channel is positive, in place of the cube. The path is followed
+        up to that point, and the tracker waits there until the end-effector is within
+        ``grasp_distance`` of it (a plan learned with a time-free loss may run ahead of the
+        arm); the gripper closes and holds that point for ``close_steps`` steps, then the
+        rest of the plan is followed from there with its gripper channel. A plan that never
+        closes is followed in time. Only the end-effector pose is read.
+        ``"timed"``: the gripper follows the plan's channel in time, ``gripper[t]`` at step
+        ``t`` (a scripted plan whose timing is exact); only the end-effector pose is read.
+
+        In every mode, after the plan's last step the tracker holds its last waypoint.
 
     Args:
-        mode: ``"privileged"`` or ``"learned"``.
+        mode: ``"privileged"``, ``"learned"`` or ``"timed"``.
         config: Gains and the grasp rule.
     """
 
     def __init__(
         self,
-        mode: Literal["privileged", "learned"] = "privileged",
+        mode: Literal["privileged", "learned", "timed"] = "privileged",
         config: TrackerConfig | None = None,
     ) -> None:
-        if mode not in ("privileged", "learned"):
-            raise ValueError(f"mode must be 'privileged' or 'learned', got {mode!r}")
+        if mode not in TRACKER_MODES:
+            raise ValueError(f"mode must be one of {TRACKER_MODES}, got {mode!r}")
         self.mode = mode
         self.config = config or TrackerConfig()
         self._waypoints: np.ndarray | None = None
@@ -193,6 +204,7 @@ class WaypointTracker:
         self._phase = "track"
         self._hold: np.ndarray | None = None
         self._closing = 0
+        self._resume = 0
 
     def reset(
         self,
@@ -206,7 +218,7 @@ class WaypointTracker:
             waypoints: End-effector positions at control-step times, world frame, metres,
                 shape ``(T, 3)``; ``waypoints[0]`` is the position at the reset step.
             gripper: Planned gripper channel in ``[-1, 1]``, shape ``(T,)``; required in
-                ``"learned"`` mode.
+                ``"learned"`` and ``"timed"`` mode.
             orientation: xyzw quaternion to hold, shape ``(4,)``; default: the end-effector's
                 orientation at the first call.
         """
@@ -224,6 +236,7 @@ class WaypointTracker:
         self._phase = "track"
         self._hold = None
         self._closing = 0
+        self._resume = 0
 
     def set_plan(self, waypoints: np.ndarray, gripper: np.ndarray | None = None) -> None:
         """Replaces the plan mid-episode, keeping the step count and the grasp phase.
@@ -244,10 +257,12 @@ class WaypointTracker:
                 )
             if not (np.isfinite(gripper).all() and np.all(np.abs(gripper) <= 1)):
                 raise ValueError("gripper must hold finite values in [-1, 1]")
-        elif self.mode == "learned":
-            raise ValueError("gripper is required in 'learned' mode, got None")
+        elif self.mode != "privileged":
+            raise ValueError(f"gripper is required in {self.mode!r} mode, got None")
         self._waypoints = waypoints
         self._gripper = gripper
+        closing = np.flatnonzero(gripper > 0) if gripper is not None else np.zeros(0, int)
+        self._close_index = int(closing[0]) if closing.size else None
 
     @property
     def waypoints(self) -> np.ndarray | None:
@@ -261,7 +276,8 @@ class WaypointTracker:
 
     @property
     def phase(self) -> str:
-        """``"track"``, then in ``"privileged"`` mode ``"close"`` and ``"lift"``."""
+        """``"track"``, then in ``"privileged"`` and ``"learned"`` mode ``"close"`` and
+        ``"lift"``."""
         return self._phase
 
     @property
@@ -287,12 +303,30 @@ class WaypointTracker:
             self._orientation = eef_quat / np.linalg.norm(eef_quat)
         last = len(self._waypoints) - 1
         target = self._waypoints[min(self._t + self.config.lookahead, last)]
-        if self.mode == "learned":
-            gripper = float(self._gripper[min(self._t, last)])
-        else:
+        if self.mode == "privileged":
             target, gripper = self._grasp_rule(eef_pos, target, _obs_array(obs, "cube_pos", 3))
+        elif self.mode == "learned" and self._close_index is not None:
+            target, gripper = self._closing_point_rule(eef_pos)
+        else:
+            gripper = float(self._gripper[min(self._t, last)])
         self._t += 1
         return tracking_action(eef_pos, eef_quat, target, self._orientation, gripper, self.config)
+
+    def _closing_point_rule(self, eef_pos: np.ndarray) -> tuple[np.ndarray, float]:
+        k, last, ahead = self._close_index, len(self._waypoints) - 1, self.config.lookahead
+        point = self._waypoints[k]
+        if self._phase == "track":
+            if self._t < k or np.linalg.norm(eef_pos - point) >= self.config.grasp_distance:
+                return self._waypoints[min(self._t + ahead, k)], -1.0
+            self._phase = "close"
+        if self._phase == "close":
+            self._closing += 1
+            if self._closing <= self.config.close_steps:
+                return point, 1.0
+            # The rest of the plan starts from the closing point now, whatever the clock says.
+            self._phase, self._resume = "lift", self._t - k
+        i = self._t - self._resume
+        return self._waypoints[min(i + ahead, last)], float(self._gripper[min(i, last)])
 
     def _grasp_rule(
         self, eef_pos: np.ndarray, target: np.ndarray, cube_pos: np.ndarray

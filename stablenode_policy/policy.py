@@ -16,7 +16,8 @@ the :class:`~stablenode_policy.envs.WaypointTracker`'s OSC_POSE action along tha
 waypoints are the model's outputs at control-step times, ``tau_k = k / steps_per_time`` in ODE
 time, for ``plan_steps`` steps; afterwards the tracker holds the last one. A ``"privileged"``
 model (the paper's) closes the gripper near the cube from ``obs["cube_pos"]`` and lifts; a
-``"learned"`` model commands the gripper from its own gripper channel (its sign) and reads no
+``"learned"`` model closes it where its own gripper channel turns positive, once the hand is
+there, and follows the rest of its plan (the tracker's ``"learned"`` mode), reading no
 simulator state but the end-effector pose.
 """
 
@@ -66,7 +67,8 @@ class StableNODEPolicy:
     ) -> None:
         from .envs.tracker import WaypointTracker
 
-        self.model = model.eval()
+        # Planning never trains: the weights' constant terms are computed once, not per plan.
+        self.model = model.eval().freeze()
         self.config, self.norm = config, norm
         if plan_steps is None:
             plan_steps = math.ceil(PLAN_HORIZON * norm.steps_per_time)

@@ -96,6 +96,49 @@ def test_collect_writes_robomimics_schema(collected):
 
 
 @pytest.mark.sim
+def test_demos_record_the_whole_lift_and_stop_at_success_cuts_them(collected, tmp_path):
+    # The default records until the scripted lift is complete; --stop-at-success ends at the
+    # success step (as robomimic's human demos do). The steps before it are the same.
+    short = tmp_path / "short.hdf5"
+    argv = ["collect", "--demos", "2", "--out", str(short), "--seed", "0", "--stop-at-success"]
+    assert cli_main([*argv, "--valid-fraction", "0.5", "--no-progress"]) == 0
+    with h5py.File(collected, "r") as f, h5py.File(short, "r") as g:
+        assert json.loads(f["data"].attrs["env_args"])["stablenode"]["through_lift"] is True
+        assert json.loads(g["data"].attrs["env_args"])["stablenode"]["through_lift"] is False
+        for name in ("demo_0", "demo_1"):
+            full, cut = f[f"data/{name}"], g[f"data/{name}"]
+            T = int(cut.attrs["num_samples"])
+            # The cut demo ends at its first success step (reward 1 there only).
+            assert cut["rewards"][()].tolist() == [0.0] * (T - 1) + [1.0]
+            assert int(full.attrs["num_samples"]) > T + 5
+            for key in ("actions", "states", "obs/robot0_eef_pos", "obs/agentview_image"):
+                np.testing.assert_array_equal(full[key][:T], cut[key][()])
+            # The full demo goes on up: the hand ends 4+ cm above where the cut demo ends,
+            # holding the cube closed, and the cube is still lifted at its last step.
+            rise = full["next_obs/robot0_eef_pos"][-1, 2] - cut["next_obs/robot0_eef_pos"][-1, 2]
+            assert rise > 0.04, rise
+            assert np.all(full["actions"][T:, 6] == 1.0) and full["rewards"][-1] == 1.0
+
+
+@pytest.mark.sim
+def test_two_collecting_workers_write_the_same_demos_as_one(collected, tmp_path):
+    # Attempt i has the same seed and style for any number of workers and demos are kept in
+    # attempt order, so two processes write what the one-process fixture wrote.
+    path = tmp_path / "two_workers.hdf5"
+    argv = ["collect", "--demos", "2", "--out", str(path), "--seed", "0", "--workers", "2"]
+    assert cli_main([*argv, "--valid-fraction", "0.5", "--no-progress"]) == 0
+    with h5py.File(collected, "r") as f, h5py.File(path, "r") as g:
+        assert sorted(g["data"].keys()) == ["demo_0", "demo_1"]
+        for name in ("demo_0", "demo_1"):
+            for key in ("actions", "states", "rewards", "obs/object", "obs/agentview_image"):
+                np.testing.assert_array_equal(
+                    f[f"data/{name}/{key}"][()], g[f"data/{name}/{key}"][()]
+                )
+        for key in ("train", "valid"):
+            assert f[f"mask/{key}"][()].tolist() == g[f"mask/{key}"][()].tolist()
+
+
+@pytest.mark.sim
 def test_states_reproduce_the_stored_observations(collected):
     """robomimic re-renders datasets from `states`; they must give back our obs and frames."""
     from stablenode_policy.envs import make_lift_env, render_frame
@@ -188,6 +231,8 @@ def test_collect_refuses_to_overwrite_and_bad_rectangles(tmp_path, capsys):
     out = str(tmp_path / "new.hdf5")
     assert cli_main(["collect", "--out", out, "--rect", "0.08", "0.08", "--x-range", "0", "1"]) == 2
     assert "either --rect or --x-range" in capsys.readouterr().err
+    assert cli_main(["collect", "--out", out, "--workers", "0"]) == 2
+    assert "workers must be a positive int" in capsys.readouterr().err
     assert cli_main(["collect", "--out", out, "--x-range", "0.1", "-0.1"]) == 2
     assert "x_range" in capsys.readouterr().err
     assert cli_main(["collect", "--out", out, "--demos", "0"]) == 2

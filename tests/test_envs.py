@@ -368,12 +368,12 @@ def test_privileged_tracker_grasps_and_lifts_on_a_plan_to_the_cube(env):
 
 
 @pytest.mark.sim
-def test_learned_tracker_ignores_the_cube_and_follows_the_gripper_channel(env):
+def test_timed_tracker_ignores_the_cube_and_follows_the_gripper_channel_in_time(env):
     obs, _ = env.reset(seed=5)
     start = obs["robot0_eef_pos"].copy()
     waypoints = np.repeat(start[None], 10, axis=0)
     gripper = np.where(np.arange(10) < 5, -1.0, 1.0)
-    tracker = WaypointTracker("learned")
+    tracker = WaypointTracker("timed")
     tracker.reset(waypoints, gripper)
 
     def eef_only(obs):  # no simulator state beyond the hand's pose
@@ -419,3 +419,36 @@ def test_hard_reset_draws_a_new_cube_size_reproducibly():
         assert red_mask(again["agentview_image"]).sum() > 8
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_learned_tracker_waits_for_the_hand_at_the_plans_closing_point_then_lifts(env):
+    # A plan that reaches the cube in 6 steps, far faster than the arm, closes there (its
+    # gripper channel turns positive) and then lifts. Timed, it would close in mid-air; the
+    # learned rule waits until the hand is at the closing point, closes, holds, then lifts.
+    obs, _ = env.reset(seed=6)
+    start, cube = obs["robot0_eef_pos"].copy(), obs["cube_pos"] - np.array([0.0, 0.0, 0.01])
+    down = start + np.linspace(0, 1, 7)[:, None] * (cube - start)
+    up = cube + np.linspace(0, 1, 11)[1:, None] * np.array([0.0, 0.0, 0.1])
+    waypoints = np.vstack([down, up])
+    gripper = np.where(np.arange(len(waypoints)) < 6, -1.0, 1.0)
+    tracker = WaypointTracker("learned", TrackerConfig(close_steps=8))
+    tracker.reset(waypoints, gripper)
+
+    def eef_only(obs):  # no simulator state beyond the hand's pose
+        return tracker({k: obs[k] for k in ("robot0_eef_pos", "robot0_eef_quat")})
+
+    hand, first_closed = [], None
+    for t in range(120):
+        hand.append(obs["robot0_eef_pos"].copy())
+        action = eef_only(obs)
+        if action[6] == 1 and first_closed is None:
+            first_closed = t
+        obs, _, terminated, _, info = env.step(action)
+        if terminated:
+            break
+    assert terminated and info["is_success"] and tracker.phase == "lift"
+    # It closed late (the plan closes at step 6) and only once the hand was at the point.
+    assert first_closed > 6
+    assert np.linalg.norm(hand[first_closed] - waypoints[6]) < tracker.config.grasp_distance
+    assert np.linalg.norm(hand[first_closed - 1] - waypoints[6]) >= tracker.config.grasp_distance
