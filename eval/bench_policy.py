@@ -3,8 +3,7 @@
 Run ``python -m stablenode_policy.eval.bench_policy --checkpoint checkpoints/lift120.pt``.
 Prints, on this machine, with one torch thread:
 
-- planning latency for one image (median of repeated ``policy.plan``; target under 10 ms),
-  and beside it the same model unfrozen (recomputing its constant terms in every solve);
+- planning latency for one image (median of repeated ``policy.plan``; target under 10 ms);
 - batched planning of 1000 images (total and per image);
 - evaluation throughput in trials/s: the same seeded episodes run by the policy and by a
   zero-cost policy (zero actions) for the same number of steps each, interleaved episode by
@@ -38,19 +37,11 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
     obs, _ = env.reset(seed=0)
     image = obs["agentview_image"]
     policy.policy.plan(image)  # warm-up
-    model = policy.policy.model
-    latencies, unfrozen = [], []
-    # Interleaved, so load from other processes hits both alike: the policy as it plans (its
-    # model frozen) and the same model recomputing its constant terms in every solve.
+    latencies = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         policy.policy.plan(image)
         latencies.append(time.perf_counter() - t0)
-        model.unfreeze()
-        t0 = time.perf_counter()
-        policy.policy.plan(image)
-        unfrozen.append(time.perf_counter() - t0)
-        model.freeze()
     images = np.repeat(image[None], 1000, axis=0)
     t0 = time.perf_counter()
     policy.policy.plan(images)
@@ -71,7 +62,6 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
     env.close()
     return {
         "plan_latency_ms": 1000 * float(np.median(latencies)),
-        "plan_latency_unfrozen_ms": 1000 * float(np.median(unfrozen)),
         "batch_1000_s": batch_s,
         "trials": trials,
         "successes": successes,
@@ -89,10 +79,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     r = measure(args.checkpoint, args.trials, args.repeats)
     print(f"planning latency, 1 image, 1 thread:   {r['plan_latency_ms']:.2f} ms (target < 10)")
-    print(
-        f"  the same, constant terms per solve:   {r['plan_latency_unfrozen_ms']:.2f} ms "
-        f"(frozen / not: {r['plan_latency_ms'] / r['plan_latency_unfrozen_ms']:.3f})"
-    )
     print(
         f"batched planning, 1000 images:          {r['batch_1000_s']:.2f} s "
         f"({r['batch_1000_s']:.2f} ms per image)"

@@ -152,17 +152,11 @@ class Lyapunov(nn.Module):
         return state
 
     @contextlib.contextmanager
-    def cached(self, store: dict | None = None) -> Iterator[None]:
-        """Memoize the parameter-only terms of this function and its parts until exit.
-
-        Arguments:
-            store: a dict that keeps the memo beyond this block, so a later ``cached(store)``
-                reuses it; only valid while the parameters and attractors do not change (what
-                :meth:`StableNODE.freeze <stablenode_policy.model.StableNODE.freeze>` ensures).
-        """
+    def cached(self) -> Iterator[None]:
+        """Memoize the parameter-only terms of this function and its parts until exit."""
         parts = [m for m in self.modules() if isinstance(m, Lyapunov)]
-        for i, m in enumerate(parts):
-            m._cache = {} if store is None else store.setdefault(i, {})
+        for m in parts:
+            m._cache = {}
         try:
             yield
         finally:

@@ -111,7 +111,6 @@ class StableNODE(nn.Module):
         else:
             self.z_star = None
         self.nfe = 0  # function evaluations of the last solve
-        self._frozen: dict | None = None  # the memo of freeze(), None when not frozen
         self.sync_attractors()
 
     @property
@@ -141,52 +140,12 @@ class StableNODE(nn.Module):
         if self.z_star is not None:
             self.dynamics.lyapunov.attractors = self.latent_attractors()
 
-    @property
-    def frozen(self) -> bool:
-        """Whether :meth:`freeze` is in effect."""
-        return self._frozen is not None
-
-    def freeze(self) -> StableNODE:
-        r"""Take the weights as fixed from now on, for solves that do not train (planning).
-
-        The latent attractors :math:`\psi^{-1}(Z_e)` and the Lyapunov function's
-        parameter-only terms (:math:`g(c)`, :math:`\nabla g(c)`, a product's scales, stacked
-        weights) are computed once, by the next solve, and reused by every solve after it
-        instead of being recomputed per solve. A solve with autograd on raises while frozen;
-        :meth:`unfreeze`, ``train()`` and ``load_state_dict`` end it. Changing the weights
-        in any other way while frozen leaves those terms stale. Returns ``self``.
-        """
-        if self._frozen is None:
-            self._frozen = {}
-        return self
-
-    def unfreeze(self) -> StableNODE:
-        """End :meth:`freeze`: every solve recomputes its parameter-only terms. Returns ``self``."""
-        self._frozen = None
-        return self
-
-    def train(self, mode: bool = True) -> StableNODE:
-        if mode:
-            self.unfreeze()
-        return super().train(mode)
-
-    def load_state_dict(self, *args: object, **kwargs: object) -> object:
-        self.unfreeze()
-        return super().load_state_dict(*args, **kwargs)
-
     def integrate(self, x0: Tensor, t: Tensor) -> Tensor:
         """Solve from ``x0`` ``(B, d)`` at times ``t`` ``(T,)``; returns ``(B, T, d)``."""
         t = self._check_times(t, x0)
-        store = self._frozen
-        if store is not None and torch.is_grad_enabled():
-            raise RuntimeError(
-                "this StableNODE is frozen (freeze()); solve under torch.no_grad(), or call "
-                "unfreeze() (or train()) before training it"
-            )
-        if not store:  # not frozen, or frozen and this is the first solve
-            self.sync_attractors()
+        self.sync_attractors()
         self.dynamics.nfe = 0
-        with self.dynamics.lyapunov.cached(store):
+        with self.dynamics.lyapunov.cached():
             cfg = self.solver
             if cfg.method == "euler" and not cfg.adjoint:
                 x = self._euler(x0, t)

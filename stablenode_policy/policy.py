@@ -67,8 +67,7 @@ class StableNODEPolicy:
     ) -> None:
         from .envs.tracker import WaypointTracker
 
-        # Planning never trains: the weights' constant terms are computed once, not per plan.
-        self.model = model.eval().freeze()
+        self.model = model.eval()
         self.config, self.norm = config, norm
         if plan_steps is None:
             plan_steps = math.ceil(PLAN_HORIZON * norm.steps_per_time)
