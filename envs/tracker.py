@@ -261,8 +261,8 @@ class WaypointTracker:
             raise ValueError(f"gripper is required in {self.mode!r} mode, got None")
         self._waypoints = waypoints
         self._gripper = gripper
-        closing = np.flatnonzero(gripper > 0) if gripper is not None else np.zeros(0, int)
-        self._close_index = int(closing[0]) if closing.size else None
+        closing = () if gripper is None else np.flatnonzero(gripper > 0)
+        self._close_index = int(closing[0]) if len(closing) else None
 
     @property
     def waypoints(self) -> np.ndarray | None:
