@@ -92,10 +92,10 @@ class _Scripted:
 
 
 class _Learned:
-    def __init__(self, checkpoint: str, gripper: str | None) -> None:
+    def __init__(self, checkpoint: str, gripper: str | None, compile: bool = False) -> None:
         from stablenode_policy.policy import StableNODEPolicy
 
-        self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper)
+        self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper, compile=compile)
 
     @property
     def last_plan(self) -> np.ndarray | None:
@@ -111,7 +111,7 @@ class _Learned:
 
 def _make_policy(spec: dict[str, Any]) -> Any:
     if spec["policy"] == "checkpoint":
-        return _Learned(spec["checkpoint"], spec["gripper"])
+        return _Learned(spec["checkpoint"], spec["gripper"], spec.get("compile", False))
     return _Scripted(spec["policy"] == "blind", spec["centre"])
 
 
@@ -306,6 +306,7 @@ def evaluate(
     lift_config: dict[str, Any] | None = None,
     checkpoint: str | None = None,
     gripper: str | None = None,
+    compile: bool = False,
     video: int = 0,
     progress: bool = True,
     backend: str = "processes",
@@ -323,6 +324,7 @@ def evaluate(
         lift_config: :class:`~stablenode_policy.envs.LiftConfig` fields of the scene.
         checkpoint: The model, for ``policy="checkpoint"``.
         gripper: Override the model's gripper mode (``"privileged"``) or ``None``.
+        compile: Plan through a compiled Euler step (each worker compiles once, seconds).
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
         progress: Show a progress bar with the running success rate.
@@ -382,6 +384,7 @@ def evaluate(
     folder.mkdir(parents=True, exist_ok=True)
     settings_path = folder / "run.json"
     run_spec = {**spec, "video": video, "out": str(folder), "faults": _parse_faults()}
+    run_spec["compile"] = compile  # how fast it plans, not what: resumes may differ in it
     if settings_path.exists():
         saved = json.loads(settings_path.read_text())
         if saved != json.loads(json.dumps(spec)):
@@ -638,6 +641,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="cube rectangle half-widths (default: the checkpoint's training rectangle, else "
         "the paper's 0.03 0.02)",
     )
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="plan through a torch.compile'd Euler step (needs a C++ compiler; each worker "
+        "compiles once, seconds)",
+    )
     p.add_argument("--horizon", type=int, default=200, help="control steps per trial")
     p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
     p.add_argument("--out", type=Path, default=Path("eval/results/lift120"))
@@ -690,6 +699,7 @@ def run(args: argparse.Namespace) -> int:
             lift_config=lift_config,
             checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             gripper=args.gripper,
+            compile=args.compile,
             video=args.video,
             progress=not args.no_progress,
             backend=args.backend,

@@ -152,13 +152,19 @@ class Lyapunov(nn.Module):
         return state
 
     @contextlib.contextmanager
-    def cached(self) -> Iterator[None]:
-        """Memoize the parameter-only terms of this function and its parts until exit."""
+    def cached(self, memo: list[dict] | None = None) -> Iterator[list[dict]]:
+        """Memoize the parameter-only terms of this function and its parts until exit.
+
+        Yields the memo, one dict per part; passing it back as ``memo`` resumes it (valid only
+        while the parameters and attractors are unchanged: the caller's responsibility)."""
         parts = [m for m in self.modules() if isinstance(m, Lyapunov)]
-        for m in parts:
-            m._cache = {}
+        memo = [{} for _ in parts] if memo is None else memo
+        if len(memo) != len(parts):
+            raise ValueError(f"memo has {len(memo)} parts, this function {len(parts)}")
+        for m, cache in zip(parts, memo, strict=True):
+            m._cache = cache
         try:
-            yield
+            yield memo
         finally:
             for m in parts:
                 m._cache = None

@@ -25,9 +25,11 @@ from torch import Tensor, nn
 from .dynamics import StableDynamics
 from .flows import CouplingFlow
 
-__all__ = ["StableNODE", "SolverConfig", "SOLVERS"]
+__all__ = ["PLAN_CHUNK", "StableNODE", "SolverConfig", "SOLVERS"]
 
 SOLVERS = ("dopri5", "euler", "rk4")
+#: Euler steps per compiled call when planning (:meth:`StableNODE.compile_planning`).
+PLAN_CHUNK = 4
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -111,7 +113,60 @@ class StableNODE(nn.Module):
         else:
             self.z_star = None
         self.nfe = 0  # function evaluations of the last solve
+        self._compiled_steps = None
+        self._plan_memo: list[dict] | None = None
+        self._plan_key: tuple | None = None
         self.sync_attractors()
+
+    def __getstate__(self) -> dict:
+        # Compiled steps and the planning memo are per-process caches (not picklable).
+        state = dict(super().__getstate__())
+        state.update(_compiled_steps=None, _plan_memo=None, _plan_key=None)
+        return state
+
+    def compile_planning(self, enabled: bool = True) -> StableNODE:
+        r"""Solve without autograd (planning) through ``torch.compile``'d Euler steps.
+
+        :data:`PLAN_CHUNK` steps :math:`x_{n+1} = x_n + h \hat f(x_n)` become one compiled
+        call, several times faster than eager PyTorch's op-by-op at small batches; the terms
+        that depend only on the weights and attractors (:math:`\psi^{-1}(Z_e)`, the Lyapunov
+        anchors) are kept from one plan to the next while the weights are unchanged. The first
+        solve per batch size compiles (seconds; needs a C++ compiler). Solves agree with eager
+        to float round-off, not bit for bit. Solves that backpropagate (training) stay eager
+        and exact.
+
+        Raises:
+            ValueError: the solver is not ``"euler"`` without adjoint.
+        """
+        if enabled and (self.solver.method != "euler" or self.solver.adjoint):
+            raise ValueError(
+                f"compile_planning needs method='euler' without adjoint, got {self.solver}"
+            )
+        self._plan_memo = self._plan_key = None
+        if not enabled:
+            self._compiled_steps = None
+        elif self._compiled_steps is None:
+            dynamics = self.dynamics
+
+            def steps(y: Tensor, dts: Tensor) -> Tensor:
+                ys = []
+                for k in range(dts.shape[0]):
+                    y = y + dts[k] * dynamics.terms(y).f_hat
+                    ys.append(y)
+                return torch.stack(ys)
+
+            self._compiled_steps = torch.compile(steps, fullgraph=True, dynamic=False)
+        return self
+
+    def _weights_key(self) -> tuple:
+        """Identifies the weights and output attractors that the attractors' placement and the
+        Lyapunov memo depend on; any in-place update bumps a tensor's version."""
+        tensors = [*self.dynamics.parameters()]
+        if self.flow is not None:
+            tensors += [*self.flow.parameters(), *self.flow.buffers()]
+        if self.z_star is not None:
+            tensors.append(self.z_star)
+        return tuple((id(x), x.data_ptr(), x._version, x.dtype, x.device) for x in tensors)
 
     @property
     def dim(self) -> int:
@@ -143,8 +198,18 @@ class StableNODE(nn.Module):
     def integrate(self, x0: Tensor, t: Tensor) -> Tensor:
         """Solve from ``x0`` ``(B, d)`` at times ``t`` ``(T,)``; returns ``(B, T, d)``."""
         t = self._check_times(t, x0)
-        self.sync_attractors()
         self.dynamics.nfe = 0
+        if self._compiled_steps is not None and not torch.is_grad_enabled():
+            key = self._weights_key()
+            if key != self._plan_key:  # new weights: place the attractors, start a new memo
+                self.sync_attractors()
+                self._plan_memo, self._plan_key = None, key
+            with self.dynamics.lyapunov.cached(self._plan_memo) as memo:
+                x = self._euler_compiled(x0, t)
+            self._plan_memo = memo
+            self.nfe = self.dynamics.nfe
+            return x
+        self.sync_attractors()
         with self.dynamics.lyapunov.cached():
             cfg = self.solver
             if cfg.method == "euler" and not cfg.adjoint:
@@ -156,12 +221,13 @@ class StableNODE(nn.Module):
         self.nfe = self.dynamics.nfe
         return x
 
-    def _euler(self, x0: Tensor, t: Tensor) -> Tensor:
-        """Explicit Euler on torchdiffeq's grid, with its linear interpolation at the output
-        times, operation for operation (so the same numbers); ``(B, T, d)``.
+    def _euler_grid(self, t: Tensor) -> tuple[Tensor, list[tuple[int, int, int]]]:
+        """torchdiffeq's Euler grid for output times ``t``, and where each output comes from.
 
         The grid runs from ``t[0]`` in steps of ``step_size`` (or is ``t`` itself), its last
-        point moved to ``t[-1]``; a Python loop without the solver's per-step machinery."""
+        point moved to ``t[-1]``. Output ``j`` is read after step ``i`` (grid ``i`` to
+        ``i + 1``) as ``(j, i, 0)`` grid point ``i``, ``(j, i, 1)`` grid point ``i + 1``, or
+        ``(j, i, 2)`` linear interpolation between them; output 0 is the initial state."""
         h = self.solver.step_size
         if h is None:
             grid = t
@@ -169,24 +235,60 @@ class StableNODE(nn.Module):
             n = int(torch.ceil((t[-1] - t[0]) / h + 1).item())
             grid = torch.arange(0, n, dtype=t.dtype, device=t.device) * h + t[0]
             grid[-1] = t[-1]
-        dts = (grid[1:] - grid[:-1]).unbind()
         grid_s, t_s = grid.tolist(), t.tolist()
-        # Filled in place, as torchdiffeq does, so that backward sums in the same order.
-        out = torch.empty(len(t_s), *x0.shape, dtype=x0.dtype, device=x0.device)
-        out[0] = x0
-        j, y0 = 1, x0
-        for i, dt in enumerate(dts):
+        slots, j = [], 1
+        for i in range(len(grid_s) - 1):
             t0, t1 = grid_s[i], grid_s[i + 1]
-            y1 = y0 + dt * self.dynamics(grid[i], y0)
             while j < len(t_s) and t1 >= t_s[j]:
-                if t_s[j] == t0:
+                slots.append((j, i, 0 if t_s[j] == t0 else 1 if t_s[j] == t1 else 2))
+                j += 1
+        return grid, slots
+
+    def _euler(self, x0: Tensor, t: Tensor) -> Tensor:
+        """Explicit Euler on torchdiffeq's grid, with its linear interpolation at the output
+        times, operation for operation (so the same numbers); ``(B, T, d)``. A Python loop
+        without the solver's per-step machinery."""
+        grid, slots = self._euler_grid(t)
+        dts = (grid[1:] - grid[:-1]).unbind()
+        # Filled in place, as torchdiffeq does, so that backward sums in the same order.
+        out = torch.empty(len(t), *x0.shape, dtype=x0.dtype, device=x0.device)
+        out[0] = x0
+        k, y0 = 0, x0
+        for i, dt in enumerate(dts):
+            y1 = y0 + dt * self.dynamics(grid[i], y0)
+            while k < len(slots) and slots[k][1] == i:
+                j, _, kind = slots[k]
+                if kind == 0:
                     out[j] = y0
-                elif t_s[j] == t1:
+                elif kind == 1:
                     out[j] = y1
                 else:
                     out[j] = y0 + (t[j] - grid[i]) / (grid[i + 1] - grid[i]) * (y1 - y0)
-                j += 1
+                k += 1
             y0 = y1
+        return out.transpose(0, 1)
+
+    def _euler_compiled(self, x0: Tensor, t: Tensor) -> Tensor:
+        """:meth:`_euler` without autograd, :data:`PLAN_CHUNK` compiled steps per call, then
+        every output at once. The first step is eager: it fills whatever the Lyapunov
+        function's memo lacks (the compiled steps only read it)."""
+        grid, slots = self._euler_grid(t)
+        dts = grid[1:] - grid[:-1]
+        self.dynamics.nfe += len(dts)
+        ys = [x0.unsqueeze(0), (x0 + dts[0] * self.dynamics.terms(x0).f_hat).unsqueeze(0)]
+        dts = dts[1:]
+        # Pad to whole chunks with steps of length 0 (which leave the state as it is).
+        pad = -len(dts) % PLAN_CHUNK
+        dts = torch.cat([dts, dts.new_zeros(pad)])
+        for chunk in dts.split(PLAN_CHUNK):
+            ys.append(self._compiled_steps(ys[-1][-1], chunk))
+        Y = torch.cat(ys)[: len(grid)]  # (grid points, B, d)
+        # Slots cover the outputs in order: output 0 is grid point 0, then one slot each.
+        i = torch.tensor([0] + [i for _, i, _ in slots], device=x0.device)
+        kind = torch.tensor([0] + [kind for _, _, kind in slots], device=x0.device).view(-1, 1, 1)
+        lo, hi = Y[i], Y[i + 1]
+        w = ((t - grid[i]) / (grid[i + 1] - grid[i])).view(-1, 1, 1)
+        out = torch.where(kind == 0, lo, torch.where(kind == 1, hi, lo + w * (hi - lo)))
         return out.transpose(0, 1)
 
     def _odeint(self, x0: Tensor, t: Tensor, kwargs: dict) -> Tensor:

@@ -54,6 +54,10 @@ class StableNODEPolicy:
             (:class:`~stablenode_policy.envs.TrackerConfig`); default its defaults.
         gripper: ``"privileged"`` runs a ``"learned"`` model with the privileged grasp rule;
             default: the model's own mode.
+        compile: Plan through a compiled Euler step
+            (:meth:`~stablenode_policy.model.StableNODE.compile_planning`): the first plan per
+            batch size takes seconds to compile, later ones run several times faster; plans
+            agree with eager ones to float round-off.
     """
 
     def __init__(
@@ -64,10 +68,13 @@ class StableNODEPolicy:
         plan_steps: int | None = None,
         tracker_config: Any = None,
         gripper: str | None = None,
+        compile: bool = False,
     ) -> None:
         from .envs.tracker import WaypointTracker
 
         self.model = model.eval()
+        if compile:
+            self.model.compile_planning()
         self.config, self.norm = config, norm
         if plan_steps is None:
             plan_steps = math.ceil(PLAN_HORIZON * norm.steps_per_time)
@@ -88,6 +95,7 @@ class StableNODEPolicy:
         plan_steps: int | None = None,
         tracker_config: Any = None,
         gripper: str | None = None,
+        compile: bool = False,
     ) -> StableNODEPolicy:
         """Restores a policy from a ``stablenode train`` checkpoint.
 
@@ -108,7 +116,7 @@ class StableNODEPolicy:
             model.load_state_dict(ckpt["state_dict"])
         except RuntimeError as e:
             raise CheckpointError(f"{path}: weights do not fit the model: {e}") from None
-        return cls(model, config, norm, plan_steps, tracker_config, gripper)
+        return cls(model, config, norm, plan_steps, tracker_config, gripper, compile)
 
     @property
     def times(self) -> torch.Tensor:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from stablenode_policy.checkpoint import load_checkpoint
@@ -64,15 +65,18 @@ def test_collect_train_evaluate_resume(trained, capsys):
     first = load_records(out / "checkpoint" / "trials.jsonl")[0]
     assert len(first["planned"][0]) == 3 and len(first["executed"]) == first["steps"] + 1
 
-    # A run stopped after two trials, mid-write of the third: resuming runs only the third.
+    # A run stopped after two trials, mid-write of the third: resuming runs only the third,
+    # here planning through the compiled Euler step, which changes how fast, not what.
     log = out / "checkpoint" / "trials.jsonl"
     lines = log.read_text().splitlines()
     log.write_text("\n".join(lines[:2]) + "\n" + lines[2][:20])
-    assert cli_main(argv) == 0
+    assert cli_main([*argv, "--compile"]) == 0
     records = load_records(log)
     assert [r["trial"] for r in records] == [0, 1, 2]
-    assert records[2]["cube"] == json.loads(lines[2])["cube"]  # same seed, same scene
-    assert records[2]["success"] == json.loads(lines[2])["success"]
+    before = json.loads(lines[2])
+    assert records[2]["cube"] == before["cube"]  # same seed, same scene
+    assert records[2]["success"] == before["success"]
+    np.testing.assert_allclose(records[2]["planned"], before["planned"], atol=1e-4)
     # other settings on the same folder are refused
     assert cli_main([*argv, "--seed", "5"]) == 2
     assert "other settings" in capsys.readouterr().err

@@ -174,3 +174,45 @@ def test_euler_loop_is_torchdiffeqs_euler_to_the_bit(dtype, step_size):
         assert torch.equal(mine, ref.transpose(0, 1))
         assert all(torch.equal(a, b) for a, b in zip(grads_mine, grads_ref, strict=True))
         assert model.nfe == (len(t) - 1 if step_size is None else math.ceil(t[-1] / step_size))
+
+
+def test_compiled_planning_solves_as_the_eager_loop_and_leaves_training_exact():
+    # Planning (no autograd) through compiled Euler steps: the same solution up to float
+    # round-off, on and off the grid, at two batch sizes; the memo kept between plans follows
+    # the weights; a solve that backpropagates still takes the exact eager loop. Other solvers
+    # are refused.
+    from stablenode_policy.model import PLAN_CHUNK
+
+    model = _image_model()
+    model.solver = SolverConfig(method="euler", step_size=1 / 24)
+    y = torch.rand(3, 3, 84, 84)
+    times = (torch.linspace(0, 1, 25), torch.arange(30, dtype=torch.float32) / 17)
+    with torch.no_grad():
+        eager = [model(y[:n], t) for n in (1, 3) for t in times]
+    model.compile_planning()
+    steps, calls = model._compiled_steps, []
+    model._compiled_steps = lambda x, dts: calls.append(len(dts)) or steps(x, dts)
+    with torch.no_grad():
+        compiled = [model(y[:n], t) for n in (1, 3) for t in times]
+    for a, b in zip(compiled, eager, strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    n_steps = (24, math.ceil(times[1][-1] * 24))
+    assert model.nfe == n_steps[1]
+    assert calls == 2 * [PLAN_CHUNK] * sum(math.ceil((n - 1) / PLAN_CHUNK) for n in n_steps)
+    # Weights changed in place (as by an optimizer): the next plan follows them.
+    with torch.no_grad():
+        for p in model.flow.parameters():
+            p.mul_(1.1)
+        moved = model(y, times[1])
+    model.compile_planning(False)
+    with torch.no_grad():
+        torch.testing.assert_close(moved, model(y, times[1]), rtol=1e-5, atol=1e-5)
+    model.compile_planning()
+    z = model(y, times[1])
+    model.compile_planning(False)
+    ref = model(y, times[1])
+    assert torch.equal(z, ref) and z.requires_grad
+    model.solver = SolverConfig(method="dopri5")
+    with pytest.raises(ValueError, match="euler"):
+        model.compile_planning()
