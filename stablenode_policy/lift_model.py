@@ -14,9 +14,9 @@ around its centre, so the paper's rectangle gives the paper's attractors exactly
 Two gripper variants:
 
 - ``"privileged"`` (the paper's): attractors at grasp height; the model learns each demo's
-  approach segment, from the first step up to the step its gripper starts closing. Grasping
-  is part of the transient; a privileged rule (the tracker's) closes the gripper near the cube
-  and lifts.
+  approach segment, from the first step to the grasp: the hand's lowest point once its gripper
+  is commanded shut (:func:`approach_end`). Grasping is part of the transient; a privileged
+  rule (the tracker's) closes the gripper near the cube and lifts.
 - ``"learned"`` (image-only): a seventh output channel is the gripper command; the model learns
   whole demos (approach, grasp, lift) and its attractors sit ``lift_height`` above the
   rectangle with the gripper closed, so execution needs no simulator state.
@@ -46,6 +46,7 @@ from .model import SolverConfig, StableNODE
 from .nets import MLP
 
 __all__ = [
+    "DESCENT_STEP",
     "GRASP_HEIGHT",
     "GRIPPER_MODES",
     "LiftModelConfig",
@@ -56,6 +57,10 @@ __all__ = [
     "fit_normalization",
     "prepare_targets",
 ]
+
+#: Metres a step the hand must still descend for the approach to go on past the close command
+#: (:func:`approach_end`).
+DESCENT_STEP = 1e-3
 
 #: World height of a resting cube's centre (table 0.8 m + half-size ~0.02 m): the paper's 0.82.
 GRASP_HEIGHT = 0.82
@@ -235,19 +240,35 @@ def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> Stab
     )
 
 
-def approach_end(gripper: np.ndarray) -> int:
-    """Index of the last open-gripper step before the gripper first closes (``T - 1`` if never).
+def approach_end(gripper: np.ndarray, height: np.ndarray | None = None) -> int:
+    """Index of a demo's last approach step (``T - 1`` if the gripper never closes).
+
+    Without ``height``: the last open-gripper step before the gripper first closes. With the
+    hand's height ``height``: from there, on along the descent for as long as the hand still
+    goes down by more than :data:`DESCENT_STEP` a step. The fingers take several steps to
+    close, and a demonstrator may command them shut while the hand is still descending
+    (centimetres above the grasp); the hand's lowest point is where the grasp is.
 
     Args:
         gripper: a demo's gripper actions (-1 open, +1 close), shape ``(T,)``.
+        height: the end-effector's height, shape ``(T,)``.
     """
     closed = np.flatnonzero(np.asarray(gripper) > 0)
-    return max(int(closed[0]) - 1, 0) if len(closed) else len(gripper) - 1
+    if not len(closed):
+        return len(gripper) - 1
+    end = max(int(closed[0]) - 1, 0)
+    if height is not None:
+        z = np.asarray(height, dtype=np.float64)
+        while end + 1 < len(z) and z[end + 1] < z[end] - DESCENT_STEP:
+            end += 1
+    return end
 
 
-def _segment(config: LiftModelConfig, gripper: np.ndarray) -> int:
+def _segment(config: LiftModelConfig, gripper: np.ndarray, pos: np.ndarray) -> int:
     """Number of steps of a demo the model learns."""
-    return approach_end(gripper) + 1 if config.gripper == "privileged" else len(gripper)
+    if config.gripper != "privileged":
+        return len(gripper)
+    return approach_end(gripper, np.asarray(pos)[:, 2]) + 1
 
 
 def fit_normalization(
@@ -256,7 +277,7 @@ def fit_normalization(
     """The normalization for ``config`` and these demos (velocity RMS ``config.velocity_rms``)."""
     (x0, x1), (y0, y1) = config.x_range, config.y_range
     offset = ((x0 + x1) / 2, (y0 + y1) / 2, GRASP_HEIGHT)
-    lengths = [_segment(config, g) for g in gripper]
+    lengths = [_segment(config, g, p) for g, p in zip(gripper, eef_pos, strict=True)]
     if min(lengths) < 2:
         raise ValueError(f"every demo needs >= 2 steps to learn; the shortest has {min(lengths)}")
     norm = OutputNormalization(offset, config.pos_scale, 1.0, float(np.mean(lengths) - 1))
@@ -293,7 +314,7 @@ def prepare_targets(
     """
     out = []
     for pos, grip in zip(eef_pos, gripper, strict=True):
-        n = _segment(config, grip)
+        n = _segment(config, grip, pos)
         if n < 2:
             raise ValueError(f"a demo has {n} step(s) to learn; need >= 2")
         p, v, g = _resample(np.asarray(pos[:n], np.float64), np.asarray(grip[:n]), config.samples)

@@ -15,6 +15,7 @@ from stablenode_policy.datasets import RobomimicWriter, plan_lift
 from stablenode_policy.datasets.scripted import DemoStyle
 from stablenode_policy.encoders import ConvEncoder
 from stablenode_policy.lift_model import (
+    DESCENT_STEP,
     LiftModelConfig,
     OutputNormalization,
     approach_end,
@@ -119,12 +120,12 @@ def test_targets_cover_the_approach_segment():
     targets = prepare_targets(config, norm, paths, grippers)
     assert targets.shape == (3, 25, 6)
     for z, pos, grip in zip(targets, paths, grippers, strict=True):
-        end = approach_end(grip)
-        assert grip[end] < 0 and grip[end + 1] > 0
+        end = approach_end(grip, pos[:, 2])
+        assert grip[end + 1] > 0 and pos[end + 1, 2] >= pos[end, 2] - DESCENT_STEP
         np.testing.assert_allclose(norm.positions(z[[0, -1]]), pos[[0, end]], atol=1e-12)
     # the configured velocity RMS, and the mean approach length sets the time scale
     assert np.sqrt(np.mean(targets[..., 3:] ** 2)) == pytest.approx(config.velocity_rms, rel=1e-6)
-    lengths = [approach_end(g) + 1 for g in grippers]
+    lengths = [approach_end(g, p[:, 2]) + 1 for g, p in zip(grippers, paths, strict=True)]
     assert norm.steps_per_time == pytest.approx(np.mean(lengths) - 1)
 
     learned = LiftModelConfig(gripper="learned", samples=40)
@@ -132,6 +133,17 @@ def test_targets_cover_the_approach_segment():
     assert z.shape == (3, 40, 7)
     np.testing.assert_allclose(z[:, 0, 6], -1.0)
     np.testing.assert_allclose(z[:, -1, 6], 1.0)
+
+
+def test_the_approach_ends_at_the_grasp_not_at_the_close_command():
+    # Commanded shut while still descending fast (the fingers take steps to close): the
+    # approach follows the descent to the hand's lowest point, then stops.
+    grip = np.array([-1, -1, -1, 1, 1, 1, 1, 1, 1], dtype=float)
+    z = np.array([1.0, 0.95, 0.9, 0.86, 0.84, 0.83, 0.8295, 0.85, 0.9])
+    assert approach_end(grip) == 2  # the last open step
+    assert approach_end(grip, z) == 5  # 0.83 -> 0.8295 descends less than DESCENT_STEP
+    assert approach_end(grip, np.full(9, 0.83)) == 2  # already down: ends where it closes
+    assert approach_end(-np.ones(4), np.linspace(1, 0, 4)) == 3  # never closes: all of it
 
 
 def test_a_demo_too_short_to_learn_is_an_error():
