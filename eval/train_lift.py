@@ -63,6 +63,7 @@ def train_lift(
     resume: bool = False,
     force: bool = False,
     checkpoint_every: int = 50,
+    augment: int = 0,
     tensorboard: bool = False,
     progress: bool = True,
     command: str = "",
@@ -79,6 +80,8 @@ def train_lift(
         resume: Continue from ``out/model.pt``; its configuration must match.
         force: Start over even if ``out/model.pt`` exists.
         checkpoint_every: Steps between checkpoints.
+        augment: Synthetic demos to add, the cube moved in real demos' first frames
+            (:func:`~stablenode_policy.datasets.augment.augment_demos`, seeded by the train seed).
         tensorboard: Also log the loss to ``out/tensorboard``.
         progress: Show a progress bar.
         command: The command line, recorded in the checkpoint.
@@ -102,6 +105,8 @@ def train_lift(
     rank = rank_and_world()[0]
     device = torch.device(device)
     n_demos = _positive_int("--demos", n_demos)
+    if isinstance(augment, bool) or not isinstance(augment, int) or augment < 0:
+        raise ValueError(f"--augment must be an int >= 0, got {augment!r}")
     checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     train_config = train_config or TrainConfig(steps=1000, k=15.0, batch_size=120)
     out = Path(out)
@@ -116,6 +121,11 @@ def train_lift(
     demos = load_demos(dataset, max_demos=n_demos)
     if len(demos) < n_demos:
         raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos")
+    real_names = list(demos.names)
+    if augment:
+        from stablenode_policy.datasets.augment import augment_demos
+
+        demos = augment_demos(demos, augment, dataset_rectangle(demos.env_args), train_config.seed)
     config = LiftModelConfig(**{**dataset_rectangle(demos.env_args), **(model_overrides or {})})
     norm = fit_normalization(config, demos.eef_pos, demos.gripper)
     targets = torch.as_tensor(
@@ -132,7 +142,8 @@ def train_lift(
     optimizer = torch.optim.Adam(model.parameters(), lr=train_config.lr)
     losses: list[float] = []
     start_step, elapsed = 0, 0.0
-    dataset_info = {"path": str(dataset), "names": list(demos.names), "demos": n_demos}
+    dataset_info = {"path": str(dataset), "names": real_names, "demos": n_demos}
+    dataset_info["augment"] = augment
     if resume and path.exists():
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.
@@ -140,11 +151,13 @@ def train_lift(
             "model_config": ckpt["model_config"],
             "train_config": {**ckpt["train_config"], "steps": None},
             "demos": ckpt["dataset"]["names"],
+            "augment": ckpt["dataset"].get("augment", 0),
         }
         now = {
             "model_config": config.to_dict(),
             "train_config": {**dataclasses.asdict(train_config), "steps": None},
-            "demos": list(demos.names),
+            "demos": real_names,
+            "augment": augment,
         }
         changed = sorted(key for key in now if _jsonable(saved[key]) != _jsonable(now[key]))
         if changed:
@@ -317,6 +330,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="where to train; under torchrun with cuda, each process uses cuda:LOCAL_RANK",
     )
     p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument(
+        "--augment",
+        type=int,
+        default=0,
+        metavar="N",
+        help="add N synthetic demos: the cube moved in real demos' first frames, their paths "
+        "bent to reach it (for few-shot training)",
+    )
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     p.add_argument("--force", action="store_true", help="start over, replacing OUT/model.pt")
     p.add_argument("--tensorboard", action="store_true", help="log the loss to OUT/tensorboard")
@@ -378,6 +399,7 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             force=args.force,
             checkpoint_every=args.checkpoint_every,
+            augment=args.augment,
             tensorboard=args.tensorboard,
             progress=not args.no_progress,
             command=shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),

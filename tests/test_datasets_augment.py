@@ -1,0 +1,99 @@
+"""Synthetic demos with the cube moved in the first frame: pixels, paths, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stablenode_policy.datasets import Demos, DemoStyle, plan_lift
+from stablenode_policy.datasets.augment import (
+    augment_demos,
+    cube_centroid,
+    cube_mask,
+    pixel_map,
+    shift_cube,
+)
+from stablenode_policy.lift_model import approach_end
+
+RECT = {"x_range": (-0.03, 0.03), "y_range": (-0.02, 0.02)}
+PX_PER_M = 300.0  # the drawn scene: row 42 + 300 x, column 42 + 300 y
+
+
+def scene(cube_xy, size=6):
+    """A grey table with a red square centred where the camera would see ``cube_xy``."""
+    frame = np.full((84, 84, 3), 200, np.uint8)
+    frame[:8] = (60, 60, 70)  # an "arm" at the top, which must stay as it is
+    r, c = 42 + PX_PER_M * cube_xy[0], 42 + PX_PER_M * cube_xy[1]
+    r0, c0 = int(round(r - size / 2)), int(round(c - size / 2))
+    frame[r0 : r0 + size, c0 : c0 + size] = (180, 30, 40)
+    return frame
+
+
+def demos_at(cubes):
+    paths, grippers = [], []
+    for k, cube in enumerate(cubes):
+        start = np.array([-0.1, 0.01 * k, 1.0])
+        pos, grip = plan_lift(start, np.array([*cube, 0.82]), DemoStyle())
+        paths.append(pos)
+        grippers.append(grip)
+    frames = np.stack([scene(c) for c in cubes])
+    names = tuple(f"demo_{k}" for k in range(len(cubes)))
+    return Demos("synthetic", names, frames, tuple(paths), tuple(grippers))
+
+
+CUBES = [(0.02, 0.01), (-0.02, 0.015), (0.0, -0.015), (-0.025, -0.01), (0.01, 0.0)]
+
+
+def test_the_pixel_map_finds_the_camera_and_centroids_follow_the_cube():
+    demos = demos_at(CUBES)
+    A = pixel_map(demos)  # [x, y, 1] -> (column, row)
+    np.testing.assert_allclose(A[:2], [[0, PX_PER_M], [PX_PER_M, 0]], atol=0.1 * PX_PER_M)
+    for frame, cube in zip(demos.first_frames, CUBES, strict=True):
+        u, v = cube_centroid(frame)  # the square is drawn on whole pixels
+        assert abs(v - (42 + PX_PER_M * cube[0])) <= 1 and abs(u - (42 + PX_PER_M * cube[1])) <= 1
+    with pytest.raises(ValueError, match=">= 3 demos"):
+        pixel_map(demos_at(CUBES[:2]))
+    with pytest.raises(ValueError, match="no cube"):
+        cube_centroid(np.full((84, 84, 3), 200, np.uint8))
+
+
+def test_shifting_moves_the_cube_and_nothing_else():
+    frame = scene((0.0, 0.0))
+    moved = shift_cube(frame, (3.0, -5.0))
+    np.testing.assert_allclose(cube_centroid(moved), cube_centroid(frame) + [3.0, -5.0], atol=0.05)
+    assert cube_mask(moved).sum() == cube_mask(frame).sum()
+    np.testing.assert_array_equal(moved[:8], frame[:8])  # the arm stays
+    far = shift_cube(frame, (15.0, 0.0))  # where the cube was, the table shows again
+    np.testing.assert_allclose(far[38:46, 38:46], 200, atol=2)
+    half = shift_cube(frame, (0.5, 0.0))  # sub-pixel: the centroid moves half a pixel
+    assert cube_centroid(half)[0] == pytest.approx(cube_centroid(frame)[0] + 0.5, abs=0.1)
+
+
+def test_synthetic_demos_show_and_reach_their_cube():
+    demos = demos_at(CUBES)
+    out = augment_demos(demos, 30, RECT, seed=3)
+    assert len(out) == 35 and out.names[:5] == demos.names and out.names[5].startswith("demo_")
+    np.testing.assert_array_equal(out.first_frames[:5], demos.first_frames)
+    A = pixel_map(demos)
+    for k in range(5, 35):
+        source = demos.names.index(out.names[k].split("+")[0])
+        pos, src = out.eef_pos[k], demos.eef_pos[source]
+        grip = out.gripper[k]
+        np.testing.assert_array_equal(grip, demos.gripper[source])
+        end = approach_end(grip, pos[:, 2])
+        target = pos[end, :2]
+        assert RECT["x_range"][0] <= target[0] <= RECT["x_range"][1]
+        assert RECT["y_range"][0] <= target[1] <= RECT["y_range"][1]
+        np.testing.assert_array_equal(pos[0], src[0])  # starts where the demo starts
+        np.testing.assert_array_equal(pos[:, 2], src[:, 2])  # heights as they were
+        shift = pos[end:, :2] - src[end:, :2]  # grasp and lift moved as one
+        np.testing.assert_allclose(shift, np.broadcast_to(shift[0], shift.shape), atol=1e-12)
+        # the frame shows the cube where the path grasps it
+        np.testing.assert_allclose(
+            cube_centroid(out.first_frames[k]), np.append(target, 1) @ A, atol=0.6
+        )
+    again = augment_demos(demos, 30, RECT, seed=3)
+    np.testing.assert_array_equal(again.first_frames, out.first_frames)
+    assert augment_demos(demos, 0, RECT) is demos
+    with pytest.raises(ValueError, match=">= 0"):
+        augment_demos(demos, -1, RECT)
