@@ -345,6 +345,18 @@ def test_train_resumes_exactly(tmp_path):
     assert policy.plan(np.zeros((84, 84, 3), np.uint8)).shape[2] == 3
 
 
+def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_path):
+    data = write_synthetic_file(tmp_path / "demos.hdf5", 5)
+    out = tmp_path / "aug"
+    assert cli_main(train_argv(data, out, 2, "--augment", "6")) == 0
+    ckpt = load_checkpoint(out / "model.pt", kind="lift")
+    assert ckpt["dataset"]["augment"] == 6
+    assert ckpt["dataset"]["names"] == [f"demo_{i}" for i in range(4)]  # the real ones
+    assert cli_main(train_argv(data, out, 3, "--augment", "3", "--resume")) == 2
+    assert cli_main(train_argv(data, out, 3, "--augment", "6", "--resume")) == 0
+    assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment", "-1")) == 2
+
+
 def test_train_rejects_bad_options(tmp_path, capsys):
     data = write_synthetic_file(tmp_path / "demos.hdf5", 2)
     out = tmp_path / "run"
