@@ -159,9 +159,10 @@ class StableNODE(nn.Module):
         return self
 
     def _weights_key(self) -> tuple:
-        """Identifies the weights and output attractors that the attractors' placement and the
-        Lyapunov memo depend on; any in-place update bumps a tensor's version."""
-        tensors = [*self.dynamics.parameters()]
+        """Identifies what the attractors' placement and the Lyapunov memo depend on: the
+        dynamics' weights and buffers (its attractors), the flow's, and the output attractors.
+        An in-place update bumps a tensor's version; a reassignment changes its identity."""
+        tensors = [*self.dynamics.parameters(), *self.dynamics.buffers()]
         if self.flow is not None:
             tensors += [*self.flow.parameters(), *self.flow.buffers()]
         if self.z_star is not None:
@@ -200,10 +201,9 @@ class StableNODE(nn.Module):
         t = self._check_times(t, x0)
         self.dynamics.nfe = 0
         if self._compiled_steps is not None and not torch.is_grad_enabled():
-            key = self._weights_key()
-            if key != self._plan_key:  # new weights: place the attractors, start a new memo
-                self.sync_attractors()
-                self._plan_memo, self._plan_key = None, key
+            if self._weights_key() != self._plan_key:  # new weights: place the attractors
+                self.sync_attractors()  # (which replaces the Lyapunov's attractor buffers)
+                self._plan_memo, self._plan_key = None, self._weights_key()
             with self.dynamics.lyapunov.cached(self._plan_memo) as memo:
                 x = self._euler_compiled(x0, t)
             self._plan_memo = memo

@@ -208,6 +208,15 @@ def test_compiled_planning_solves_as_the_eager_loop_and_leaves_training_exact():
     model.compile_planning(False)
     with torch.no_grad():
         torch.testing.assert_close(moved, model(y, times[1]), rtol=1e-5, atol=1e-5)
+    # Latent attractors set by hand (no output attractors to place them): followed as well.
+    free = StableNODE(model.dynamics, model.encoder, model.flow, solver=model.solver)
+    with torch.no_grad():
+        free.compile_planning()
+        free(y, times[1])
+        free.dynamics.lyapunov.attractors = free.dynamics.lyapunov.attractors + 0.3
+        shifted = free(y, times[1])
+        free.compile_planning(False)
+        torch.testing.assert_close(shifted, free(y, times[1]), rtol=1e-5, atol=1e-5)
     model.compile_planning()
     z = model(y, times[1])
     model.compile_planning(False)
