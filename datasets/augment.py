@@ -89,12 +89,19 @@ def pixel_map(demos: Demos) -> np.ndarray:
     Raises:
         ValueError: fewer than 3 demos, or their grasp points are collinear.
     """
-    if len(demos) < 3:
-        raise ValueError(f"moving the cube needs >= 3 demos to place it, got {len(demos)}")
-    X = np.column_stack([_grasp_points(demos), np.ones(len(demos))])
+    return _fit_pixel_map(_grasp_points(demos), _centroids(demos))
+
+
+def _centroids(demos: Demos) -> np.ndarray:
+    return np.stack([cube_centroid(f) for f in demos.first_frames])
+
+
+def _fit_pixel_map(grasp: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    if len(grasp) < 3:
+        raise ValueError(f"moving the cube needs >= 3 demos to place it, got {len(grasp)}")
+    X = np.column_stack([grasp, np.ones(len(grasp))])
     if np.linalg.matrix_rank(X) < 3:
         raise ValueError("the demos' grasp points are collinear: cannot map them to pixels")
-    uv = np.stack([cube_centroid(f) for f in demos.first_frames])
     return np.linalg.lstsq(X, uv, rcond=None)[0]
 
 
@@ -152,9 +159,8 @@ def augment_demos(
         raise ValueError(f"n must be an int >= 0, got {n!r}")
     if n == 0:
         return demos
-    A = pixel_map(demos)
-    grasp = _grasp_points(demos)
-    centroids = np.stack([cube_centroid(f) for f in demos.first_frames])
+    grasp, centroids = _grasp_points(demos), _centroids(demos)
+    A = _fit_pixel_map(grasp, centroids)
     rng = np.random.default_rng(seed)
     (x0, x1), (y0, y1) = rect["x_range"], rect["y_range"]
     names, frames = list(demos.names), [demos.first_frames]

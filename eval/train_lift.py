@@ -121,12 +121,12 @@ def train_lift(
     demos = load_demos(dataset, max_demos=n_demos)
     if len(demos) < n_demos:
         raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos")
-    real_names = list(demos.names)
+    real_names, rect = list(demos.names), dataset_rectangle(demos.env_args)
     if augment:
         from stablenode_policy.datasets.augment import augment_demos
 
-        demos = augment_demos(demos, augment, dataset_rectangle(demos.env_args), train_config.seed)
-    config = LiftModelConfig(**{**dataset_rectangle(demos.env_args), **(model_overrides or {})})
+        demos = augment_demos(demos, augment, rect, train_config.seed)
+    config = LiftModelConfig(**{**rect, **(model_overrides or {})})
     norm = fit_normalization(config, demos.eef_pos, demos.gripper)
     targets = torch.as_tensor(
         prepare_targets(config, norm, demos.eef_pos, demos.gripper), dtype=torch.float32
@@ -142,8 +142,12 @@ def train_lift(
     optimizer = torch.optim.Adam(model.parameters(), lr=train_config.lr)
     losses: list[float] = []
     start_step, elapsed = 0, 0.0
-    dataset_info = {"path": str(dataset), "names": real_names, "demos": n_demos}
-    dataset_info["augment"] = augment
+    dataset_info = {
+        "path": str(dataset),
+        "names": real_names,
+        "demos": n_demos,
+        "augment": augment,
+    }
     if resume and path.exists():
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.

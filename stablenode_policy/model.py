@@ -207,17 +207,16 @@ class StableNODE(nn.Module):
             with self.dynamics.lyapunov.cached(self._plan_memo) as memo:
                 x = self._euler_compiled(x0, t)
             self._plan_memo = memo
-            self.nfe = self.dynamics.nfe
-            return x
-        self.sync_attractors()
-        with self.dynamics.lyapunov.cached():
-            cfg = self.solver
-            if cfg.method == "euler" and not cfg.adjoint:
-                x = self._euler(x0, t)
-            else:
-                options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
-                kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
-                x = self._odeint(x0, t, kwargs).transpose(0, 1)
+        else:
+            self.sync_attractors()
+            with self.dynamics.lyapunov.cached():
+                cfg = self.solver
+                if cfg.method == "euler" and not cfg.adjoint:
+                    x = self._euler(x0, t)
+                else:
+                    options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
+                    kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
+                    x = self._odeint(x0, t, kwargs).transpose(0, 1)
         self.nfe = self.dynamics.nfe
         return x
 
