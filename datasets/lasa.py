@@ -39,6 +39,7 @@ __all__ = [
     "Normalization",
     "downsample",
     "load_shape",
+    "resample",
     "subsample",
 ]
 
@@ -222,6 +223,39 @@ def downsample(positions: np.ndarray, times: np.ndarray, n: int) -> tuple[np.nda
         raise ValueError(f"n must be an integer with 2 <= n <= T = {T}, got {n!r}")
     idx = np.rint(np.linspace(0, T - 1, int(n))).astype(np.intp)
     return positions[..., idx, :], times[..., idx]
+
+
+def resample(positions: np.ndarray, times: np.ndarray, n: int) -> np.ndarray:
+    """Every demo rescaled to one duration and resampled at ``n`` evenly spaced times, by
+    linear interpolation between its samples (which may be irregular).
+
+    Sample ``i`` of demo ``k`` is its position at ``t_k0 + i (t_k,end - t_k0) / (n - 1)``, so
+    the result lies on one time grid of spacing ``T / (n - 1)`` for any common duration ``T``
+    (the demos' own durations differ by some percent; the grid uses their mean).
+
+    Arguments:
+        positions: ``(K, M, d)``.
+        times: ``(K, M)``, strictly increasing per demo.
+        n: samples per demo, ``>= 2``.
+
+    Returns:
+        ``(K, n, d)``.
+    """
+    positions, times = np.asarray(positions, dtype=np.float64), np.asarray(times, np.float64)
+    if positions.ndim != 3 or times.shape != positions.shape[:2]:
+        raise ValueError(
+            f"positions must be (K, M, d) and times (K, M), got {positions.shape}, {times.shape}"
+        )
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    if not (np.diff(times, axis=1) > 0).all():
+        raise ValueError("times must be strictly increasing within every demo")
+    out = np.empty((positions.shape[0], int(n), positions.shape[2]))
+    for k, (p, t) in enumerate(zip(positions, times, strict=True)):
+        grid = np.linspace(t[0], t[-1], int(n))
+        for c in range(p.shape[1]):
+            out[k, :, c] = np.interp(grid, t, p[:, c])
+    return out
 
 
 def subsample(

@@ -8,25 +8,41 @@ import numpy as np
 import torch
 
 from stablenode_policy.dynamics import StableDynamics
+from stablenode_policy.model import StableNODE
 
 __all__ = ["plot_vector_fields"]
 
 
-def _grid_terms(dyn: StableDynamics, extent: tuple[float, float, float, float], n: int):
+def _grid_terms(
+    subject: StableDynamics | StableNODE, extent: tuple[float, float, float, float], n: int
+):
+    r"""The terms of eq. (4) on an ``n x n`` grid of the OUTPUT plane. A model with an output
+    map :math:`\psi` is evaluated at :math:`x = \psi^{-1}(z)` and its fields are pushed
+    forward, :math:`\dot z = J_\psi(x) \dot x`."""
+    model = subject if isinstance(subject, StableNODE) else None
+    dyn = subject.dynamics if model is not None else subject
+    flow = None if model is None else model.flow
     xs = np.linspace(extent[0], extent[1], n)
     ys = np.linspace(extent[2], extent[3], n)
     X, Y = np.meshgrid(xs, ys)
     pts = torch.as_tensor(np.stack([X.ravel(), Y.ravel()], -1), dtype=torch.get_default_dtype())
+    if model is not None:
+        model.sync_attractors()
     with torch.no_grad(), dyn.lyapunov.cached():
-        T = dyn.terms(pts)
+        x = pts if flow is None else flow.inverse(pts)
+        T = dyn.terms(x)
+        f, f_hat = T.f, T.f_hat
+        if flow is not None:
+            f = torch.func.jvp(flow, (x,), (f,))[1]
+            f_hat = torch.func.jvp(flow, (x,), (f_hat,))[1]
     shape = X.shape
-    f = T.f.numpy().reshape(*shape, 2)
-    f_hat = T.f_hat.numpy().reshape(*shape, 2)
+    f = f.numpy().reshape(*shape, 2)
+    f_hat = f_hat.numpy().reshape(*shape, 2)
     return X, Y, f, f_hat, T.L.numpy().reshape(shape), T.V.numpy().reshape(shape)
 
 
 def plot_vector_fields(
-    dyn: StableDynamics,
+    dyn: StableDynamics | StableNODE,
     demos: np.ndarray,
     reproductions: np.ndarray,
     path: str | Path,
@@ -38,7 +54,8 @@ def plot_vector_fields(
     with the regions where ``L(x) > 0`` (the corrective term acts) shaded.
 
     Arguments:
-        dyn: trained 2-D dynamics (identity input and output maps).
+        dyn: trained 2-D dynamics (identity maps), or a planar StableNODE, drawn in its
+            output space (the fields pushed forward through its output map).
         demos: demonstrated trajectories ``(K, M, 2)`` (drawn solid red).
         reproductions: generated trajectories ``(K, T, 2)`` from the demos' initial points
             (drawn dashed white).
@@ -71,7 +88,7 @@ def plot_vector_fields(
         for k in range(len(demos)):
             ax.plot(demos[k, :, 0], demos[k, :, 1], color="#e8483b", lw=2.2)
             ax.plot(reproductions[k, :, 0], reproductions[k, :, 1], "--", color="white", lw=1.4)
-        for c in dyn.lyapunov.attractors.detach().numpy():
+        for c in _output_attractors(dyn):
             ax.plot(*c, marker="*", color="#7CFC00", ms=14, mec="k")
         ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal", title=label)
     if title:
@@ -81,3 +98,10 @@ def plot_vector_fields(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _output_attractors(subject: StableDynamics | StableNODE) -> np.ndarray:
+    if isinstance(subject, StableNODE):
+        with torch.no_grad():
+            return subject.decode(subject.latent_attractors()).numpy()
+    return subject.lyapunov.attractors.detach().numpy()

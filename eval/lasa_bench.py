@@ -49,6 +49,7 @@ from stablenode_policy.datasets.lasa import (
     LasaShape,
     downsample,
     load_shape,
+    resample,
     subsample,
 )
 
@@ -71,9 +72,12 @@ __all__ = [
 ]
 
 METHODS: tuple[str, ...] = ("stablenode", "dsd", "ef")
+#: Record folders in report order: the default StableNODE, its paper recipe, the baselines.
+RECORD_METHODS: tuple[str, ...] = ("stablenode", "stablenode-paper", "dsd", "ef")
 BACKENDS: tuple[str, ...] = ("local", "ray")
-DEFAULT_STEPS: dict[str, int] = {"stablenode": 400, "dsd": 400, "ef": 600}
-DEFAULT_LR: dict[str, float] = {"stablenode": 5e-3, "dsd": 5e-3, "ef": 1e-3}
+#: Steps and learning rates of the baselines (StableNODE's are its recipe's).
+DEFAULT_STEPS: dict[str, int] = {"dsd": 400, "ef": 600}
+DEFAULT_LR: dict[str, float] = {"dsd": 5e-3, "ef": 1e-3}
 TRAIN_HORIZON = 1.5  # generate (and train) up to this multiple of the mean demo duration
 EVAL_HORIZON = 2.0
 EVAL_SAMPLES = 1000
@@ -118,6 +122,7 @@ def train_lasa(
     seed: int = 0,
     progress: bool = True,
     sampling: tuple[str, int] | None = None,
+    variant: str = "default",
 ) -> TrainedLasa:
     """Train one method on one LASA shape with the settings of the module docstring.
 
@@ -133,6 +138,9 @@ def train_lasa(
             spaced or at random times (``mode`` ``"uniform"`` or ``"irregular"``, see
             :func:`~stablenode_policy.datasets.lasa.subsample`); ``None``: ``stablenode`` and
             ``dsd`` train on ``points`` uniform samples and ``ef`` on the full demos.
+        variant: StableNODE's recipe, a key of
+            :data:`~stablenode_policy.lasa_model.LASA_RECIPES` (``"default"`` or ``"paper"``);
+            the other methods have one.
     """
     from stablenode_policy.baselines import (
         EuclideanizingFlow,
@@ -141,15 +149,20 @@ def train_lasa(
         fit_dsd,
         fit_ef,
     )
-    from stablenode_policy.lasa_model import LasaModelConfig, build_lasa_model
-    from stablenode_policy.train import TrainConfig
+    from stablenode_policy.lasa_model import LASA_RECIPES, build_lasa_model
+    from stablenode_policy.train import TrainConfig, fit, shooting_windows
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
-    steps = DEFAULT_STEPS[method] if steps is None else steps
+    if variant not in LASA_RECIPES:
+        raise ValueError(f"variant must be one of {', '.join(LASA_RECIPES)}; got {variant!r}")
+    recipe = LASA_RECIPES[variant]
+    if steps is None:
+        steps = recipe.steps if method == "stablenode" else DEFAULT_STEPS[method]
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"steps must be an int >= 0, got {steps!r}")
-    lr = DEFAULT_LR[method] if lr is None else lr
+    if lr is None:
+        lr = recipe.lr if method == "stablenode" else DEFAULT_LR[method]
     torch.manual_seed(seed)
     demos_n = shape.normalized()  # (7, 1000, 2) in [-1, 1]^2, attractor at 0
     times = shape.times - shape.times[:, :1]
@@ -168,17 +181,27 @@ def train_lasa(
 
     t0 = time.perf_counter()
     if method == "stablenode":
-        train_pos = data_pos
-        lasa_config = LasaModelConfig()  # the paper's settings
+        lasa_config = recipe.model_config(duration)
         model: nn.Module = build_lasa_model(lasa_config)
-        demos_t = torch.as_tensor(train_pos, dtype=f32)
-        # Train past the demos' end: the extra points must stay at the attractor, so the loss
-        # also penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
-        t = torch.linspace(0.0, TRAIN_HORIZON * duration, points)
-        losses, stopped = _fit_until_stiff(model, demos_t, t, config, progress)
-        settings.update(points=points, **lasa_config.to_dict())
-        if stopped is not None:
-            settings["stopped_early"] = stopped
+        settings.update(variant=variant, points=points, **lasa_config.to_dict())
+        if recipe.objective == "ahd":
+            demos_t = torch.as_tensor(data_pos, dtype=f32)
+            # Train past the demos' end: the extra points must stay at the attractor, so the
+            # loss also penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
+            t = torch.linspace(0.0, TRAIN_HORIZON * duration, points)
+            losses, stopped = _fit_until_stiff(model, demos_t, t, config, progress)
+            if stopped is not None:
+                settings["stopped_early"] = stopped
+        else:
+            # Demos laid on one grid of spacing T / (points - 1); short Euler solves of
+            # `window` steps from every sample (and from the end point, where the demo rests).
+            grid = torch.as_tensor(resample(data_pos, data_t, points), dtype=f32)
+            starts, targets = shooting_windows(grid, recipe.window, recipe.stride, recipe.hold)
+            t = lasa_config.step_size * torch.arange(recipe.window + 1, dtype=f32)
+            config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
+            losses = fit(model, starts, targets, t, config, progress=progress)
+            # the recipe's other fields (its steps and lr are the ones run, set above)
+            settings.update({k: v for k, v in recipe.to_dict().items() if k not in settings})
     elif method == "dsd":
         n = data_pos.shape[1]
         dt = duration / (n - 1)
@@ -213,6 +236,7 @@ def train_lasa(
             n_layers=10,
             n_features=100,
             lengthscale=0.45,
+            loss="smooth_l1",
             rollout="closed form",
         )
     train_s = time.perf_counter() - t0
@@ -284,6 +308,42 @@ def _fit_until_stiff(
     return losses, None
 
 
+def save_lasa_checkpoint(trained: TrainedLasa, path: str | Path, **extra: Any) -> Path:
+    """Save a trained StableNODE as a ``"lasa"`` checkpoint (``stablenode verify`` reads it):
+    its :class:`~stablenode_policy.lasa_model.LasaModelConfig`, weights, the latent range of
+    its training demos, the shape's mean duration and normalization, and ``extra``."""
+    from stablenode_policy.checkpoint import code_revision, save_checkpoint
+    from stablenode_policy.lasa_model import LasaModelConfig
+
+    if trained.method != "stablenode":
+        raise ValueError(f"only StableNODE models have lasa checkpoints, not {trained.method!r}")
+    shape, model = trained.shape, trained.model
+    names = {f.name for f in dataclasses.fields(LasaModelConfig)}
+    config = {k: v for k, v in trained.settings.items() if k in names}
+    with torch.no_grad():
+        demos = torch.as_tensor(shape.normalized().reshape(-1, 2), dtype=torch.float32)
+        latent = model.encode(demos).numpy()
+    return save_checkpoint(
+        path,
+        "lasa",
+        model_config=LasaModelConfig.from_dict(config).to_dict(),
+        state_dict=model.state_dict(),
+        latent_range={"low": latent.min(0).tolist(), "high": latent.max(0).tolist()},
+        shape=shape.name,
+        # Mean demo duration (ODE time units): how long a reproduction takes.
+        duration=mean_duration(shape),
+        normalization={
+            "scale": shape.normalization.scale,
+            "offset": shape.normalization.offset.tolist(),
+        },
+        settings=trained.settings,
+        losses=trained.losses,
+        train_seconds=trained.train_seconds,
+        revision=code_revision(),
+        **extra,
+    )
+
+
 def evaluate_lasa(trained: TrainedLasa) -> tuple[np.ndarray, list[float], list[float]]:
     """Reproduce every demo from its initial point and score it in millimetres.
 
@@ -317,8 +377,20 @@ def parse_names(text: str, valid: Sequence[str], what: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def method_label(method: str, variant: str = "default") -> str:
+    """The name a record gives its method: ``stablenode`` for the default recipe,
+    ``stablenode-VARIANT`` for another (``stablenode-paper``), the method's own otherwise."""
+    return f"{method}-{variant}" if method == "stablenode" and variant != "default" else method
+
+
 def record_path(out: Path, shape: str, method: str, seed: int) -> Path:
+    """``OUT/METHOD/SHAPE.seedS.json``, ``METHOD`` a :func:`method_label`."""
     return out / method / f"{shape}.seed{seed}.json"
+
+
+def checkpoint_path(out: Path, shape: str, method: str, seed: int) -> Path:
+    """Where a StableNODE record's checkpoint goes: ``OUT/checkpoints/METHOD/SHAPE.seedS.pt``."""
+    return out / "checkpoints" / method / f"{shape}.seed{seed}.pt"
 
 
 def run_pair(
@@ -329,19 +401,51 @@ def run_pair(
     seed: int = 0,
     progress: bool = False,
     sampling: tuple[str, int] | None = None,
+    variant: str = "default",
+    checkpoint: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Train and score one (shape, method, seed); its record (one Ray task, or one step of
-    the local loop). It writes nothing: on a cluster the record comes back to the caller."""
+    r"""Train and score one (shape, method, seed); its record (one Ray task, or one step of
+    the local loop). It writes nothing but the StableNODE checkpoint, to ``checkpoint``
+    when given: on a cluster the record comes back to the caller.
+
+    Besides the scores the record holds how close each reproduction ends to the attractor
+    (``end_distance_mm``, at twice the mean demo duration), the shape's extent (the largest
+    distance of a demo point from the attractor) and, for StableNODE, how far Theorem 1's
+    sublevel set :math:`\{V \le 1/(s\alpha)\}` reaches from the attractor
+    (:func:`~stablenode_policy.stability.sublevel_radius`, ``certificate``)."""
+    from stablenode_policy.stability import level_of_E, sublevel_radius
+
     torch.set_num_threads(1)
     wall0 = time.perf_counter()
     shape = load_shape(shape_name)
     trained = train_lasa(
-        method, shape, steps, points, seed=seed, progress=progress, sampling=sampling
+        method,
+        shape,
+        steps,
+        points,
+        seed=seed,
+        progress=progress,
+        sampling=sampling,
+        variant=variant,
     )
-    _, dtw, fd = evaluate_lasa(trained)
+    repro_n, dtw, fd = evaluate_lasa(trained)
+    scale = shape.normalization.scale
+    extent = float(np.linalg.norm(shape.normalized(), axis=-1).max() * scale)
+    ends = np.linalg.norm(repro_n[:, -1], axis=-1) * scale
+    certificate = None
+    if method == "stablenode":
+        rho, radius = sublevel_radius(trained.model)
+        certificate = {
+            "level": level_of_E(trained.model.dynamics),
+            "latent_radius": rho,
+            "radius_mm": radius * scale,
+            "radius_over_extent": radius * scale / extent,
+        }
+        if checkpoint is not None:
+            save_lasa_checkpoint(trained, checkpoint, seed=seed)
     record = {
         "shape": shape_name,
-        "method": method,
+        "method": method_label(method, variant),
         "dtw_mm": dtw,
         "frechet_mm": fd,
         "median_dtw_mm": float(np.median(dtw)),
@@ -349,6 +453,10 @@ def run_pair(
         "train_seconds": round(trained.train_seconds, 3),
         "wall_seconds": round(time.perf_counter() - wall0, 3),
         "final_loss": trained.losses[-1] if trained.losses else None,
+        "end_distance_mm": ends.tolist(),
+        "max_end_distance_mm": float(ends.max()),
+        "extent_mm": extent,
+        "certificate": certificate,
         "seed": seed,
         "sampling": None if sampling is None else f"{sampling[0]}:{sampling[1]}",
         "settings": trained.settings,
@@ -410,9 +518,11 @@ def run_benchmark(
     address: str | None = None,
     workers: int = 2,
     samplings: Sequence[tuple[str, int] | None] = (None,),
+    variant: str = "default",
 ) -> list[Path]:
     """Train and score every (shape, method, seed) without a record yet; returns the records
     written now. Records are written atomically, so an interrupted run leaves none half-done.
+    StableNODE's recipe is ``variant``; its checkpoints go to :func:`checkpoint_path`.
 
     ``backend="local"`` runs them one after another in this process; ``"ray"`` runs one Ray
     task per triple (on the cluster at ``address``, or on a local instance with ``workers``
@@ -431,14 +541,33 @@ def run_benchmark(
         for seed in seeds
         for s in shapes
         for m in methods
-        if not record_path(sampling_folder(out, sampling), s, m, seed).exists()
+        if not record_path(
+            sampling_folder(out, sampling), s, method_label(m, variant), seed
+        ).exists()
     ]
+
+    def ckpt(shape_name: str, method: str, seed: int, sampling: Any) -> Path | None:
+        if method != "stablenode":
+            return None
+        folder = sampling_folder(out, sampling)
+        return checkpoint_path(folder, shape_name, method_label(method, variant), seed)
+
     bar = tqdm(total=len(todo), desc="lasa", disable=not progress, dynamic_ncols=True)
     written = []
     if backend == "local":
         for shape_name, method, seed, sampling in todo:
             bar.set_postfix(shape=shape_name, method=method, seed=seed)
-            record = run_pair(shape_name, method, steps, points, seed, progress, sampling)
+            record = run_pair(
+                shape_name,
+                method,
+                steps,
+                points,
+                seed,
+                progress,
+                sampling,
+                variant,
+                ckpt(shape_name, method, seed, sampling),
+            )
             written.append(write_record(out, record))
             bar.update(1)
     else:
@@ -447,7 +576,9 @@ def run_benchmark(
         with ray_session(address, workers) as ray:
             task = ray.remote(num_cpus=1)(run_pair)
             pending = [
-                task.remote(s, m, steps, points, seed, False, sampling)
+                task.remote(
+                    s, m, steps, points, seed, False, sampling, variant, ckpt(s, m, seed, sampling)
+                )
                 for s, m, seed, sampling in todo
             ]
             while pending:
@@ -462,7 +593,7 @@ def load_records(out: str | Path) -> list[dict[str, Any]]:
     """Every record under ``out``, in :data:`METHODS` then shape order."""
     out = Path(out)
     records = []
-    for method in METHODS:
+    for method in RECORD_METHODS:
         for path in sorted((out / method).glob("*.seed*.json")):
             records.append(json.loads(path.read_text()))
     return records
@@ -640,6 +771,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=int, default=2, help="CPUs of a local Ray instance")
     p.add_argument(
+        "--variant",
+        choices=("default", "paper"),
+        default="default",
+        help="StableNODE's recipe: 'default' (what wins here, records under OUT/stablenode) or "
+        "'paper' (the paper's LASA settings as written, records under OUT/stablenode-paper) "
+        "(default: default)",
+    )
+    p.add_argument(
         "--sampling",
         help="comma-separated uniform:N or irregular:N: every method trains on N samples per "
         "demo (evenly spaced, or at random times), records under OUT/MODE-N, and "
@@ -675,6 +814,7 @@ def run(args: argparse.Namespace) -> int:
         address=args.address,
         workers=args.workers,
         samplings=samplings,
+        variant=args.variant,
     )
     if args.sampling is None:
         md, png = summarize(args.out)

@@ -26,9 +26,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from .lyapunov import Lyapunov
+from .lyapunov import ConvexLyapunov, Lyapunov
 
-__all__ = ["StableDynamics", "DynamicsTerms"]
+__all__ = ["GRAD_V", "StableDynamics", "DynamicsTerms"]
+
+GRAD_V = ("autograd", "analytic")
 
 
 def _positive(name: str, value: object, allow_zero: bool = False) -> float:
@@ -67,6 +69,11 @@ class StableDynamics(nn.Module):
         alpha: decay rate :math:`\alpha > 0`.
         eps: regularizer :math:`\epsilon \ge 0`; 0 gives Deep Stable Dynamics.
         s: soft-band slope :math:`s > 0`; the soft branch covers :math:`0 < L < 1/s`.
+        grad_V: how a solve that trains takes :math:`\nabla V`: ``"autograd"`` (any
+            Lyapunov function; its graph kept by a double backward) or ``"analytic"`` (a
+            :class:`ConvexLyapunov`'s hand-written gradient, built from differentiable
+            operations: the same values to round-off, fewer and cheaper autograd nodes).
+            Solves that do not train always use the hand-written gradient where there is one.
     """
 
     def __init__(
@@ -76,6 +83,7 @@ class StableDynamics(nn.Module):
         alpha: float = 1e-3,
         eps: float = 1e-5,
         s: float = 20.0,
+        grad_V: str = "autograd",
     ) -> None:
         super().__init__()
         if not callable(nominal):
@@ -87,6 +95,13 @@ class StableDynamics(nn.Module):
         self.alpha = _positive("alpha", alpha)
         self.eps = _positive("eps", eps, allow_zero=True)
         self.s = _positive("s", s)
+        if grad_V not in GRAD_V:
+            raise ValueError(f"grad_V must be one of {GRAD_V}, got {grad_V!r}")
+        if grad_V == "analytic" and not isinstance(lyapunov, ConvexLyapunov):
+            raise ValueError(
+                f"grad_V='analytic' needs a ConvexLyapunov, got {type(lyapunov).__name__}"
+            )
+        self.grad_V = grad_V
         self.nfe = 0  # evaluations since the last reset; the model resets it per solve
 
     @property
@@ -98,12 +113,12 @@ class StableDynamics(nn.Module):
         if not isinstance(x, Tensor) or x.ndim != 2 or x.shape[1] != self.dim:
             shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ValueError(f"StableDynamics expects x with shape (B, {self.dim}), got {shape}")
-        if torch.is_grad_enabled():  # training: grad V by autograd, its graph kept
+        if torch.is_grad_enabled() and self.grad_V == "autograd":  # training, double backward
             with torch.enable_grad():
                 x_ = x if x.requires_grad else x.detach().requires_grad_(True)
                 V = self.lyapunov(x_)
                 (grad_V,) = torch.autograd.grad(V.sum(), x_, create_graph=True)
-        else:  # a solve that does not train (planning, evaluation): no graph needed
+        else:  # hand-written grad V: differentiable when training, no graph when planning
             V, grad_V = self.lyapunov.value_and_grad(x)
         f = self.nominal(x)
         L = (grad_V * f).sum(-1) + self.alpha * V
@@ -123,4 +138,5 @@ class StableDynamics(nn.Module):
         return self.terms(x).f_hat
 
     def extra_repr(self) -> str:
-        return f"alpha={self.alpha:g}, eps={self.eps:g}, s={self.s:g}"
+        grad = "" if self.grad_V == "autograd" else f", grad_V={self.grad_V}"
+        return f"alpha={self.alpha:g}, eps={self.eps:g}, s={self.s:g}{grad}"

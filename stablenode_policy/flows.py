@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["AffineCoupling", "CouplingFlow", "mlp_conditioner"]
+__all__ = ["AffineCoupling", "CouplingFlow", "FlowInverse", "mlp_conditioner"]
 
 Conditioner = Callable[[int, int], nn.Module]
 
@@ -159,3 +159,18 @@ class CouplingFlow(nn.Module):
             total = total + layer.log_abs_det_jacobian(x)
             x = layer(x)
         return total
+
+
+class FlowInverse(nn.Module):
+    r""":math:`\psi^{-1}` of a :class:`CouplingFlow` as a module (the same weights, not a copy):
+    an input map :math:`\phi = \psi^{-1}` makes a StableNODE start exactly where its output
+    trajectory should, :math:`z(t_0) = \psi(\psi^{-1}(y)) = y`."""
+
+    def __init__(self, flow: CouplingFlow) -> None:
+        super().__init__()
+        if not isinstance(flow, CouplingFlow):
+            raise TypeError(f"FlowInverse needs a CouplingFlow, got {type(flow).__name__}")
+        self.flow = flow
+
+    def forward(self, y: Tensor) -> Tensor:
+        return self.flow.inverse(y)

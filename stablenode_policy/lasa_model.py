@@ -24,25 +24,34 @@ from typing import Any
 import torch
 
 from .checkpoint import ConfigDict
-from .dynamics import StableDynamics
+from .dynamics import GRAD_V, StableDynamics
+from .flows import CouplingFlow, FlowInverse
 from .lyapunov import ConvexLyapunov
 from .model import SolverConfig, StableNODE
 from .nets import MLP
 
-__all__ = ["LasaModelConfig", "build_lasa_model"]
+__all__ = ["LASA_RECIPES", "LasaModelConfig", "LasaRecipe", "build_lasa_model"]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class LasaModelConfig(ConfigDict):
-    """Everything that defines a LASA StableNODE (saved in its checkpoints).
+    r"""Everything that defines a LASA StableNODE (saved in its checkpoints).
 
     Attributes:
         dim: state dimension (2 for LASA).
-        nominal_hidden: hidden widths of the nominal MLP :math:`f_\\theta`.
+        nominal_hidden: hidden widths of the nominal MLP :math:`f_\theta`.
         icnn_hidden: hidden widths of the Lyapunov function's ICNN.
         q: weight of the Lyapunov function's quadratic term.
-        alpha, eps, s: eq. (4)'s :math:`\\alpha`, :math:`\\epsilon`, :math:`s`.
+        alpha, eps, s: eq. (4)'s :math:`\alpha`, :math:`\epsilon`, :math:`s`.
         method, rtol, atol: the ODE solver (:class:`SolverConfig`).
+        step_size: the fixed step of ``"euler"`` and ``"rk4"`` (ODE time units); ``None``
+            steps on the output times.
+        flow_layers: coupling layers of the output map :math:`\psi_\theta` (eq. 6); 0 is the
+            identity (the paper's LASA setting). With a flow the input map is
+            :math:`\psi_\theta^{-1}`, so a reproduction starts exactly at its initial point,
+            and the attractor stays at the origin of the output space.
+        flow_hidden: hidden widths of the flow's MLP conditioners.
+        grad_V: how training solves take :math:`\nabla V` (:class:`StableDynamics`).
     """
 
     dim: int = 2
@@ -55,11 +64,21 @@ class LasaModelConfig(ConfigDict):
     method: str = "dopri5"
     rtol: float = 1e-4
     atol: float = 1e-5
+    step_size: float | None = None
+    flow_layers: int = 0
+    flow_hidden: tuple[int, ...] = (64, 64)
+    grad_V: str = "autograd"
 
     def __post_init__(self) -> None:
         if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim < 1:
             raise ValueError(f"dim must be a positive int, got {self.dim!r}")
-        for name in ("nominal_hidden", "icnn_hidden"):
+        if (
+            isinstance(self.flow_layers, bool)
+            or not isinstance(self.flow_layers, int)
+            or self.flow_layers < 0
+        ):
+            raise ValueError(f"flow_layers must be an int >= 0, got {self.flow_layers!r}")
+        for name in ("nominal_hidden", "icnn_hidden", "flow_hidden"):
             object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
         for name in ("q", "alpha", "s"):
             value = getattr(self, name)
@@ -67,7 +86,9 @@ class LasaModelConfig(ConfigDict):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
         if isinstance(self.eps, bool) or not isinstance(self.eps, (int, float)) or self.eps < 0:
             raise ValueError(f"eps must be a number >= 0, got {self.eps!r}")
-        SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol)
+        SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size)
+        if self.grad_V not in GRAD_V:
+            raise ValueError(f"grad_V must be one of {GRAD_V}, got {self.grad_V!r}")
 
 
 def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) -> StableNODE:
@@ -90,5 +111,101 @@ def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) 
         alpha=config.alpha,
         eps=config.eps,
         s=config.s,
+        grad_V=config.grad_V,
     )
-    return StableNODE(dynamics, method=config.method, rtol=config.rtol, atol=config.atol)
+    solver = SolverConfig(
+        method=config.method, rtol=config.rtol, atol=config.atol, step_size=config.step_size
+    )
+    if not config.flow_layers:
+        return StableNODE(dynamics, solver=solver)
+    flow = CouplingFlow(d, n_layers=config.flow_layers, hidden=config.flow_hidden)
+    return StableNODE(
+        dynamics, encoder=FlowInverse(flow), flow=flow, attractors=torch.zeros(1, d), solver=solver
+    )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LasaRecipe(ConfigDict):
+    r"""How ``stablenode lasa`` builds and trains StableNODE on one shape (its ``--variant``).
+
+    ODE time is in seconds for both variants, as in the data; the default recipe states its
+    rates per mean demo duration ``T`` of the shape and converts them with :meth:`model_config`.
+
+    Attributes:
+        variant: ``"default"`` or ``"paper"``.
+        objective: ``"ahd"``: one solve from each demo's first point, average Hausdorff loss
+            (eq. 8), dopri5 (the paper's); ``"shooting"``: time-aligned squared error of
+            short Euler solves from every demo sample (:func:`~.train.shooting_windows`).
+        steps, lr, batch_size: Adam steps, learning rate, windows per step (``None``: all).
+        points: samples per demo the model trains on (demos resampled linearly in time to
+            this many for ``"shooting"``, kept every ``1000 / points``-th for ``"ahd"``).
+        alpha_per_T: :math:`\alpha T`; ``None`` keeps the paper's 1e-3 per second.
+        level: :math:`1/(s\alpha)`, the level of :math:`E`; ``None`` keeps the paper's s = 20.
+        q: the Lyapunov function's quadratic weight: :math:`V \ge q|x - x^*|^2`, so
+            :math:`E \subset \{|x - x^*| \le \sqrt{level / q}\}` in latent space.
+        stride: resampled demo samples per Euler step (``"shooting"``): the step is
+            ``stride * T / (points - 1)``.
+        window: Euler steps per window.
+        hold_per_T: windows that start at a demo's end point, per ``points - 1`` samples.
+        flow_layers: coupling layers of :math:`\psi` (0: identity maps).
+    """
+
+    variant: str
+    objective: str = "ahd"
+    steps: int = 400
+    lr: float = 5e-3
+    batch_size: int | None = None
+    points: int = 100
+    alpha_per_T: float | None = None
+    level: float | None = None
+    q: float = 1e-2
+    stride: int = 1
+    window: int = 0
+    hold_per_T: float = 0.5
+    flow_layers: int = 0
+
+    def model_config(self, duration: float) -> LasaModelConfig:
+        """The :class:`LasaModelConfig` for a shape whose mean demo duration is ``duration``
+        seconds."""
+        if not (isinstance(duration, (int, float)) and duration > 0):
+            raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
+        if self.objective == "ahd" and self.alpha_per_T is None:
+            return LasaModelConfig(q=self.q, flow_layers=self.flow_layers)
+        alpha = self.alpha_per_T / duration
+        return LasaModelConfig(
+            q=self.q,
+            alpha=alpha,
+            s=1.0 / (self.level * alpha),
+            method="euler",
+            step_size=self.stride * duration / (self.points - 1),
+            flow_layers=self.flow_layers,
+            grad_V="analytic",
+        )
+
+    @property
+    def hold(self) -> int:
+        """Windows per demo that start at its end point (``"shooting"``)."""
+        return round(self.hold_per_T * (self.points - 1))
+
+
+#: ``paper``: the paper's LASA settings as written (identity maps, alpha = 1e-3 per second,
+#: s = 20, eps = 1e-5, dopri5, average Hausdorff loss). ``default``: what beats DSD and EF here;
+#: the README's LASA section names and argues every departure.
+LASA_RECIPES: dict[str, LasaRecipe] = {
+    "paper": LasaRecipe(variant="paper"),
+    "default": LasaRecipe(
+        variant="default",
+        objective="shooting",
+        steps=400,
+        lr=5e-3,
+        batch_size=256,
+        points=100,
+        alpha_per_T=6.0,
+        level=2.5e-5,
+        q=1.0,
+        stride=2,
+        window=12,
+        hold_per_T=0.5,
+        flow_layers=4,
+    ),
+}

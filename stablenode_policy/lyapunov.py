@@ -292,16 +292,20 @@ class ConvexLyapunov(Lyapunov):
         return bregman + self.q * (dx * dx).sum(-1)
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """:math:`V` and :math:`\nabla V` by the ICNN's hand-written backward pass. Without
+        autograd (planning) neither carries a graph; with autograd on, both are built from
+        differentiable operations, so a loss backpropagates through :math:`\nabla V` to ``x``
+        and the weights by ordinary first-order autograd (``StableDynamics(grad_V="analytic")``
+        trains this way, without autograd's double backward)."""
         _check_input(x, self.dim, type(self).__name__)
-        with torch.no_grad():
-            c, g_c, dg_c = self._memo("anchor", x, lambda: self._anchor(x))
-            dx = x - c
-            g, dg = self.g.value_and_grad(x)
-            raw = g - g_c - dx @ dg_c
-            # clamp's derivative, as autograd takes it: 1 where raw >= 0
-            d_bregman = torch.where((raw >= 0).unsqueeze(-1), dg - dg_c, torch.zeros_like(dg))
-            V = torch.clamp(raw, min=0.0) + self.q * (dx * dx).sum(-1)
-            return V, d_bregman + 2 * self.q * dx
+        c, g_c, dg_c = self._memo("anchor", x, lambda: self._anchor(x))
+        dx = x - c
+        g, dg = self.g.value_and_grad(x)
+        raw = g - g_c - dx @ dg_c
+        # clamp's derivative, as autograd takes it: 1 where raw >= 0
+        d_bregman = torch.where((raw >= 0).unsqueeze(-1), dg - dg_c, torch.zeros_like(dg))
+        V = torch.clamp(raw, min=0.0) + self.q * (dx * dx).sum(-1)
+        return V, d_bregman + 2 * self.q * dx
 
 
 class SigmoidBlendLyapunov(Lyapunov):

@@ -43,7 +43,54 @@ from torch import Tensor
 from .lyapunov import Lyapunov
 from .model import StableNODE
 
-__all__ = ["SettleResult", "integrate_each", "settle", "settle_each"]
+__all__ = [
+    "SettleResult",
+    "integrate_each",
+    "level_of_E",
+    "settle",
+    "settle_each",
+    "sublevel_radius",
+]
+
+
+def level_of_E(dynamics: torch.nn.Module) -> float:
+    r""":math:`1/(s\alpha)`: Theorem 1's level, :math:`E = \{V \le 1/(s\alpha)\} \cup X_c`."""
+    return 1.0 / (dynamics.s * dynamics.alpha)
+
+
+def sublevel_radius(model: StableNODE, samples: int = 3600) -> tuple[float, float]:
+    r"""How far :math:`\{V \le 1/(s\alpha)\}` reaches from the attractor: a bound from the
+    Lyapunov function's quadratic floor, mapped to output space.
+
+    A :class:`~stablenode_policy.lyapunov.ConvexLyapunov` is a Bregman divergence plus
+    :math:`q|x - c|^2`, so :math:`V \ge q|x - c|^2` and the sublevel set lies in the latent
+    disk :math:`|x - c| \le \rho = \sqrt{\text{level}/q}`. The output map :math:`\psi` is a
+    homeomorphism, so the image of that disk is the region bounded by the image of its circle,
+    and the distance from :math:`z^* = \psi(c)` (a convex function) is largest on that
+    boundary: ``samples`` points on the circle give the output radius (to the sampling's
+    resolution, :math:`\mathrm{Lip}(\psi)\, 2\pi\rho / \text{samples}`).
+
+    Arguments:
+        model: a StableNODE with one attractor and a ``ConvexLyapunov``, latent dimension 2.
+        samples: points on the circle.
+
+    Returns:
+        ``(rho, radius)``: the latent radius and the output-space radius (model units).
+    """
+    from .lyapunov import ConvexLyapunov
+
+    V_fn = model.dynamics.lyapunov
+    if not isinstance(V_fn, ConvexLyapunov) or model.dim != 2:
+        raise ValueError("sublevel_radius needs a planar model with a ConvexLyapunov")
+    rho = math.sqrt(level_of_E(model.dynamics) / V_fn.q)
+    with torch.no_grad():
+        model.sync_attractors()
+        c = V_fn.attractors[0]
+        theta = torch.linspace(0.0, 2 * math.pi, samples + 1, dtype=c.dtype)[:-1]
+        ring = c + rho * torch.stack([theta.cos(), theta.sin()], dim=-1)
+        z_star = model.decode(c.unsqueeze(0))
+        radius = (model.decode(ring) - z_star).norm(dim=-1).max().item()
+    return rho, radius
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +167,7 @@ def settle(
         )
     dyn = model.dynamics
     V_fn = dyn.lyapunov
-    level = 1.0 / (dyn.s * dyn.alpha)
+    level = level_of_E(dyn)
     with torch.no_grad():
         model.sync_attractors()
         x = x0.detach().clone()
@@ -439,7 +486,7 @@ def settle_each(
         )
     dyn = model.dynamics
     V_fn = dyn.lyapunov if lyapunov is None else lyapunov
-    level = 1.0 / (dyn.s * dyn.alpha)
+    level = level_of_E(dyn)
     h_floor = 1e-6 * min(horizon, 1.0 / dyn.alpha)
     vt = _dtype(V_fn, x0.dtype)
     N = x0.shape[0]

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from .losses import initial_point_loss, mse_trajectory_loss, trajectory_loss
 from .model import StableNODE
 
-__all__ = ["TrainConfig", "fit", "LOSSES", "rank_and_world"]
+__all__ = ["TrainConfig", "fit", "LOSSES", "rank_and_world", "shooting_windows"]
 
 LOSSES = ("ahd", "mse")
 
@@ -187,6 +187,46 @@ def fit(
             on_step(step, losses[-1])
     model.eval()
     return losses
+
+
+def shooting_windows(
+    demos: Tensor, window: int, stride: int = 1, hold: int = 0
+) -> tuple[Tensor, Tensor]:
+    r"""Multiple shooting: every sample of every demo starts a short trajectory of its own.
+
+    The demos are sampled on one time grid of spacing :math:`\Delta`. Each is extended by
+    copies of its last sample (a demo rests at its end point): ``hold`` of them start windows
+    of their own, so the model also learns to stay at the attractor, and ``window * stride``
+    more give the last windows their targets. The window starting at sample ``i`` holds samples
+    ``i, i + stride, ..., i + window * stride``: a solve of ``window`` steps of
+    ``stride`` :math:`\Delta` from sample ``i`` should pass through them. With
+    ``fit(model, starts, targets, t, TrainConfig(loss="mse"))`` and
+    ``t = stride * Delta * arange(window + 1)`` the time-aligned error of short solves from
+    every sample replaces one long solve from each demo's first point: no long backpropagation
+    through the solver, and no part of a demo the solve has not reached yet.
+
+    Arguments:
+        demos: ``(K, N, d)`` on a common time grid.
+        window: solver steps per window, ``>= 1``.
+        stride: grid samples per solver step, ``>= 1``.
+        hold: extra windows per demo that start at its end point, ``>= 0``.
+
+    Returns:
+        ``(starts, targets)``: ``(K (N + hold), d)`` and ``(K (N + hold), window + 1, d)``
+        (``targets[:, 0] == starts``).
+    """
+    if not isinstance(demos, Tensor) or demos.ndim != 3 or demos.shape[1] < 1:
+        raise ValueError(f"demos must be a tensor (K, N, d), got {getattr(demos, 'shape', demos)}")
+    for name, value, low in (("window", window, 1), ("stride", stride, 1), ("hold", hold, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    K, N, _ = demos.shape
+    rest = demos[:, -1:].expand(K, hold + window * stride, demos.shape[2])
+    padded = torch.cat([demos, rest], dim=1)
+    first = torch.arange(N + hold)
+    idx = first[:, None] + stride * torch.arange(window + 1)[None]  # (N + hold, window + 1)
+    targets = padded[:, idx].reshape(K * (N + hold), window + 1, demos.shape[2])
+    return targets[:, 0].clone(), targets
 
 
 def rank_and_world() -> tuple[int, int]:

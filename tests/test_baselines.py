@@ -148,3 +148,29 @@ def test_ef_training_reduces_the_velocity_loss_on_a_lasa_shape():
         progress=False,
     )
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+
+
+def test_ef_with_the_benchmark_recipe_does_not_diverge_on_snake():
+    """Regression: with a squared-error loss EF's Snake loss jumped from 0.04 to 3e8 at step
+    ~150 (a few points of a nearly singular J_psi own the gradient); the original's smooth L1
+    loss bounds each point's pull."""
+    from stablenode_policy.datasets.lasa import load_shape
+    from stablenode_policy.eval.lasa_bench import EF_BATCH, EF_SAMPLES, EF_SMOOTH
+
+    shape = load_shape("Snake")
+    times = shape.times - shape.times[:, :1]
+    x, v = finite_difference_velocities(shape.normalized(), times, EF_SAMPLES, EF_SMOOTH)
+    torch.manual_seed(0)
+    ef = EuclideanizingFlow(2)
+    losses = fit_ef(
+        ef,
+        torch.as_tensor(x.reshape(-1, 2), dtype=torch.float32),
+        torch.as_tensor(v.reshape(-1, 2), dtype=torch.float32),
+        steps=170,
+        lr=1e-3,
+        batch_size=EF_BATCH,
+        progress=False,
+    )
+    assert max(losses) < 1.0 and losses[-1] < 0.2 * losses[0]
+    with pytest.raises(ValueError, match="loss must be one of"):
+        fit_ef(ef, torch.zeros(4, 2), torch.zeros(4, 2), steps=1, loss="l2")

@@ -198,3 +198,37 @@ def test_bad_components_and_inputs():
         StableDynamics(nominal, nominal)
     with pytest.raises(ValueError, match=r"\(B, 2\)"):
         StableDynamics(nominal, V)(0.0, torch.zeros(3, 5))
+
+
+def test_analytic_grad_v_trains_like_autograd():
+    """grad_V="analytic" differentiates the hand-written grad V by first-order autograd: the
+    field and the gradient of a loss through an Euler solve, with respect to the state and to
+    every weight, equal autograd's double backward to float64 round-off, on every branch."""
+    base, x = _dynamics_with_all_branches(seed=4)
+    x = x[:256].clone()
+    fields, grads = [], []
+    for mode in ("autograd", "analytic"):
+        dyn = StableDynamics(
+            base.nominal, base.lyapunov, alpha=base.alpha, eps=base.eps, s=base.s, grad_V=mode
+        )
+        x0 = x.clone().requires_grad_(True)
+        y, f0 = x0, dyn(0.0, x0)
+        for _ in range(5):
+            y = y + 0.05 * dyn(0.0, y)
+        loss = (y**2).sum() + f0.pow(2).sum()
+        params = [x0, *dyn.parameters()]
+        grads.append(torch.autograd.grad(loss, params))
+        fields.append(f0.detach())
+    torch.testing.assert_close(fields[1], fields[0], rtol=1e-12, atol=1e-12)
+    assert len(grads[0]) == len(grads[1]) == 1 + len(list(base.parameters()))
+    for g_auto, g_analytic in zip(*grads, strict=True):
+        assert g_auto.abs().sum() > 0
+        torch.testing.assert_close(g_analytic, g_auto, rtol=1e-9, atol=1e-12)
+
+
+def test_analytic_grad_v_needs_a_convex_lyapunov():
+    V1, V2 = ConvexLyapunov(2, torch.zeros(2)), ConvexLyapunov(2, torch.ones(2))
+    with pytest.raises(ValueError, match="ConvexLyapunov"):
+        StableDynamics(MLP(2, 2), ProductLyapunov([V1, V2]), grad_V="analytic")
+    with pytest.raises(ValueError, match="grad_V"):
+        StableDynamics(MLP(2, 2), V1, grad_V="numeric")

@@ -15,6 +15,7 @@ from stablenode_policy.datasets.lasa import (
     Normalization,
     downsample,
     load_shape,
+    resample,
 )
 
 
@@ -151,3 +152,24 @@ def test_downsample_rejects_mismatched_times(shapes: dict[str, LasaShape]) -> No
     s = shapes["Line"]
     with pytest.raises(ValueError, match=r"times must have shape \(7, 1000\).*got \(7, 999\)"):
         downsample(s.positions, s.times[:, :-1], 10)
+
+
+def test_resample_interpolates_in_time_onto_one_grid() -> None:
+    """Linear motion is resampled exactly, whatever the (irregular) input times; every demo
+    keeps its ends; bad input is refused."""
+    times = np.array([[0.0, 0.1, 0.7, 2.0], [1.0, 1.5, 2.5, 5.0]])
+    v = np.array([[1.0, -2.0], [0.5, 0.25]])
+    start = np.array([[0.0, 1.0], [2.0, -1.0]])
+    positions = start[:, None] + (times - times[:, :1])[..., None] * v[:, None]
+    out = resample(positions, times, 9)
+    assert out.shape == (2, 9, 2)
+    for k in range(2):
+        tau = np.linspace(times[k, 0], times[k, -1], 9) - times[k, 0]
+        np.testing.assert_allclose(out[k], start[k] + tau[:, None] * v[k], atol=1e-12)
+    np.testing.assert_array_equal(out[:, [0, -1]], positions[:, [0, -1]])
+    with pytest.raises(ValueError, match="n must be"):
+        resample(positions, times, 1)
+    with pytest.raises(ValueError, match="increasing"):
+        resample(positions, times[:, ::-1], 5)
+    with pytest.raises(ValueError, match="positions must be"):
+        resample(positions[0], times, 5)

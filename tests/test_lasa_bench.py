@@ -33,7 +33,36 @@ def test_writes_one_record_per_shape_and_method(bench):
             assert all(f <= d for f, d in zip(r["frechet_mm"], r["dtw_mm"], strict=True))
             assert r["median_dtw_mm"] == pytest.approx(np.median(r["dtw_mm"]))
             assert 0 < r["train_seconds"] <= r["wall_seconds"]
+            ends = np.array(r["end_distance_mm"])
+            assert ends.shape == (7,) and r["max_end_distance_mm"] == ends.max()
+            assert r["extent_mm"] > 20  # LASA shapes span a few cm
+            if method == "stablenode":
+                c = r["certificate"]
+                assert c["level"] == pytest.approx(2.5e-5) and c["latent_radius"] == 0.005
+                assert c["radius_over_extent"] == pytest.approx(c["radius_mm"] / r["extent_mm"])
+                assert (out / "checkpoints" / method / f"{shape}.seed3.pt").exists()
+            else:
+                assert r["certificate"] is None
     assert not list(out.rglob("*.tmp"))
+
+
+def test_paper_variant_records_beside_the_default(tmp_path):
+    argv = ["lasa", "--shapes", "Angle", "--methods", "stablenode", "--variant", "paper"]
+    argv += ["--steps", "2", "--points", "20", "--out", str(tmp_path), "--no-progress"]
+    assert main(argv) == 0
+    r = json.loads((tmp_path / "stablenode-paper" / "Angle.seed0.json").read_text())
+    assert r["method"] == "stablenode-paper" and r["settings"]["variant"] == "paper"
+    assert (r["settings"]["alpha"], r["settings"]["s"], r["settings"]["flow_layers"]) == (
+        1e-3,
+        20.0,
+        0,
+    )
+    # the paper's E = {V <= 50} reaches far beyond the shape: the certificate says nothing
+    assert r["certificate"]["level"] == pytest.approx(50.0)
+    assert r["certificate"]["radius_over_extent"] > 10
+    assert not (tmp_path / "stablenode").exists()
+    md = (tmp_path / "summary.md").read_text()
+    assert "| stablenode-paper | 1 |" in md
 
 
 def test_summary_table_and_boxplots(bench):

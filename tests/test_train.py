@@ -1,8 +1,10 @@
+import dataclasses
+
 import pytest
 import torch
 
 from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
-from stablenode_policy.train import TrainConfig, fit
+from stablenode_policy.train import TrainConfig, fit, shooting_windows
 
 
 def _model() -> StableNODE:
@@ -29,3 +31,46 @@ def test_mse_training_reduces_the_time_aligned_error():
     demos = x0[:, None, :] * torch.exp(-3 * t)[None, :, None]  # dx/dt = -3x
     losses = fit(_model(), x0, demos, t, TrainConfig(steps=60, lr=1e-2, loss="mse"), progress=False)
     assert losses[-1] < 0.3 * losses[0]
+
+
+def test_shooting_windows_start_at_every_sample_and_hold_the_end():
+    demos = torch.arange(2 * 6 * 2, dtype=torch.float32).view(2, 6, 2)
+    starts, targets = shooting_windows(demos, window=3, stride=2, hold=2)
+    assert starts.shape == (2 * 8, 2) and targets.shape == (2 * 8, 4, 2)
+    torch.testing.assert_close(targets[:, 0], starts)
+    for k in range(2):
+        padded = torch.cat([demos[k], demos[k, -1:].expand(2 + 3 * 2, 2)])
+        for i in range(8):  # 6 samples and 2 windows that start at the end point
+            want = padded[[i, i + 2, i + 4, i + 6]]
+            torch.testing.assert_close(targets[8 * k + i], want)
+    # the last windows of each demo rest at its end point
+    assert (targets[7] == demos[0, -1]).all() and (targets[15] == demos[1, -1]).all()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"window": 0}, "window"), ({"stride": 0}, "stride"), ({"hold": -1}, "hold")],
+)
+def test_shooting_windows_rejects_bad_sizes(kwargs, match):
+    args = {"window": 2, "stride": 1, "hold": 0} | kwargs
+    with pytest.raises(ValueError, match=match):
+        shooting_windows(torch.zeros(1, 4, 2), **args)
+    with pytest.raises(ValueError, match="demos"):
+        shooting_windows(torch.zeros(4, 2), 2)
+
+
+def test_windowed_training_learns_the_field_that_whole_solves_follow():
+    """Short solves from every sample of dx/dt = -3x teach a field whose long solve from the
+    first point follows the demo it never solved in one piece."""
+    t = torch.linspace(0, 1, 41)
+    x0 = torch.tensor([[0.8, -0.5], [-0.6, 0.7]])
+    demos = x0[:, None, :] * torch.exp(-3 * t)[None, :, None]
+    model = _model()
+    model.solver = dataclasses.replace(model.solver, step_size=float(t[1] - t[0]))
+    starts, targets = shooting_windows(demos, window=4, stride=1, hold=5)
+    tw = (t[1] - t[0]) * torch.arange(5)
+    before = (model(x0, t).detach() - demos).norm(dim=-1).max()
+    fit(model, starts, targets, tw, TrainConfig(steps=150, lr=1e-2, loss="mse"), progress=False)
+    with torch.no_grad():
+        after = (model(x0, t) - demos).norm(dim=-1).max()
+    assert after < 0.25 * before and after < 0.1

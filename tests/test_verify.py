@@ -287,16 +287,17 @@ def test_lift_checkpoint_through_the_command(tmp_path, capsys):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
 
-def test_demo_writes_a_lasa_checkpoint_that_verifies(tmp_path, capsys):
+@pytest.mark.parametrize(("variant", "level"), [("default", 2.5e-5), ("paper", 1 / (20.0 * 1e-3))])
+def test_demo_writes_a_lasa_checkpoint_that_verifies(tmp_path, capsys, variant, level):
     args = ["demo", "--shape", "Sine", "--steps", "2", "--points", "20", "--no-progress"]
-    assert main([*args, "--out", str(tmp_path)]) == 0
+    assert main([*args, "--variant", variant, "--out", str(tmp_path)]) == 0
     args = ["verify", "--checkpoint", str(tmp_path / "model.pt"), "--samples", "300"]
     rc = main([*args, "--no-progress"])
     assert rc == 0, capsys.readouterr().out
     report = json.loads((tmp_path / "verify.json").read_text())
     assert report["kind"] == "lasa" and report["latent_box"]["source"] == "checkpoint latent_range"
     assert report["pass"] and report["starts"] == 300 + 30 * 30
-    assert math.isclose(report["level"], 1 / (20.0 * 1e-3))  # the paper's LASA settings
+    assert math.isclose(report["level"], level)  # 1 / (s alpha) of the recipe
     assert (tmp_path / "verify.png").exists()
 
 

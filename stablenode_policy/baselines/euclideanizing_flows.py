@@ -13,8 +13,8 @@ which is exactly zero at :math:`x^*`, and every solution is
 asymptotically stable for any weights, since :math:`\psi` is a global diffeomorphism.
 :math:`k = e^{\log k} > 0` is a learned scalar rate (initially 1); it only rescales time.
 
-Training regresses :math:`\dot x` onto demonstrated velocities (mean squared error). The
-velocities come from finite differences, which EF needs but StableNODE and DSD do not:
+Training regresses :math:`\dot x` onto demonstrated velocities with the original's smooth L1
+loss. The velocities come from finite differences, which EF needs but StableNODE and DSD do not:
 :func:`finite_difference_velocities` resamples each demo, smooths it with a Gaussian kernel and
 takes central differences. Rollouts integrate :math:`\dot x` with a fixed-step classical
 Runge-Kutta method (:func:`rk4`, kept here rather than calling torchdiffeq, which only
@@ -33,12 +33,14 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from ..flows import CouplingFlow
 
 __all__ = [
+    "EF_LOSSES",
     "EuclideanizingFlow",
     "RandomFourierFeatures",
     "finite_difference_velocities",
@@ -46,6 +48,9 @@ __all__ = [
     "rff_conditioner",
     "rk4",
 ]
+
+
+EF_LOSSES = ("smooth_l1", "mse")
 
 
 class RandomFourierFeatures(nn.Module):
@@ -255,8 +260,9 @@ def fit_ef(
     seed: int = 0,
     grad_clip: float | None = 10.0,
     progress: bool = True,
+    loss: str = "smooth_l1",
 ) -> list[float]:
-    r"""Regress :math:`\dot x` of ``model`` onto demonstrated velocities (mean squared error).
+    r"""Regress :math:`\dot x` of ``model`` onto demonstrated velocities.
 
     Arguments:
         model: the flow to train (in place).
@@ -267,6 +273,13 @@ def fit_ef(
         grad_clip: clip the global gradient norm to this value; ``None`` disables. A near
             singular :math:`J_\psi` makes single steps huge, so clipping keeps Adam stable.
         progress: show a progress bar.
+        loss: ``"smooth_l1"`` (the original's ``nn.SmoothL1Loss``: quadratic below an error
+            of 1, linear above, averaged over coordinates) or ``"mse"`` (squared error summed
+            over coordinates). Where training makes :math:`J_\psi` nearly singular, a few
+            points get velocities orders of magnitude off; their squared error then owns the
+            gradient and training diverges (Snake: loss from 0.04 to 3e8 within 25 steps
+            under ``"mse"``), while the linear tail of the smooth L1 loss bounds each point's
+            pull.
 
     Returns:
         The loss of every step.
@@ -277,6 +290,8 @@ def fit_ef(
         )
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+    if loss not in EF_LOSSES:
+        raise ValueError(f"loss must be one of {EF_LOSSES}, got {loss!r}")
     n = x.shape[0]
     batch = n if batch_size is None else min(batch_size, n)
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -286,15 +301,19 @@ def fit_ef(
     bar = tqdm(range(steps), desc="train ef", disable=not progress, dynamic_ncols=True)
     for step in bar:
         idx = torch.randperm(n, generator=gen)[:batch] if batch < n else slice(None)
-        loss = ((model(x[idx]) - x_dot[idx]) ** 2).sum(-1).mean()
-        if not math.isfinite(loss.item()):
-            raise FloatingPointError(f"loss became {loss.item()} at step {step}")
+        pred = model(x[idx])
+        if loss == "mse":
+            objective = ((pred - x_dot[idx]) ** 2).sum(-1).mean()
+        else:
+            objective = F.smooth_l1_loss(pred, x_dot[idx])
+        if not math.isfinite(objective.item()):
+            raise FloatingPointError(f"loss became {objective.item()} at step {step}")
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        objective.backward()
         if grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
         opt.step()
-        losses.append(loss.item())
+        losses.append(objective.item())
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
     model.eval()
     return losses
