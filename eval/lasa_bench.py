@@ -784,6 +784,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "demo (evenly spaced, or at random times), records under OUT/MODE-N, and "
         "OUT/sampling.md and sampling.png compare them (default: the benchmark's settings)",
     )
+    p.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="skip stablenode verify on the StableNODE checkpoints not verified yet (run by "
+        "default; its verdict goes into each record and OUT/certificates.md)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -817,7 +823,17 @@ def run(args: argparse.Namespace) -> int:
         variant=args.variant,
     )
     if args.sampling is None:
+        from stablenode_policy.eval.lasa_certify import certificate_table, certify
+        from stablenode_policy.eval.lasa_report import per_shape_table, plot_seed_boxplots
+
+        if not args.no_verify:
+            certify(args.out, progress=not args.no_progress)
         md, png = summarize(args.out)
+        out = Path(args.out)
+        (out / "per_shape.md").write_text(per_shape_table(out))
+        plot_seed_boxplots(out, out / "boxplots_seeds.png")
+        if any(r["method"] == "stablenode" for r in load_records(out)):
+            (out / "certificates.md").write_text(certificate_table(out))
     else:
         for sampling in samplings:
             summarize(sampling_folder(Path(args.out), sampling))

@@ -42,9 +42,10 @@ Models:
   cube rectangle at the attractors' height and the demos' start region around the Panda's home
   end-effector position :data:`LIFT_HOME` (demos start within 3 cm of it), padded by 3 cm; the
   grid has zero velocity (and an open gripper).
-- ``lasa`` checkpoints (``stablenode demo``): identity maps, so latent = output; the workspace
-  grid covers :math:`[-1.2, 1.2]^2` in normalized units, the default training range (when the
-  checkpoint has none) :math:`[-1, 1]^2`.
+- ``lasa`` checkpoints (``stablenode demo`` and ``stablenode lasa``): output = normalized
+  position, latent = output for the paper's identity maps, :math:`\psi^{-1}` of it for the
+  default recipe's flow; the workspace grid covers :math:`[-1.2, 1.2]^2` in normalized units,
+  the default training range (when the checkpoint has none) :math:`[-1, 1]^2`.
 
 Writes ``OUT/verify.json`` and ``OUT/verify.png`` (sampled trajectories in output space: the
 workspace-grid starts on top, box starts below) and prints a one-line verdict.
@@ -277,9 +278,14 @@ def _lasa_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
         grid_z=np.zeros((0, d)) if grid_z is None else grid_z,
         to_plot=lambda z: np.asarray(z)[..., :2],
         panels=[(0, 1, "x (normalized)", "y (normalized)")],
-        attractors=model.latent_attractors().detach().numpy()[:, :2],
+        attractors=_output_attractors(model)[:, :2],
         tail=20.0 * duration,
     )
+
+
+def _output_attractors(model: StableNODE) -> np.ndarray:
+    with torch.no_grad():
+        return model.decode(model.latent_attractors()).numpy()
 
 
 def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:

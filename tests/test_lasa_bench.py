@@ -15,7 +15,7 @@ def bench(tmp_path_factory):
     """One 2-shape, 2-step run of every method, shared by the tests below."""
     out = tmp_path_factory.mktemp("lasa")
     argv = ["lasa", "--shapes", ",".join(SHAPES), "--steps", "2", "--points", "20"]
-    argv += ["--out", str(out), "--seed", "3", "--no-progress"]
+    argv += ["--out", str(out), "--seed", "3", "--no-progress", "--no-verify"]
     assert main(argv) == 0
     return out, argv
 
@@ -193,3 +193,55 @@ def test_sampling_runs_every_method_on_n_samples_and_compares_them(tmp_path, cap
     assert (tmp_path / "sampling.png").stat().st_size > 5_000
     assert main([*argv[:-3], "--sampling", "uniform:1", "--no-progress"]) == 2
     assert "uniform:N or irregular:N" in capsys.readouterr().err
+
+
+def test_certify_verifies_each_checkpoint_once_and_tabulates_the_certificate(bench):
+    from stablenode_policy.eval.lasa_certify import certificate_table, certify
+
+    out, _ = bench
+    written = certify(out, samples=200, progress=False)
+    assert sorted(p.name for p in written) == [f"{s}.seed3.json" for s in sorted(SHAPES)]
+    for shape in SHAPES:
+        r = json.loads((out / "stablenode" / f"{shape}.seed3.json").read_text())
+        v = r["verify"]
+        assert v["samples"] == 200 and v["starts"] == 200 + 30 * 30
+        assert v["pass"] and v["in_E"] + v["near_critical"] == v["starts"]
+    assert certify(out, samples=200, progress=False) == []  # nothing left to verify
+    table = certificate_table(out)
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line]
+    assert [row.split("|")[1].strip() for row in rows[1:]] == sorted(SHAPES)
+    assert all(row.split("|")[6].strip() == "1/1" for row in rows[1:])
+    assert "Models: 2." in table and "verify passed: 2 of 2 verified" in table
+
+
+def test_per_shape_table_bolds_the_best_of_each_row(bench):
+    from stablenode_policy.eval.lasa_report import per_shape_table
+
+    out, _ = bench
+    table = per_shape_table(out)
+    lines = table.splitlines()
+    assert lines[0].startswith("| shape | stablenode DTWD | dsd DTWD | ef DTWD | stablenode FD")
+    for shape, line in zip(SHAPES, lines[2:], strict=True):
+        cells = [c.strip() for c in line.split("|")[2:-1]]
+        want = [
+            json.loads((out / m / f"{shape}.seed3.json").read_text())["median_dtw_mm"]
+            for m in METHODS
+        ]
+        best = int(np.argmin(want))
+        assert cells[best] == f"**{want[best]:.0f}**"
+        assert sum(c.startswith("**") for c in cells[:3]) == 1
+
+
+def test_training_time_table_reads_the_records(bench, capsys):
+    from stablenode_policy.eval.bench_lasa_train import main as bench_main
+
+    out, _ = bench
+    assert bench_main(["--records", str(out)]) == 0
+    text = capsys.readouterr().out
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if "| 2 |" in line}
+    assert set(rows) == set(METHODS)
+    secs = [
+        json.loads((out / "dsd" / f"{s}.seed3.json").read_text())["train_seconds"] for s in SHAPES
+    ]
+    assert f"| {np.median(secs):.1f} | {max(secs):.1f} |" in rows["dsd"]
+    assert rows["stablenode"].rstrip().endswith("| 1.00 |")

@@ -1,0 +1,194 @@
+"""Reports of a ``stablenode lasa`` run beyond ``summary.md``: the per-shape table, Fig. 5-style
+box plots over seeds, and demos against reproductions with streamlines, one panel per method.
+
+Every function reads only the records (and, for the figure, retrains nothing: it reruns the
+training of the named shapes with the records' own settings, see :func:`plot_shapes`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stablenode_policy.eval.lasa_bench import RECORD_METHODS, load_records
+
+__all__ = ["per_shape_table", "plot_seed_boxplots", "plot_shapes"]
+
+
+def _by_method_shape(out: str | Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+    table: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for r in load_records(out):
+        if r.get("sampling") is None:
+            table.setdefault(r["method"], {}).setdefault(r["shape"], []).append(r)
+    return table
+
+
+def per_shape_table(out: str | Path) -> str:
+    """Markdown: one row per shape, each method's median DTWD and FD (mm) of the shape's 7
+    demos, averaged over the seeds done (in brackets when fewer than the most seeds of any
+    method); the best of each row in bold."""
+    table = _by_method_shape(out)
+    methods = [m for m in RECORD_METHODS if m in table]
+    shapes = sorted({s for m in methods for s in table[m]})
+    most = max((len(rs) for m in methods for rs in table[m].values()), default=0)
+    head = " | ".join(f"{m} DTWD" for m in methods) + " | " + " | ".join(f"{m} FD" for m in methods)
+    lines = [f"| shape | {head} |", "|---|" + "---:|" * (2 * len(methods))]
+    for shape in shapes:
+        cells = []
+        for key, digits in (("median_dtw_mm", 0), ("median_frechet_mm", 2)):
+            values = {
+                m: (np.mean([r[key] for r in table[m][shape]]), len(table[m][shape]))
+                for m in methods
+                if shape in table[m]
+            }
+            best = min(v for v, _ in values.values())
+            for m in methods:
+                if m not in values:
+                    cells.append("-")
+                    continue
+                v, n = values[m]
+                text = f"{v:.{digits}f}" + ("" if n == most else f" ({n})")
+                cells.append(f"**{text}**" if v == best and len(values) > 1 else text)
+        lines.append(f"| {shape} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_seed_boxplots(out: str | Path, path: str | Path) -> Path:
+    """Fig. 5 of the paper, over seeds: for each method a box of the per-demo DTWD and FD of
+    every shape and seed (log scale), and beside each box the pooled median of every seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = _by_method_shape(out)
+    methods = [m for m in RECORD_METHODS if m in table]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
+    for ax, key, label in zip(
+        axes, ("dtw_mm", "frechet_mm"), ("DTWD (mm)", "Frechet distance (mm)"), strict=True
+    ):
+        data = [np.concatenate([r[key] for rs in table[m].values() for r in rs]) for m in methods]
+        ax.boxplot(data, tick_labels=methods, showfliers=True, flierprops={"ms": 2})
+        for i, m in enumerate(methods, start=1):
+            records = [r for rs in table[m].values() for r in rs]
+            seeds = sorted({r["seed"] for r in records})
+            medians = [
+                np.median(np.concatenate([r[key] for r in records if r["seed"] == s]))
+                for s in seeds
+            ]
+            ax.plot([i + 0.3] * len(medians), medians, "D", color="C3", ms=4)
+        ax.set(ylabel=label, yscale="log", title=label.split(" (")[0] + " (diamonds: seed medians)")
+        ax.grid(axis="y", alpha=0.3)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_shapes(out: str | Path, shapes: Sequence[str], path: str | Path, seed: int = 0) -> Path:
+    """Demos (red) against reproductions (white dashes) over the field's streamlines, one row per
+    shape and one column per method, for the records of ``seed``. StableNODE comes from its
+    checkpoint; the baselines keep no weights, so they are trained again with the record's
+    steps and seed (one thread: the same weights as the record's run)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from stablenode_policy.datasets.lasa import load_shape
+    from stablenode_policy.eval.lasa_bench import checkpoint_path, evaluate_lasa, train_lasa
+    from stablenode_policy.eval.verify import load_subject
+
+    out = Path(out)
+    table = _by_method_shape(out)
+    methods = [m for m in ("stablenode", "dsd", "ef") if m in table]
+    torch.set_num_threads(1)
+    fig, axes = plt.subplots(
+        len(shapes), len(methods), figsize=(3.4 * len(methods), 3.4 * len(shapes)), squeeze=False
+    )
+    for i, name in enumerate(shapes):
+        shape = load_shape(name)
+        demos = shape.normalized()
+        for j, method in enumerate(methods):
+            ax = axes[i, j]
+            rec = next((r for r in table[method].get(name, []) if r["seed"] == seed), None)
+            if rec is None:
+                ax.set_axis_off()
+                continue
+            if method == "stablenode":
+                model = load_subject(checkpoint_path(out, name, method, seed)).model
+                trained = _Reloaded(method, shape, model)
+            else:
+                trained = train_lasa(
+                    method, shape, steps=rec["settings"]["steps"], seed=seed, progress=False
+                )
+            repro, _, _ = evaluate_lasa(trained)
+            _streamlines(ax, trained, method)
+            for k in range(len(demos)):
+                ax.plot(demos[k, :, 0], demos[k, :, 1], color="#e8483b", lw=1.8)
+                ax.plot(repro[k, :, 0], repro[k, :, 1], "--", color="white", lw=1.1)
+            ax.plot(0, 0, marker="*", color="#7CFC00", ms=11, mec="k")
+            ax.set(xlim=(-1.2, 1.2), ylim=(-1.2, 1.2), aspect="equal", xticks=[], yticks=[])
+            ax.set_title(
+                f"{name}: {method}\nDTWD {rec['median_dtw_mm']:.0f}, FD "
+                f"{rec['median_frechet_mm']:.2f} mm",
+                fontsize=9,
+            )
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+class _Reloaded:
+    """A StableNODE restored from its checkpoint, shaped as a ``TrainedLasa`` for scoring."""
+
+    def __init__(self, method: str, shape: Any, model: Any) -> None:
+        import torch
+
+        self.method, self.shape, self.model = method, shape, model
+
+        def reproduce(x0: np.ndarray, t: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                x = model(torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(t).float())
+            return x.numpy().astype(np.float64)
+
+        self.reproduce = reproduce
+
+
+def _streamlines(ax: Any, trained: Any, method: str, n: int = 60) -> None:
+    """The field each method follows, drawn in the normalized plane: StableNODE's and DSD's
+    pushed to output space by :func:`~.figures._grid_terms`, EF's its own ``x_dot``."""
+    import torch
+
+    from stablenode_policy.eval.figures import _grid_terms
+
+    extent = (-1.2, 1.2, -1.2, 1.2)
+    if method == "ef":
+        xs = np.linspace(*extent[:2], n)
+        X, Y = np.meshgrid(xs, np.linspace(*extent[2:], n))
+        pts = torch.as_tensor(np.stack([X.ravel(), Y.ravel()], -1), dtype=torch.float32)
+        with torch.no_grad():
+            field = trained.model(pts).numpy().reshape(n, n, 2)
+    else:
+        X, Y, _, field, _, _ = _grid_terms(trained.model, extent, n)
+    ax.set_facecolor("#1c2b39")
+    speed = np.linalg.norm(field, axis=-1)
+    ax.streamplot(
+        X,
+        Y,
+        field[..., 0],
+        field[..., 1],
+        color=np.log10(speed + 1e-9),
+        cmap="Blues",
+        density=1.0,
+        linewidth=0.6,
+        arrowsize=0.6,
+    )
