@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stablenode_policy.lasa_model import LASA_RECIPES
+
 __all__ = ["add_arguments", "run"]
 
 
@@ -29,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape", default="Angle", help="LASA shape name (default: Angle)")
     p.add_argument(
         "--variant",
-        choices=("default", "paper"),
+        choices=tuple(LASA_RECIPES),
         default="default",
         help="StableNODE's LASA recipe (default: default)",
     )

@@ -52,6 +52,7 @@ from stablenode_policy.datasets.lasa import (
     resample,
     subsample,
 )
+from stablenode_policy.lasa_model import LASA_RECIPES
 
 __all__ = [
     "METHODS",
@@ -72,8 +73,13 @@ __all__ = [
 ]
 
 METHODS: tuple[str, ...] = ("stablenode", "dsd", "ef")
-#: Record folders in report order: the default StableNODE, its paper recipe, the baselines.
-RECORD_METHODS: tuple[str, ...] = ("stablenode", "stablenode-paper", "dsd", "ef")
+#: Record folders in report order: the default StableNODE, its other recipes, the baselines.
+RECORD_METHODS: tuple[str, ...] = (
+    "stablenode",
+    *(f"stablenode-{v}" for v in LASA_RECIPES if v != "default"),
+    "dsd",
+    "ef",
+)
 BACKENDS: tuple[str, ...] = ("local", "ray")
 #: Steps and learning rates of the baselines (StableNODE's are its recipe's).
 DEFAULT_STEPS: dict[str, int] = {"dsd": 400, "ef": 600}
@@ -149,7 +155,7 @@ def train_lasa(
         fit_dsd,
         fit_ef,
     )
-    from stablenode_policy.lasa_model import LASA_RECIPES, build_lasa_model
+    from stablenode_policy.lasa_model import build_lasa_model
     from stablenode_policy.train import TrainConfig, fit, shooting_windows
 
     if method not in METHODS:
@@ -772,11 +778,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="CPUs of a local Ray instance")
     p.add_argument(
         "--variant",
-        choices=("default", "paper"),
+        choices=tuple(LASA_RECIPES),
         default="default",
-        help="StableNODE's recipe: 'default' (what wins here, records under OUT/stablenode) or "
-        "'paper' (the paper's LASA settings as written, records under OUT/stablenode-paper) "
-        "(default: default)",
+        help="StableNODE's recipe: 'default' (what wins here, records under OUT/stablenode), "
+        "'paper' (the paper's LASA settings as written, under OUT/stablenode-paper) or an "
+        "ablation that takes one change back (under OUT/stablenode-VARIANT) (default: default)",
     )
     p.add_argument(
         "--sampling",

@@ -148,6 +148,8 @@ class LasaRecipe(ConfigDict):
         window: Euler steps per window.
         hold_per_T: windows that start at a demo's end point, per ``points - 1`` samples.
         flow_layers: coupling layers of :math:`\psi` (0: identity maps).
+        method: ``"dopri5"`` (the paper's) or ``"euler"`` (fixed steps, see ``stride``).
+        grad_V: how training solves take :math:`\nabla V` (the same numbers either way).
     """
 
     variant: str
@@ -163,23 +165,26 @@ class LasaRecipe(ConfigDict):
     window: int = 0
     hold_per_T: float = 0.5
     flow_layers: int = 0
+    method: str = "dopri5"
+    grad_V: str = "autograd"
 
     def model_config(self, duration: float) -> LasaModelConfig:
         """The :class:`LasaModelConfig` for a shape whose mean demo duration is ``duration``
         seconds."""
         if not (isinstance(duration, (int, float)) and duration > 0):
             raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
-        if self.objective == "ahd" and self.alpha_per_T is None:
-            return LasaModelConfig(q=self.q, flow_layers=self.flow_layers)
-        alpha = self.alpha_per_T / duration
+        paper = LasaModelConfig()
+        alpha = paper.alpha if self.alpha_per_T is None else self.alpha_per_T / duration
         return LasaModelConfig(
             q=self.q,
             alpha=alpha,
-            s=1.0 / (self.level * alpha),
-            method="euler",
-            step_size=self.stride * duration / (self.points - 1),
+            s=paper.s if self.level is None else 1.0 / (self.level * alpha),
+            method=self.method,
+            step_size=self.stride * duration / (self.points - 1)
+            if self.method == "euler"
+            else None,
             flow_layers=self.flow_layers,
-            grad_V="analytic",
+            grad_V=self.grad_V,
         )
 
     @property
@@ -188,24 +193,35 @@ class LasaRecipe(ConfigDict):
         return round(self.hold_per_T * (self.points - 1))
 
 
+_DEFAULT = LasaRecipe(
+    variant="default",
+    objective="shooting",
+    steps=400,
+    lr=5e-3,
+    batch_size=256,
+    points=100,
+    alpha_per_T=6.0,
+    level=2.5e-5,
+    q=1.0,
+    stride=2,
+    window=12,
+    hold_per_T=0.5,
+    flow_layers=4,
+    method="euler",
+    grad_V="analytic",
+)
+
 #: ``paper``: the paper's LASA settings as written (identity maps, alpha = 1e-3 per second,
 #: s = 20, eps = 1e-5, dopri5, average Hausdorff loss). ``default``: what beats DSD and EF here;
-#: the README's LASA section names and argues every departure.
+#: the README's LASA section names and argues every departure. The others take one change
+#: back from the default, for the ablation: ``paper-rates`` is the paper's with the default's
+#: rates (alpha T = 6, level 2.5e-5, q = 1); ``no-flow`` the default with identity maps;
+#: ``ahd`` the default trained by the paper's objective (one solve per demo, average
+#: Hausdorff loss) instead of multiple shooting.
 LASA_RECIPES: dict[str, LasaRecipe] = {
+    "default": _DEFAULT,
     "paper": LasaRecipe(variant="paper"),
-    "default": LasaRecipe(
-        variant="default",
-        objective="shooting",
-        steps=400,
-        lr=5e-3,
-        batch_size=256,
-        points=100,
-        alpha_per_T=6.0,
-        level=2.5e-5,
-        q=1.0,
-        stride=2,
-        window=12,
-        hold_per_T=0.5,
-        flow_layers=4,
-    ),
+    "paper-rates": LasaRecipe(variant="paper-rates", alpha_per_T=6.0, level=2.5e-5, q=1.0),
+    "no-flow": dataclasses.replace(_DEFAULT, variant="no-flow", flow_layers=0),
+    "ahd": dataclasses.replace(_DEFAULT, variant="ahd", objective="ahd"),
 }

@@ -87,3 +87,24 @@ def test_paper_recipe_is_the_papers_lasa_setting():
         LASA_RECIPES["default"].model_config(0.0)
     with pytest.raises(ValueError, match="flow_layers"):
         LasaModelConfig(flow_layers=-1)
+
+
+def test_each_ablation_takes_back_one_change_of_the_default():
+    import dataclasses
+
+    default = LASA_RECIPES["default"].to_dict()
+    changed = {
+        name: {k for k, v in r.to_dict().items() if default[k] != v} - {"variant"}
+        for name, r in LASA_RECIPES.items()
+    }
+    assert changed["no-flow"] == {"flow_layers"}
+    assert changed["ahd"] == {"objective"}
+    paper, rates = LASA_RECIPES["paper"], LASA_RECIPES["paper-rates"]
+    diff = {
+        f.name
+        for f in dataclasses.fields(paper)
+        if getattr(paper, f.name) != getattr(rates, f.name)
+    }
+    assert diff == {"variant", "alpha_per_T", "level", "q"}
+    for recipe in LASA_RECIPES.values():
+        build_lasa_model(recipe.model_config(4.0))  # every recipe builds
