@@ -3,14 +3,16 @@ Fig. 3b and its forward-invariance remark), trained on one LASA shape.
 
 The Lyapunov function is a :class:`~stablenode_policy.constraints.RegionLyapunov` around the
 LASA settings' convex ICNN candidate: an outer disk around the demos with one disk obstacle
-beside them, every wall at ``V = level``. Everything else is the StableNODE LASA setting of
-:mod:`stablenode_policy.eval.lasa_bench` (MLP nominal field, average Hausdorff loss, dopri5,
-``eps = 1e-5, alpha = 1e-3, s = 20``, demos normalized, attractor at the origin, trained up to
-1.5 times the mean demo duration); reproductions are scored there too (DTWD and discrete
-Frechet distance in mm, over twice the mean duration).
+beside them, every wall at ``V = level``. Everything else is a LASA recipe without an output
+map (the walls are drawn in the data plane), ``--variant no-flow`` (the default recipe's rates
+and multiple-shooting Euler windows) or ``paper`` (average Hausdorff loss, dopri5,
+``eps = 1e-5, alpha = 1e-3, s = 20``), see :func:`fit_stablenode`; demos normalized, attractor
+at the origin. Reproductions are scored as in :mod:`stablenode_policy.eval.lasa_bench` (DTWD
+and discrete Frechet distance in mm, over twice the mean duration).
 
-Then 1000 random starts, uniform in the region, are integrated (dopri5, 1000 output samples
-over twice the mean demo duration) and every sample is checked against the region. For
+Then 1000 random starts, uniform in the region, are integrated (by the model's own solver,
+1000 output samples over twice the mean demo duration) and every sample is checked against
+the region. For
 comparison the same starts are integrated with the same trained nominal field and the
 trained base candidate alone (no walls). Output: ``OUT/SHAPE.json`` and ``OUT/SHAPE.png``
 (V's contours, the region, its critical points, demos, reproductions, random-start paths).
@@ -40,7 +42,8 @@ from torch import Tensor
 from stablenode_policy.datasets.lasa import LasaShape, downsample, load_shape
 
 __all__ = [
-    "LASA_DYNAMICS",
+    "IDENTITY_MAP_VARIANTS",
+    "add_recipe_arguments",
     "Region",
     "add_arguments",
     "default_region",
@@ -49,10 +52,9 @@ __all__ = [
     "sample_region",
 ]
 
-# The StableNODE LASA settings of stablenode_policy.eval.lasa_bench.
-LASA_DYNAMICS: dict[str, float] = {"alpha": 1e-3, "eps": 1e-5, "s": 20.0}
-LASA_SOLVER: dict[str, float] = {"rtol": 1e-4, "atol": 1e-5}
 SHADOW_MARGIN = 0.15  # radians added to the obstacle's angular half-width
+#: LASA recipes without an output map (a constrained or two-attractor V lives in the data plane).
+IDENTITY_MAP_VARIANTS: tuple[str, ...] = ("no-flow", "paper")
 
 Region = tuple[tuple[float, float], float, list[tuple[tuple[float, float], float]]]
 """``(outer_center, outer_radius, [(obstacle_center, obstacle_radius), ...])``."""
@@ -63,41 +65,81 @@ def fit_stablenode(
     demos_n: np.ndarray,
     times: np.ndarray,
     horizon: float,
-    steps: int,
+    steps: int | None,
     points: int = 100,
-    lr: float = 5e-3,
+    lr: float | None = None,
     seed: int = 0,
     progress: bool = True,
     nominal: Any = None,
+    variant: str = "paper",
 ) -> tuple[Any, list[float], float]:
-    """Train a StableNODE with the LASA settings and a given Lyapunov function.
+    """Train a StableNODE on LASA demos with a given Lyapunov function and one of the LASA
+    recipes (identity maps: a constrained or multi-attractor ``V`` is drawn in the data plane).
 
-    Identity maps, ``nominal`` (default: the LASA MLP) plus the corrective term of eq. (4) with
-    :data:`LASA_DYNAMICS`, dopri5 at :data:`LASA_SOLVER`, the average Hausdorff loss on
-    ``points`` samples per demo, generated over ``[0, horizon]`` with ``points`` samples.
+    ``variant`` is a key of :data:`~stablenode_policy.lasa_model.LASA_RECIPES` without an
+    output map: ``"paper"`` (alpha 1e-3, s 20, eps 1e-5, dopri5, the average Hausdorff loss
+    on ``points`` samples per demo generated over ``[0, horizon]``) or ``"no-flow"`` (the
+    default recipe's rates per mean duration ``T = horizon / 1.5``, its multiple-shooting
+    Euler windows on demos resampled to a common spacing ``T / (points - 1)``, shorter demos
+    resting at their end point).
 
     Arguments:
         lyapunov: the candidate ``V`` (any :class:`~stablenode_policy.lyapunov.Lyapunov`).
         demos_n: normalized demos ``(K, T, 2)``.
         times: their times ``(K, T)``, from 0.
-        horizon: end of the generated time grid.
-        steps, points, lr, seed, progress: as in ``lasa_bench.train_lasa``.
+        horizon: end of the generated time grid (1.5 times the longest mean duration).
+        steps, lr: ``None`` takes the recipe's.
+        points, seed, progress: as in ``lasa_bench.train_lasa``.
         nominal: the nominal field; ``None`` builds ``MLP(2, 2, (64, 64))``.
 
     Returns:
         ``(model, losses, train_seconds)``.
     """
-    from stablenode_policy import MLP, StableDynamics, StableNODE
-    from stablenode_policy.train import TrainConfig, fit
+    import dataclasses
 
+    from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
+    from stablenode_policy.datasets.lasa import resample
+    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON
+    from stablenode_policy.lasa_model import LASA_RECIPES
+    from stablenode_policy.model import SolverConfig
+    from stablenode_policy.train import TrainConfig, fit, shooting_windows
+
+    recipe = LASA_RECIPES[variant]
+    if recipe.flow_layers:
+        raise ValueError(f"variant {variant!r} has an output map; this model needs identity maps")
     nominal = MLP(2, 2, (64, 64)) if nominal is None else nominal
-    model = StableNODE(StableDynamics(nominal, lyapunov, **LASA_DYNAMICS), **LASA_SOLVER)
-    train_pos, _ = downsample(demos_n, times, points)
-    demos_t = torch.as_tensor(train_pos, dtype=torch.float32)
-    t = torch.linspace(0.0, horizon, points)
+    duration = horizon / TRAIN_HORIZON
+    c = recipe.model_config(duration)
+    grad_V = c.grad_V if isinstance(lyapunov, ConvexLyapunov) else "autograd"
+    dyn = StableDynamics(nominal, lyapunov, alpha=c.alpha, eps=c.eps, s=c.s, grad_V=grad_V)
+    solver = SolverConfig(method=c.method, rtol=c.rtol, atol=c.atol, step_size=c.step_size)
+    model = StableNODE(dyn, solver=solver)
+    config = TrainConfig(
+        steps=recipe.steps if steps is None else steps,
+        lr=recipe.lr if lr is None else lr,
+        seed=seed,
+    )
     t0 = time.perf_counter()
-    config = TrainConfig(steps=steps, lr=lr, seed=seed)
-    losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=progress)
+    if recipe.objective == "ahd":
+        train_pos, _ = downsample(demos_n, times, points)
+        demos_t = torch.as_tensor(train_pos, dtype=torch.float32)
+        t = torch.linspace(0.0, horizon, points)
+        losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=progress)
+    else:
+        # every demo on one grid of spacing T / (points - 1), shorter ones resting at the end
+        dt = duration / (points - 1)
+        n = [max(2, round(float(tk[-1] - tk[0]) / dt) + 1) for tk in times]
+        grids = [
+            resample(p[None], tk[None], nk)[0] for p, tk, nk in zip(demos_n, times, n, strict=True)
+        ]
+        width = max(n)
+        grid = np.stack([np.concatenate([g, g[-1:].repeat(width - len(g), 0)]) for g in grids])
+        starts, targets = shooting_windows(
+            torch.as_tensor(grid, dtype=torch.float32), recipe.window, recipe.stride, recipe.hold
+        )
+        t = c.step_size * torch.arange(recipe.window + 1, dtype=torch.float32)
+        config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
+        losses = fit(model, starts, targets, t, config, progress=progress)
     return model, losses, time.perf_counter() - t0
 
 
@@ -161,13 +203,14 @@ def _parse_disk(text: str, flag: str) -> tuple[tuple[float, float], float]:
 def train_region(
     shape: LasaShape,
     region: Region,
-    steps: int,
+    steps: int | None,
     points: int = 100,
-    lr: float = 5e-3,
+    lr: float | None = None,
     seed: int = 0,
     level: float = 1e3,
     width: float = 1.0,
     progress: bool = True,
+    variant: str = "no-flow",
 ) -> Any:
     """Train the region-constrained StableNODE on one shape; returns a
     :class:`~stablenode_policy.eval.lasa_bench.TrainedLasa` (for ``evaluate_lasa``)."""
@@ -201,20 +244,27 @@ def train_region(
         seed,
         progress,
         nominal=nominal,
+        variant=variant,
     )
 
     def reproduce(x0: np.ndarray, t_eval: np.ndarray) -> np.ndarray:
         x0_t = torch.as_tensor(x0, dtype=torch.float32)
         return _integrate(model, x0_t, torch.as_tensor(t_eval, dtype=torch.float32)).numpy()
 
+    dyn, solver = model.dynamics, model.solver
     settings = {
-        "steps": steps,
+        "variant": variant,
+        "steps": len(losses),
         "lr": lr,
         "seed": seed,
         "points": points,
-        **LASA_DYNAMICS,
-        "solver": "dopri5",
-        **LASA_SOLVER,
+        "alpha": dyn.alpha,
+        "eps": dyn.eps,
+        "s": dyn.s,
+        "solver": solver.method,
+        "rtol": solver.rtol,
+        "atol": solver.atol,
+        "step_size": solver.step_size,
         "level": level,
         "width": width,
     }
@@ -232,8 +282,10 @@ def random_starts_check(model: Any, n: int, horizon: float, samples: int, seed: 
     wall0 = time.perf_counter()
     paths = _integrate(model, x0, t)
     seconds = time.perf_counter() - wall0
+    dyn = model.dynamics
     free = StableNODE(
-        StableDynamics(model.dynamics.nominal, V.base, **LASA_DYNAMICS), **LASA_SOLVER
+        StableDynamics(dyn.nominal, V.base, alpha=dyn.alpha, eps=dyn.eps, s=dyn.s),
+        solver=model.solver,
     )
     free_paths = _integrate(free, x0, t)
 
@@ -318,9 +370,9 @@ def _figure(trained: Any, repro_n: np.ndarray, paths: np.ndarray, critical: list
 def run_region(
     shape_name: str,
     out: str | Path,
-    steps: int,
+    steps: int | None,
     points: int = 100,
-    lr: float = 5e-3,
+    lr: float | None = None,
     seed: int = 0,
     outer: tuple[tuple[float, float], float] | None = None,
     obstacles: Sequence[tuple[tuple[float, float], float]] | None = None,
@@ -328,6 +380,7 @@ def run_region(
     width: float = 1.0,
     starts: int = 1000,
     progress: bool = True,
+    variant: str = "no-flow",
 ) -> tuple[Path, Path, dict[str, Any]]:
     """Train, score, check the random starts and write ``OUT/SHAPE.json`` and ``.png``."""
     from stablenode_policy.eval.lasa_bench import (
@@ -337,6 +390,7 @@ def run_region(
         mean_duration,
     )
     from stablenode_policy.eval.lyapunov_figures import critical_points
+    from stablenode_policy.stability import level_of_E
 
     wall0 = time.perf_counter()
     shape = load_shape(shape_name)
@@ -344,7 +398,7 @@ def run_region(
     o, R = outer if outer is not None else (o_d, R_d)
     obs = list(obstacles) if obstacles is not None else obs_d
     region: Region = (tuple(o), float(R), [(tuple(c), float(r)) for c, r in obs])
-    trained = train_region(shape, region, steps, points, lr, seed, level, width, progress)
+    trained = train_region(shape, region, steps, points, lr, seed, level, width, progress, variant)
     repro_n, dtw, fd = evaluate_lasa(trained)
     model = trained.model
     V = model.dynamics.lyapunov
@@ -368,9 +422,9 @@ def run_region(
             "obstacles": [{"center": list(c), "radius": r} for c, r in region[2]],
             "boundary_value_of_V": V.level,
             "width": width,
-            "level_of_E": 1.0 / (LASA_DYNAMICS["s"] * LASA_DYNAMICS["alpha"]),
+            "level_of_E": level_of_E(model.dynamics),
             "invariance_guaranteed": V.guarantees_invariance(
-                LASA_DYNAMICS["alpha"], LASA_DYNAMICS["s"]
+                model.dynamics.alpha, model.dynamics.s
             ),
         },
         "dtw_mm": dtw,
@@ -395,9 +449,7 @@ def run_region(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape", default="Angle", help="LASA shape name (default: Angle)")
-    p.add_argument("--steps", type=int, default=300, help="training steps (default: 300)")
-    p.add_argument("--points", type=int, default=100, help="training samples per demo")
-    p.add_argument("--lr", type=float, default=5e-3, help="Adam learning rate")
+    add_recipe_arguments(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--outer", default=None, help="outer disk X,Y,R in normalized units (default: automatic)"
@@ -418,8 +470,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+def add_recipe_arguments(p: argparse.ArgumentParser) -> None:
+    """``--variant``, ``--steps``, ``--points``, ``--lr``: shared with ``lasa-two``."""
+    p.add_argument(
+        "--variant",
+        choices=IDENTITY_MAP_VARIANTS,
+        default="no-flow",
+        help="the LASA recipe: 'no-flow' (the default recipe with identity maps: its rates and "
+        "multiple-shooting Euler windows) or 'paper' (alpha 1e-3, s 20, dopri5, average "
+        "Hausdorff loss) (default: no-flow)",
+    )
+    p.add_argument(
+        "--steps", type=int, default=None, help="training steps (default: the recipe's, 400)"
+    )
+    p.add_argument(
+        "--points", type=int, default=100, help="training samples per demo (default: 100)"
+    )
+    p.add_argument(
+        "--lr", type=float, default=None, help="Adam learning rate (default: the recipe's, 5e-3)"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.steps < 0:
+    if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
     if not 2 <= args.points <= 1000:
         raise ValueError(f"--points must be in [2, 1000], got {args.points}")
@@ -443,10 +516,12 @@ def run(args: argparse.Namespace) -> int:
         args.width,
         args.starts,
         progress=not args.no_progress,
+        variant=args.variant,
     )
     c, w = r["random_starts"]["constrained"], r["random_starts"]["without_walls"]
     print(
-        f"lasa-region {args.shape}: trained {args.steps} steps in {r['train_seconds']:.1f} s; "
+        f"lasa-region {args.shape}: trained {r['settings']['steps']} steps in "
+        f"{r['train_seconds']:.1f} s; "
         f"median DTWD {r['median_dtw_mm']:.1f} mm, median FD {r['median_frechet_mm']:.2f} mm; "
         f"{args.starts} random starts: {c['stayed_inside_fraction']:.3f} stayed inside "
         f"(without the walls: {w['stayed_inside_fraction']:.3f}), "

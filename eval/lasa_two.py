@@ -7,8 +7,10 @@ ending at the origin); the second is then translated so that its demos end at
 normalized units). The Lyapunov function is the sigmoid blend of two convex ICNN candidates,
 :class:`~stablenode_policy.lyapunov.SigmoidBlendLyapunov` with :math:`\gamma = 70` (the
 library's exact-zero ``"harmonic"`` form by default; ``--form convex`` is the paper's formula).
-Everything else is the StableNODE LASA setting of :mod:`stablenode_policy.eval.lasa_bench`,
-trained on the 14 demos together over 1.5 times the longer mean demo duration.
+Everything else is a LASA recipe with identity maps (``--variant no-flow``, the default
+recipe's rates and multiple-shooting Euler windows, or ``paper``;
+:func:`~stablenode_policy.eval.lasa_region.fit_stablenode`), trained on the 14 demos together
+(times in units of the longer mean demo duration).
 
 Reported per demo: DTWD and discrete Frechet distance in mm against its own shape's demo (over
 twice that shape's mean duration, by ``evaluate_lasa``), and the attractor it converges to:
@@ -41,6 +43,7 @@ import numpy as np
 import torch
 
 from stablenode_policy.datasets.lasa import LasaShape, Normalization, load_shape
+from stablenode_policy.eval.lasa_region import add_recipe_arguments
 
 __all__ = [
     "ATTRACTORS",
@@ -109,11 +112,12 @@ def _train(
     shapes: list[LasaShape],
     gamma: float,
     form: str,
-    steps: int,
+    steps: int | None,
     points: int,
-    lr: float,
+    lr: float | None,
     seed: int,
     progress: bool,
+    variant: str,
 ) -> tuple[Any, list[float], float]:
     from stablenode_policy import MLP, ConvexLyapunov, SigmoidBlendLyapunov
     from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, mean_duration
@@ -127,7 +131,7 @@ def _train(
     times = np.concatenate([s.times - s.times[:, :1] for s in shapes])
     horizon = TRAIN_HORIZON * max(mean_duration(s) for s in shapes)
     return fit_stablenode(
-        V, demos_n, times, horizon, steps, points, lr, seed, progress, nominal=nominal
+        V, demos_n, times, horizon, steps, points, lr, seed, progress, nominal, variant
     )
 
 
@@ -164,13 +168,14 @@ def _lyapunov_figure(V: Any, demos: np.ndarray, critical: list, path: Path, titl
 def run_two(
     names: tuple[str, str],
     out: str | Path,
-    steps: int,
+    steps: int | None = None,
     points: int = 100,
-    lr: float = 5e-3,
+    lr: float | None = None,
     seed: int = 0,
     gamma: float = 70.0,
     form: str = "harmonic",
     progress: bool = True,
+    variant: str = "no-flow",
 ) -> tuple[Path, dict[str, Any]]:
     """Train, score and draw; writes the three files of the module docstring."""
     from stablenode_policy.eval.figures import plot_vector_fields
@@ -187,7 +192,7 @@ def run_two(
                 f"{g['min_distance_to_other_attractor']:.3f} of attractor {j}, where V = 0; "
                 "no field along which V decreases can follow them past it"
             )
-    model, losses, train_s = _train(shapes, gamma, form, steps, points, lr, seed, progress)
+    model, losses, train_s = _train(shapes, gamma, form, steps, points, lr, seed, progress, variant)
     V = model.dynamics.lyapunov
     X = V.attractors.detach().double().numpy()
 
@@ -254,7 +259,18 @@ def run_two(
         "final_loss": losses[-1] if losses else None,
         "settle_horizon": float(settle_t[-1]),
         "converged_tol": CONVERGED_TOL,
-        "settings": {"steps": steps, "points": points, "lr": lr, "seed": seed},
+        "settings": {
+            "variant": variant,
+            "steps": len(losses),
+            "points": points,
+            "lr": lr,
+            "seed": seed,
+            "alpha": model.dynamics.alpha,
+            "s": model.dynamics.s,
+            "eps": model.dynamics.eps,
+            "solver": model.solver.method,
+            "step_size": model.solver.step_size,
+        },
         "figures": [fields.name, lyap.name],
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -277,9 +293,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--shapes", default="Angle,Khamesh", help="two LASA shapes (default: Angle,Khamesh)"
     )
-    p.add_argument("--steps", type=int, default=300, help="training steps (default: 300)")
-    p.add_argument("--points", type=int, default=100, help="training samples per demo")
-    p.add_argument("--lr", type=float, default=5e-3, help="Adam learning rate")
+    add_recipe_arguments(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gamma", type=float, default=70.0, help="sigmoid scale (default: 70)")
     p.add_argument("--form", choices=("harmonic", "convex"), default="harmonic", help="blend form")
@@ -294,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
     names = parse_names(args.shapes, SHAPES, "shape(s)")
     if len(names) != 2:
         raise ValueError(f"--shapes needs two different shapes, got {args.shapes!r}")
-    if args.steps < 0:
+    if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")
     if not 2 <= args.points <= 1000:
         raise ValueError(f"--points must be in [2, 1000], got {args.points}")
@@ -309,9 +323,11 @@ def run(args: argparse.Namespace) -> int:
         args.gamma,
         args.form,
         progress=not args.no_progress,
+        variant=args.variant,
     )
     print(
-        f"lasa-two {names[0]},{names[1]}: trained {args.steps} steps in {r['train_seconds']:.1f} s"
+        f"lasa-two {names[0]},{names[1]}: trained {r['settings']['steps']} steps in "
+        f"{r['train_seconds']:.1f} s"
     )
     for s in r["per_shape"]:
         ends = [d["attractor"] for d in s["demos"]]
