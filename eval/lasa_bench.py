@@ -830,13 +830,18 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.sampling is None:
         from stablenode_policy.eval.lasa_certify import certificate_table, certify
-        from stablenode_policy.eval.lasa_report import per_shape_table, plot_seed_boxplots
+        from stablenode_policy.eval.lasa_report import (
+            common_summary,
+            per_shape_table,
+            plot_seed_boxplots,
+        )
 
         if not args.no_verify:
             certify(args.out, progress=not args.no_progress)
         md, png = summarize(args.out)
         out = Path(args.out)
         (out / "per_shape.md").write_text(per_shape_table(out))
+        (out / "common.md").write_text(common_summary(out))
         plot_seed_boxplots(out, out / "boxplots_seeds.png")
         if any(r["method"] == "stablenode" for r in load_records(out)):
             (out / "certificates.md").write_text(certificate_table(out))

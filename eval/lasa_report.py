@@ -15,7 +15,7 @@ import numpy as np
 
 from stablenode_policy.eval.lasa_bench import RECORD_METHODS, load_records
 
-__all__ = ["per_shape_table", "plot_seed_boxplots", "plot_shapes"]
+__all__ = ["common_summary", "per_shape_table", "plot_seed_boxplots", "plot_shapes"]
 
 
 def _by_method_shape(out: str | Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
@@ -53,6 +53,51 @@ def per_shape_table(out: str | Path) -> str:
                 text = f"{v:.{digits}f}" + ("" if n == most else f" ({n})")
                 cells.append(f"**{text}**" if v == best and len(values) > 1 else text)
         lines.append(f"| {shape} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def common_summary(out: str | Path) -> str:
+    """Markdown: the pooled comparison restricted to the (shape, seed) pairs that every method
+    has a record of, so that a run still in progress compares like with like. Per method: the
+    pairs, the pooled median and std of DTWD and FD over their demos, the mean over seeds of
+    each seed's pooled median (with the std over seeds), and the training seconds (median and
+    max)."""
+    table = _by_method_shape(out)
+    methods = [m for m in RECORD_METHODS if m in table]
+    keys = [{(r["shape"], r["seed"]) for rs in table[m].values() for r in rs} for m in methods]
+    common = set.intersection(*keys) if keys else set()
+    shapes = sorted({s for s, _ in common})
+    seeds = sorted({seed for _, seed in common})
+    lines = [
+        f"Pairs every method has: {len(shapes)} shapes x seeds {seeds} ({len(common)} per "
+        "method). DTWD and FD in mm, pooled over their demos (7 per shape).",
+        "",
+        "| method | median DTWD | std DTWD | median FD | std FD | seed medians DTWD | "
+        "seed medians FD | train s median | train s max |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for m in methods:
+        rs = [r for rr in table[m].values() for r in rr if (r["shape"], r["seed"]) in common]
+        if not rs:
+            continue
+        dtw = np.concatenate([r["dtw_mm"] for r in rs])
+        fd = np.concatenate([r["frechet_mm"] for r in rs])
+        per_seed = np.array(
+            [
+                [
+                    np.median(np.concatenate([r[k] for r in rs if r["seed"] == seed]))
+                    for k in ("dtw_mm", "frechet_mm")
+                ]
+                for seed in seeds
+            ]
+        )
+        secs = np.array([r["train_seconds"] for r in rs])
+        lines.append(
+            f"| {m} | {np.median(dtw):.1f} | {np.std(dtw):.1f} | {np.median(fd):.2f} | "
+            f"{np.std(fd):.2f} | {per_seed[:, 0].mean():.1f} +- {per_seed[:, 0].std():.1f} | "
+            f"{per_seed[:, 1].mean():.2f} +- {per_seed[:, 1].std():.2f} | "
+            f"{np.median(secs):.1f} | {secs.max():.1f} |"
+        )
     return "\n".join(lines) + "\n"
 
 

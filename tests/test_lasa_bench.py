@@ -245,3 +245,21 @@ def test_training_time_table_reads_the_records(bench, capsys):
     ]
     assert f"| {np.median(secs):.1f} | {max(secs):.1f} |" in rows["dsd"]
     assert rows["stablenode"].rstrip().endswith("| 1.00 |")
+
+
+def test_common_summary_pools_only_the_pairs_every_method_has(bench, tmp_path):
+    import shutil
+
+    from stablenode_policy.eval.lasa_report import common_summary
+
+    out, _ = bench
+    partial = tmp_path / "partial"
+    shutil.copytree(out, partial)
+    (partial / "dsd" / "Sine.seed3.json").unlink()  # dsd has Angle only: compare on Angle
+    text = common_summary(partial)
+    assert text.startswith("Pairs every method has: 1 shapes x seeds [3] (1 per method)")
+    for m in METHODS:
+        r = json.loads((out / m / "Angle.seed3.json").read_text())
+        row = next(line for line in text.splitlines() if line.startswith(f"| {m} |"))
+        assert row.split("|")[2].strip() == f"{np.median(r['dtw_mm']):.1f}"
+        assert row.split("|")[4].strip() == f"{np.median(r['frechet_mm']):.2f}"
