@@ -174,3 +174,23 @@ def test_ef_with_the_benchmark_recipe_does_not_diverge_on_snake():
     assert max(losses) < 1.0 and losses[-1] < 0.2 * losses[0]
     with pytest.raises(ValueError, match="loss must be one of"):
         fit_ef(ef, torch.zeros(4, 2), torch.zeros(4, 2), steps=1, loss="l2")
+
+
+def test_ef_ends_with_the_weights_of_its_lowest_full_loss():
+    """Where a too-large learning rate makes the loss climb late, the weights that had the
+    lowest loss over all points (checked every 5 steps) come back; without the check the last
+    ones stay."""
+
+    def trained(keep):
+        torch.manual_seed(0)
+        x = torch.rand(300, 2) * 2 - 1
+        v = -x + 0.3 * torch.sin(3 * x)
+        ef = EuclideanizingFlow(2, n_layers=4, n_features=30)
+        fit_ef(ef, x, v, steps=60, lr=0.03, batch_size=64, progress=False, keep_best_every=keep)
+        with torch.no_grad():
+            return float(torch.nn.functional.smooth_l1_loss(ef(x), v))
+
+    best, last = trained(5), trained(None)
+    assert best < 0.01 * last  # 0.63 against 2855 here
+    with pytest.raises(ValueError, match="keep_best_every"):
+        fit_ef(EuclideanizingFlow(2), torch.zeros(4, 2), torch.zeros(4, 2), 1, keep_best_every=0)

@@ -28,6 +28,7 @@ References:
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 
@@ -261,6 +262,7 @@ def fit_ef(
     grad_clip: float | None = 10.0,
     progress: bool = True,
     loss: str = "smooth_l1",
+    keep_best_every: int | None = 25,
 ) -> list[float]:
     r"""Regress :math:`\dot x` of ``model`` onto demonstrated velocities.
 
@@ -280,6 +282,11 @@ def fit_ef(
             gradient and training diverges (Snake: loss from 0.04 to 3e8 within 25 steps
             under ``"mse"``), while the linear tail of the smooth L1 loss bounds each point's
             pull.
+        keep_best_every: every this many steps (and after the last) the loss over all
+            points is taken, and the model ends with the weights that had the lowest, as the
+            original's training loop returns its best model. Adam at this learning rate can
+            still jump late in training (Worm: loss from 0.002 to 1e5 at step ~490 of 600);
+            ``None`` keeps the last weights.
 
     Returns:
         The loss of every step.
@@ -297,9 +304,33 @@ def fit_ef(
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(seed)
     losses: list[float] = []
+    if keep_best_every is not None and (
+        isinstance(keep_best_every, bool)
+        or not isinstance(keep_best_every, int)
+        or keep_best_every < 1
+    ):
+        raise ValueError(f"keep_best_every must be None or an int >= 1, got {keep_best_every!r}")
+
+    def full_loss() -> float:
+        with torch.no_grad():  # the field takes J_psi by autograd itself, without a graph
+            pred = torch.cat([model(x[i : i + 4096]) for i in range(0, n, 4096)])
+        if loss == "mse":
+            return float(((pred - x_dot) ** 2).sum(-1).mean())
+        return float(F.smooth_l1_loss(pred, x_dot))
+
+    best: tuple[float, dict] | None = None
+
+    def consider() -> None:
+        nonlocal best
+        value = full_loss()
+        if math.isfinite(value) and (best is None or value < best[0]):
+            best = (value, copy.deepcopy(model.state_dict()))
+
     model.train()
     bar = tqdm(range(steps), desc="train ef", disable=not progress, dynamic_ncols=True)
     for step in bar:
+        if keep_best_every is not None and step % keep_best_every == 0 and step > 0:
+            consider()
         idx = torch.randperm(n, generator=gen)[:batch] if batch < n else slice(None)
         pred = model(x[idx])
         if loss == "mse":
@@ -315,5 +346,9 @@ def fit_ef(
         opt.step()
         losses.append(objective.item())
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
+    if keep_best_every is not None and steps > 0:
+        consider()
+        if best is not None:
+            model.load_state_dict(best[1])
     model.eval()
     return losses
