@@ -73,18 +73,7 @@ def plot_vector_fields(
         ax.set_facecolor("#1c2b39")
         if field is f_hat:
             ax.contourf(X, Y, (L > 0).astype(float), levels=[0.5, 1.5], colors=["#2e6b3a"])
-        speed = np.linalg.norm(field, axis=-1)
-        ax.streamplot(
-            X,
-            Y,
-            field[..., 0],
-            field[..., 1],
-            color=np.log10(speed + 1e-9),
-            cmap="Blues",
-            density=1.3,
-            linewidth=0.7,
-            arrowsize=0.7,
-        )
+        draw_streamlines(ax, X, Y, field)
         for k in range(len(demos)):
             ax.plot(demos[k, :, 0], demos[k, :, 1], color="#e8483b", lw=2.2)
             ax.plot(reproductions[k, :, 0], reproductions[k, :, 1], "--", color="white", lw=1.4)
@@ -98,6 +87,22 @@ def plot_vector_fields(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def draw_streamlines(ax, X, Y, field, density: float = 1.3, width: float = 0.7) -> None:
+    """Streamlines of ``field`` ``(n, n, 2)`` on the grid ``X, Y``, coloured by log speed."""
+    speed = np.linalg.norm(field, axis=-1)
+    ax.streamplot(
+        X,
+        Y,
+        field[..., 0],
+        field[..., 1],
+        color=np.log10(speed + 1e-9),
+        cmap="Blues",
+        density=density,
+        linewidth=width,
+        arrowsize=width,
+    )
 
 
 def _output_attractors(subject: StableDynamics | StableNODE) -> np.ndarray:

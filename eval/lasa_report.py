@@ -213,7 +213,7 @@ def _streamlines(ax: Any, trained: Any, method: str, n: int = 60) -> None:
     pushed to output space by :func:`~.figures._grid_terms`, EF's its own ``x_dot``."""
     import torch
 
-    from stablenode_policy.eval.figures import _grid_terms
+    from stablenode_policy.eval.figures import _grid_terms, draw_streamlines
 
     extent = (-1.2, 1.2, -1.2, 1.2)
     if method == "ef":
@@ -225,15 +225,4 @@ def _streamlines(ax: Any, trained: Any, method: str, n: int = 60) -> None:
     else:
         X, Y, _, field, _, _ = _grid_terms(trained.model, extent, n)
     ax.set_facecolor("#1c2b39")
-    speed = np.linalg.norm(field, axis=-1)
-    ax.streamplot(
-        X,
-        Y,
-        field[..., 0],
-        field[..., 1],
-        color=np.log10(speed + 1e-9),
-        cmap="Blues",
-        density=1.0,
-        linewidth=0.6,
-        arrowsize=0.6,
-    )
+    draw_streamlines(ax, X, Y, field, density=1.0, width=0.6)
