@@ -190,6 +190,8 @@ def train_lasa(
         lasa_config = recipe.model_config(duration)
         model: nn.Module = build_lasa_model(lasa_config)
         settings.update(variant=variant, points=points, **lasa_config.to_dict())
+        solver, model.solver = model.solver, recipe.train_solver(duration)
+        settings["train_step_size"] = model.solver.step_size
         if recipe.objective == "ahd":
             demos_t = torch.as_tensor(data_pos, dtype=f32)
             # Train past the demos' end: the extra points must stay at the attractor, so the
@@ -203,11 +205,12 @@ def train_lasa(
             # `window` steps from every sample (and from the end point, where the demo rests).
             grid = torch.as_tensor(resample(data_pos, data_t, points), dtype=f32)
             starts, targets = shooting_windows(grid, recipe.window, recipe.stride, recipe.hold)
-            t = lasa_config.step_size * torch.arange(recipe.window + 1, dtype=f32)
+            t = model.solver.step_size * torch.arange(recipe.window + 1, dtype=f32)
             config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
             losses = fit(model, starts, targets, t, config, progress=progress)
             # the recipe's other fields (its steps and lr are the ones run, set above)
             settings.update({k: v for k, v in recipe.to_dict().items() if k not in settings})
+        model.solver = solver  # reproductions solve as the recipe says
     elif method == "dsd":
         n = data_pos.shape[1]
         dt = duration / (n - 1)

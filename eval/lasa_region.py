@@ -112,8 +112,7 @@ def fit_stablenode(
     c = recipe.model_config(duration)
     grad_V = c.grad_V if isinstance(lyapunov, ConvexLyapunov) else "autograd"
     dyn = StableDynamics(nominal, lyapunov, alpha=c.alpha, eps=c.eps, s=c.s, grad_V=grad_V)
-    solver = SolverConfig(method=c.method, rtol=c.rtol, atol=c.atol, step_size=c.step_size)
-    model = StableNODE(dyn, solver=solver)
+    model = StableNODE(dyn, solver=recipe.train_solver(duration))
     config = TrainConfig(
         steps=recipe.steps if steps is None else steps,
         lr=recipe.lr if lr is None else lr,
@@ -137,10 +136,13 @@ def fit_stablenode(
         starts, targets = shooting_windows(
             torch.as_tensor(grid, dtype=torch.float32), recipe.window, recipe.stride, recipe.hold
         )
-        t = c.step_size * torch.arange(recipe.window + 1, dtype=torch.float32)
+        t = model.solver.step_size * torch.arange(recipe.window + 1, dtype=torch.float32)
         config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
         losses = fit(model, starts, targets, t, config, progress=progress)
-    return model, losses, time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    # reproductions solve as the recipe says
+    model.solver = SolverConfig(method=c.method, rtol=c.rtol, atol=c.atol, step_size=c.step_size)
+    return model, losses, seconds
 
 
 def default_region(demos_n: np.ndarray, grid: int = 61) -> Region:

@@ -148,7 +148,14 @@ class LasaRecipe(ConfigDict):
         window: Euler steps per window.
         hold_per_T: windows that start at a demo's end point, per ``points - 1`` samples.
         flow_layers: coupling layers of :math:`\psi` (0: identity maps).
-        method: ``"dopri5"`` (the paper's) or ``"euler"`` (fixed steps, see ``stride``).
+        method: how training solves the ODE: ``"dopri5"`` (the paper's) or ``"euler"``
+            (fixed steps, see ``stride``).
+        solver: how reproductions solve it (and so the checkpoint, ``stablenode demo`` and
+            everything that loads the model): ``"dopri5"``, or ``None`` for ``method``.
+            The certificate is Theorem 1's, about the ODE; an Euler-trained field solved with
+            its training step need not settle (near the attractor the corrected field keeps
+            the tangential part of a nominal field that does not vanish there, and the steps
+            hop around the attractor), so the default recipe reproduces by dopri5.
         grad_V: how training solves take :math:`\nabla V` (the same numbers either way).
     """
 
@@ -166,31 +173,56 @@ class LasaRecipe(ConfigDict):
     hold_per_T: float = 0.5
     flow_layers: int = 0
     method: str = "dopri5"
+    solver: str | None = None
     grad_V: str = "autograd"
+
+    def __post_init__(self) -> None:
+        for name in ("method", "solver"):
+            value = getattr(self, name)
+            if not (value is None and name == "solver"):
+                SolverConfig(method=value)  # raises on an unknown solver
 
     def model_config(self, duration: float) -> LasaModelConfig:
         """The :class:`LasaModelConfig` for a shape whose mean demo duration is ``duration``
-        seconds."""
-        if not (isinstance(duration, (int, float)) and duration > 0):
-            raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
+        seconds; its solver is the reproductions' (``solver``)."""
+        _check_duration(duration)
         paper = LasaModelConfig()
         alpha = paper.alpha if self.alpha_per_T is None else self.alpha_per_T / duration
+        method = self.method if self.solver is None else self.solver
         return LasaModelConfig(
             q=self.q,
             alpha=alpha,
             s=paper.s if self.level is None else 1.0 / (self.level * alpha),
-            method=self.method,
-            step_size=self.stride * duration / (self.points - 1)
-            if self.method == "euler"
-            else None,
+            method=method,
+            step_size=self._step(duration, method),
             flow_layers=self.flow_layers,
             grad_V=self.grad_V,
         )
+
+    def train_solver(self, duration: float) -> SolverConfig:
+        """How training solves the ODE for a shape of mean demo duration ``duration``
+        (``method``; the fixed step ``stride * duration / (points - 1)``)."""
+        _check_duration(duration)
+        paper = LasaModelConfig()
+        return SolverConfig(
+            method=self.method,
+            rtol=paper.rtol,
+            atol=paper.atol,
+            step_size=self._step(duration, self.method),
+        )
+
+    def _step(self, duration: float, method: str) -> float | None:
+        return self.stride * duration / (self.points - 1) if method != "dopri5" else None
 
     @property
     def hold(self) -> int:
         """Windows per demo that start at its end point (``"shooting"``)."""
         return round(self.hold_per_T * (self.points - 1))
+
+
+def _check_duration(duration: object) -> None:
+    if isinstance(duration, bool) or not (isinstance(duration, (int, float)) and duration > 0):
+        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
 
 
 _DEFAULT = LasaRecipe(
@@ -208,6 +240,7 @@ _DEFAULT = LasaRecipe(
     hold_per_T=0.5,
     flow_layers=4,
     method="euler",
+    solver="dopri5",
     grad_V="analytic",
 )
 
@@ -217,11 +250,13 @@ _DEFAULT = LasaRecipe(
 #: back from the default, for the ablation: ``paper-rates`` is the paper's with the default's
 #: rates (alpha T = 6, level 2.5e-5, q = 1); ``no-flow`` the default with identity maps;
 #: ``ahd`` the default trained by the paper's objective (one solve per demo, average
-#: Hausdorff loss) instead of multiple shooting.
+#: Hausdorff loss) instead of multiple shooting; ``euler`` the default reproduced with its
+#: training Euler step instead of dopri5.
 LASA_RECIPES: dict[str, LasaRecipe] = {
     "default": _DEFAULT,
     "paper": LasaRecipe(variant="paper"),
     "paper-rates": LasaRecipe(variant="paper-rates", alpha_per_T=6.0, level=2.5e-5, q=1.0),
     "no-flow": dataclasses.replace(_DEFAULT, variant="no-flow", flow_layers=0),
     "ahd": dataclasses.replace(_DEFAULT, variant="ahd", objective="ahd"),
+    "euler": dataclasses.replace(_DEFAULT, variant="euler", solver=None),
 }

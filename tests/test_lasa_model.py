@@ -1,6 +1,7 @@
 """The LASA model and its recipes: the flow-mapped model starts where it is told, keeps its
 attractor at the origin, bounds Theorem 1's set, and the recipes say what they mean."""
 
+import dataclasses
 import math
 
 import pytest
@@ -73,8 +74,11 @@ def test_default_recipe_states_its_rates_per_demo_duration(duration):
     config = recipe.model_config(duration)
     assert config.alpha * duration == pytest.approx(recipe.alpha_per_T)
     assert 1 / (config.s * config.alpha) == pytest.approx(recipe.level)
-    assert config.step_size == pytest.approx(recipe.stride * duration / (recipe.points - 1))
-    assert config.method == "euler" and config.flow_layers > 0
+    train = recipe.train_solver(duration)
+    assert train.step_size == pytest.approx(recipe.stride * duration / (recipe.points - 1))
+    assert train.method == "euler" and config.flow_layers > 0
+    # reproductions (and every checkpoint) solve the ODE by dopri5, not the training step
+    assert (config.method, config.step_size) == ("dopri5", None)
     # E lies within sqrt(level / q) of the latent attractor
     assert math.sqrt(recipe.level / recipe.q) <= 0.01
 
@@ -90,8 +94,6 @@ def test_paper_recipe_is_the_papers_lasa_setting():
 
 
 def test_each_ablation_takes_back_one_change_of_the_default():
-    import dataclasses
-
     default = LASA_RECIPES["default"].to_dict()
     changed = {
         name: {k for k, v in r.to_dict().items() if default[k] != v} - {"variant"}
@@ -99,6 +101,10 @@ def test_each_ablation_takes_back_one_change_of_the_default():
     }
     assert changed["no-flow"] == {"flow_layers"}
     assert changed["ahd"] == {"objective"}
+    assert changed["euler"] == {"solver"}
+    assert LASA_RECIPES["euler"].model_config(4.0).step_size == pytest.approx(
+        LASA_RECIPES["euler"].train_solver(4.0).step_size
+    )
     paper, rates = LASA_RECIPES["paper"], LASA_RECIPES["paper-rates"]
     diff = {
         f.name
@@ -108,3 +114,39 @@ def test_each_ablation_takes_back_one_change_of_the_default():
     assert diff == {"variant", "alpha_per_T", "level", "q"}
     for recipe in LASA_RECIPES.values():
         build_lasa_model(recipe.model_config(4.0))  # every recipe builds
+
+
+def test_recipe_rejects_an_unknown_solver():
+    with pytest.raises(ValueError, match="method"):
+        dataclasses.replace(LASA_RECIPES["default"], solver="midpoint")
+
+
+def test_fixed_steps_hop_around_an_attractor_where_the_nominal_field_does_not_vanish():
+    """Why the default recipe reproduces by dopri5: with f(x*) != 0 the corrected field keeps
+    f's tangential part arbitrarily close to x*. The ODE still enters E (Theorem 1), and
+    dopri5 follows it there; Euler with a fixed step circles x* at a distance of order
+    h |f| and never gets in (here 4-6 times its radius)."""
+    from stablenode_policy import ConvexLyapunov, StableDynamics, StableNODE
+    from stablenode_policy.model import SolverConfig
+
+    torch.manual_seed(0)
+
+    class Constant(torch.nn.Module):
+        def forward(self, x):
+            return torch.tensor([1.0, 0.0], dtype=x.dtype).expand_as(x)
+
+    lyap = ConvexLyapunov(2, torch.zeros(2), (16, 16), q=1.0)
+    dyn = StableDynamics(Constant(), lyap, alpha=2.0, s=1.0 / (2.5e-5 * 2.0))
+    x0 = torch.tensor([[0.8, 0.5], [-0.6, 0.7]])
+    t = torch.linspace(0, 10.0, 11)
+    radius = math.sqrt(level_of_E(dyn) / 1.0)  # V >= |x|^2
+    ends = {}
+    for name, solver in {
+        "euler": SolverConfig(method="euler", step_size=0.05),
+        "dopri5": SolverConfig(rtol=1e-6, atol=1e-8),
+    }.items():
+        with torch.no_grad():
+            x = StableNODE(dyn, solver=solver)(x0, t)
+        ends[name] = x[:, -3:].norm(dim=-1)
+    assert (ends["dopri5"] <= radius).all()
+    assert (ends["euler"] > 3 * radius).all()
