@@ -1,16 +1,23 @@
-"""Figures drawn from trained models (matplotlib, headless Agg backend)."""
+"""Figures drawn from trained models (matplotlib, headless Agg backend): vector fields and
+streamlines of eq. (4), and candidate Lyapunov functions as contours with their attractors and
+critical points (the paper's Fig. 2 and 3)."""
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from stablenode_policy.dynamics import StableDynamics
+from stablenode_policy.lyapunov import Lyapunov
 from stablenode_policy.model import StableNODE
+from stablenode_policy.theorem1 import CriticalPoint
 
-__all__ = ["plot_vector_fields"]
+__all__ = ["draw_lyapunov", "draw_streamlines", "lyapunov_grid", "plot_vector_fields"]
 
 
 def _grid_terms(
@@ -110,3 +117,51 @@ def _output_attractors(subject: StableDynamics | StableNODE) -> np.ndarray:
         with torch.no_grad():
             return subject.decode(subject.latent_attractors()).numpy()
     return subject.lyapunov.attractors.detach().numpy()
+
+
+def lyapunov_grid(
+    lyapunov: Lyapunov, extent: tuple[float, float, float, float], n: int = 200
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``X, Y, V`` on an ``n`` by ``n`` grid over ``extent = (x0, x1, y0, y1)`` (2-D only)."""
+    if lyapunov.dim != 2:
+        raise ValueError(f"lyapunov_grid draws 2-D functions, got dim {lyapunov.dim}")
+    X, Y = np.meshgrid(np.linspace(*extent[:2], n), np.linspace(*extent[2:], n))
+    pts = torch.as_tensor(np.stack([X.ravel(), Y.ravel()], -1), dtype=torch.float64)
+    V = copy.deepcopy(lyapunov).double().eval()
+    with torch.no_grad(), V.cached():
+        values = V(pts).numpy().reshape(X.shape)
+    return X, Y, values
+
+
+def draw_lyapunov(
+    ax: Any,
+    lyapunov: Lyapunov,
+    extent: tuple[float, float, float, float],
+    critical: Sequence[CriticalPoint] = (),
+    mask: np.ndarray | None = None,
+    levels: int = 24,
+    grid: int = 200,
+) -> Any:
+    """Draw ``V`` as filled contours on a matplotlib axis, with the attractors (green stars)
+    and ``critical`` points (red dots), as in the paper's Fig. 3.
+
+    Contour levels are quantiles of ``V`` over the drawn grid, so functions that span many
+    orders of magnitude (a barrier near a wall) still show their shape. ``mask`` (bool, the
+    grid's shape, ``True`` = hide) blanks part of the plane, e.g. outside an allowed region.
+    Returns the filled contour set (for a colour bar).
+    """
+    X, Y, V = lyapunov_grid(lyapunov, extent, grid)
+    shown = V if mask is None else np.where(mask, np.nan, V)
+    finite = shown[np.isfinite(shown)]
+    lv = np.unique(np.quantile(finite, np.linspace(0.0, 1.0, levels + 1)))
+    from matplotlib.colors import BoundaryNorm
+
+    # One colour per band: quantile levels are uneven, a linear colour map would hide most.
+    cs = ax.contourf(X, Y, shown, levels=lv, cmap="viridis", norm=BoundaryNorm(lv, 256))
+    ax.contour(X, Y, shown, levels=lv, colors="k", linewidths=0.3, alpha=0.5)
+    for c in lyapunov.attractors.detach().double().numpy():
+        ax.plot(*c, marker="*", color="#7CFC00", ms=15, mec="k", zorder=5)
+    for p in critical:
+        ax.plot(*p.x, "o", color="#e8203b", ms=8, mec="k", zorder=5)
+    ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal")
+    return cs

@@ -421,8 +421,8 @@ def run_pair(
     (``end_distance_mm``, at twice the mean demo duration), the shape's extent (the largest
     distance of a demo point from the attractor) and, for StableNODE, how far Theorem 1's
     sublevel set :math:`\{V \le 1/(s\alpha)\}` reaches from the attractor
-    (:func:`~stablenode_policy.stability.sublevel_radius`, ``certificate``)."""
-    from stablenode_policy.stability import level_of_E, sublevel_radius
+    (:func:`~stablenode_policy.theorem1.sublevel_radius`, ``certificate``)."""
+    from stablenode_policy.theorem1 import level_of_E, sublevel_radius
 
     torch.set_num_threads(1)
     wall0 = time.perf_counter()

@@ -329,7 +329,7 @@ def _figure(trained: Any, repro_n: np.ndarray, paths: np.ndarray, critical: list
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from stablenode_policy.eval.lyapunov_figures import draw_lyapunov
+    from stablenode_policy.eval.figures import draw_lyapunov
 
     V = trained.model.dynamics.lyapunov
     o, R = V.outer_center.detach().double().numpy(), V.outer_radius
@@ -391,8 +391,7 @@ def run_region(
         evaluate_lasa,
         mean_duration,
     )
-    from stablenode_policy.eval.lyapunov_figures import critical_points
-    from stablenode_policy.stability import level_of_E
+    from stablenode_policy.theorem1 import critical_points, level_of_E
 
     wall0 = time.perf_counter()
     shape = load_shape(shape_name)

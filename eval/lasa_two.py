@@ -141,7 +141,7 @@ def _lyapunov_figure(V: Any, demos: np.ndarray, critical: list, path: Path, titl
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stablenode_policy.eval.lyapunov_figures import draw_lyapunov
+    from stablenode_policy.eval.figures import draw_lyapunov
 
     X = V.attractors.detach().double().numpy()
     mid, span = X.mean(0), float(np.linalg.norm(X[1] - X[0]))
@@ -180,7 +180,7 @@ def run_two(
     """Train, score and draw; writes the three files of the module docstring."""
     from stablenode_policy.eval.figures import plot_vector_fields
     from stablenode_policy.eval.lasa_bench import TrainedLasa, evaluate_lasa, mean_duration
-    from stablenode_policy.eval.lyapunov_figures import critical_points
+    from stablenode_policy.theorem1 import critical_points
 
     wall0 = time.perf_counter()
     shapes = [translated(load_shape(n), c) for n, c in zip(names, ATTRACTORS, strict=True)]

@@ -7,18 +7,13 @@ the attractors. This command checks that on a trained model, in its latent space
 1. Starts: ``--samples`` latent states uniform in a box ``--box`` times the per-dimension range
    of latent states seen in training (same centre), plus the latent images
    :math:`\psi^{-1}(z)` of a ``--grid`` over the output workspace.
-2. Pointwise decrease, in float64: with :math:`G = |\nabla V|^2`,
-
-   .. math:: \nabla V^\top \hat f \le -\alpha V \, G / (G + \epsilon)
-
-   wherever :math:`L \ge 1/s` (where eq. 4 makes it an equality), and also where
-   :math:`L \le 0` or :math:`V > 1/(s\alpha)` (the proof's other two cases give the same bound);
-   only the soft band :math:`0 < L < 1/s` inside the sublevel set is exempt. ``\hat f`` is the
-   field the model integrates (its ``forward``), so a model whose field is not eq. (4) fails.
+2. Pointwise decrease, in float64: :func:`~stablenode_policy.theorem1.check_decrease` (the
+   bound of Theorem 1's proof wherever it applies; only the soft band inside the sublevel set
+   is exempt) on the field the model integrates (its ``forward``).
    A sample violates it when the excess is above ``DECREASE_TOL`` times
    :math:`|\nabla V| (|f| + |u|) + \alpha V`, the size of the terms that cancel.
 3. Trajectories: every start is integrated by
-   :func:`~stablenode_policy.stability.settle_each` (dopri5 with a step size and error control
+   :func:`~stablenode_policy.theorem1.settle_each` (dopri5 with a step size and error control
    per start, in the model's float32, switching to a Rosenbrock method in float64 where the
    field is stiff; ``V`` evaluated in float64 after every step) until it enters the sublevel
    set, sits at a critical point of ``V`` (:math:`|\nabla V| \le` ``--critical-tol`` for
@@ -73,7 +68,8 @@ import torch
 from torch import Tensor
 
 from stablenode_policy.model import StableNODE
-from stablenode_policy.stability import SettleResult, integrate_each, settle_each
+from stablenode_policy.solvers import integrate_each
+from stablenode_policy.theorem1 import SettleResult, check_decrease, level_of_E, settle_each
 
 __all__ = [
     "DECREASE_TOL",
@@ -81,7 +77,6 @@ __all__ = [
     "RISE_TOL",
     "Subject",
     "add_arguments",
-    "check_decrease",
     "load_subject",
     "run",
     "sample_box",
@@ -379,40 +374,6 @@ def sample_box(
     return centre + half * g.uniform(-1.0, 1.0, size=(samples, len(low)))
 
 
-def check_decrease(model: StableNODE, x: Tensor, batch: int = 4096) -> dict[str, Tensor]:
-    r"""The pointwise decrease condition at latent states ``x`` ``(B, d)`` (see the module
-    docstring), evaluated in ``x``'s dtype; cast the model to it first.
-
-    Returns:
-        ``excess`` (``\dot V`` minus the bound, ``(B,)``), ``scale`` (size of the cancelling
-        terms), ``checked`` (where the bound applies), ``hard`` (``L >= 1/s``) and ``finite``.
-    """
-    dyn = model.dynamics
-    level = 1.0 / (dyn.s * dyn.alpha)
-    parts: dict[str, list[Tensor]] = {k: [] for k in ("excess", "scale", "checked", "hard")}
-    parts["finite"] = []
-    with torch.no_grad(), dyn.lyapunov.cached():
-        model.sync_attractors()
-        for xb in x.split(batch):
-            T = dyn.terms(xb)
-            f_hat = dyn(torch.zeros((), dtype=xb.dtype), xb)  # the field that is integrated
-            G = (T.grad_V * T.grad_V).sum(-1)
-            V_dot = (T.grad_V * f_hat).sum(-1)
-            bound = -dyn.alpha * T.V * G / (G + dyn.eps)
-            grad_norm = G.sqrt()
-            scale = grad_norm * (T.f.norm(dim=-1) + (f_hat - T.f).norm(dim=-1)) + dyn.alpha * T.V
-            hard = T.L >= 1.0 / dyn.s
-            soft_inside = (T.L > 0) & ~hard & (T.V <= level)
-            parts["excess"].append(V_dot - bound)
-            parts["scale"].append(scale)
-            parts["hard"].append(hard)
-            parts["checked"].append(~soft_inside)
-            parts["finite"].append(
-                torch.isfinite(V_dot) & torch.isfinite(bound) & torch.isfinite(f_hat).all(-1)
-            )
-    return {k: torch.cat(v) for k, v in parts.items()}
-
-
 def _check_args(samples: int, box: float, horizon: float | None, rtol: float, atol: float) -> None:
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
         raise ValueError(f"--samples must be an int >= 1, got {samples!r}")
@@ -479,7 +440,7 @@ def verify(
     work = copy.deepcopy(model).float()
     check = copy.deepcopy(model).double()
     dyn = work.dynamics
-    level = 1.0 / (dyn.s * dyn.alpha)
+    level = level_of_E(dyn)
 
     x_box = sample_box(latent_low, latent_high, samples, box, seed)
     grid = np.zeros((0, d)) if grid is None else np.asarray(grid, np.float64).reshape(-1, d)

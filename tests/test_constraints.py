@@ -10,7 +10,7 @@ from stablenode_policy import ConvexLyapunov, StableDynamics, StableNODE
 from stablenode_policy.cli import main
 from stablenode_policy.constraints import RegionLyapunov
 from stablenode_policy.eval.lasa_region import sample_region
-from stablenode_policy.eval.lyapunov_figures import critical_points
+from stablenode_policy.theorem1 import critical_points
 
 OUTER = ([0.3, 0.0], 1.0)
 OBSTACLES = [([-0.35, 0.3], 0.15), ([0.45, -0.4], 0.2)]

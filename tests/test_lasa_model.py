@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from stablenode_policy.lasa_model import LASA_RECIPES, LasaModelConfig, build_lasa_model
-from stablenode_policy.stability import level_of_E, sublevel_radius
+from stablenode_policy.theorem1 import level_of_E, sublevel_radius
 
 pytestmark = pytest.mark.usefixtures("float64")
 

@@ -7,8 +7,8 @@ import torch
 from stablenode_policy.cli import main
 from stablenode_policy.datasets.lasa import load_shape
 from stablenode_policy.eval.lasa_two import ATTRACTORS, demo_geometry, segment_starts, translated
-from stablenode_policy.eval.lyapunov_figures import critical_points
 from stablenode_policy.lyapunov import Lyapunov, SigmoidBlendLyapunov
+from stablenode_policy.theorem1 import critical_points
 
 
 class _Quadratic(Lyapunov):

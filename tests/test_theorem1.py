@@ -13,7 +13,7 @@ from stablenode_policy import (
     StableDynamics,
     StableNODE,
 )
-from stablenode_policy.stability import settle
+from stablenode_policy.theorem1 import settle_each
 
 pytestmark = pytest.mark.usefixtures("float64")
 
@@ -39,7 +39,7 @@ def test_single_attractor_all_starts_enter_E(dim):
     V = ConvexLyapunov(dim, 0.5 * torch.randn(dim))
     model = StableNODE(StableDynamics(f, V, alpha=1.0, eps=1e-4, s=10.0), rtol=1e-5, atol=1e-6)
     # Data scale ~1; starts in a box 20 times larger.
-    r = settle(model, _box(1000, dim, 20.0, seed=dim), horizon=60.0)
+    r = settle_each(model, _box(1000, dim, 20.0, seed=dim), horizon=60.0, rtol=1e-5, atol=1e-6)
     assert r.finite.all()
     assert r.in_E.all(), f"{(~r.in_E).sum()} of 1000 ended outside E, max V {r.V_final.max()}"
     assert torch.all(r.V_final <= r.level * (1 + 1e-6))
@@ -57,7 +57,7 @@ def test_product_of_five_never_rises_and_settles(gain):
     # s = 100 makes the sublevel part of E small (V <= 1e-2) next to the attractor spacing.
     dyn = StableDynamics(f, V, alpha=1.0, eps=1e-4, s=100.0)
     model = StableNODE(dyn, rtol=1e-5, atol=1e-6)
-    r = settle(model, _box(1000, dim, 10.0, seed=9), horizon=150.0)
+    r = settle_each(model, _box(1000, dim, 10.0, seed=9), horizon=150.0, rtol=1e-5, atol=1e-6)
     assert r.finite.all(), "NaN or inf along a path"
     assert torch.all(r.max_rise <= 1e-6 * r.V_initial.clamp(min=r.level)), r.max_rise.max()
     assert not r.unsettled.any(), f"{r.unsettled.sum()} trajectories neither in E nor at X_c"
@@ -91,7 +91,7 @@ def test_trajectories_may_end_at_spurious_critical_points_without_blowing_up():
     dyn = StableDynamics(zero, V, alpha=1.0, eps=0.1, s=100.0)
     model = StableNODE(dyn, rtol=1e-6, atol=1e-8)
     x0 = torch.cat([V.m + 0.05 * torch.randn(50, 2), _box(200, 2, 5.0, seed=1)])
-    r = settle(model, x0, horizon=60.0, chunk=1.0, critical_tol=1e-3)
+    r = settle_each(model, x0, horizon=60.0, rtol=1e-6, atol=1e-8, critical_time=1.0)
     assert r.finite.all() and not r.unsettled.any()
     assert r.near_critical[:50].all(), "starts inside the dimple's basin end at its minimum"
     assert torch.allclose(r.x_final[:50], r.x_final[:1].expand(50, 2), atol=1e-3)
