@@ -22,7 +22,8 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
-from stablenode_policy.eval.lasa_bench import RECORD_METHODS, load_records, train_lasa
+from stablenode_policy.eval.lasa_records import RECORD_METHODS, load_records
+from stablenode_policy.eval.lasa_train import train_lasa
 
 __all__ = ["main", "time_training", "train_seconds_table"]
 

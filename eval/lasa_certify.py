@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stablenode_policy.eval.lasa_bench import checkpoint_path, load_records, record_path
+from stablenode_policy.eval.lasa_records import checkpoint_path, load_records, record_path
 
 __all__ = ["RADIUS_FRACTION", "END_MM", "certificate_table", "certify"]
 

@@ -7,7 +7,7 @@ beside them, every wall at ``V = level``. Everything else is a LASA recipe witho
 map (the walls are drawn in the data plane), ``--variant no-flow`` (the default recipe's rates
 and multiple-shooting Euler windows) or ``paper`` (average Hausdorff loss, dopri5,
 ``eps = 1e-5, alpha = 1e-3, s = 20``), see :func:`fit_stablenode`; demos normalized, attractor
-at the origin. Reproductions are scored as in :mod:`stablenode_policy.eval.lasa_bench` (DTWD
+at the origin. Reproductions are scored as in :mod:`stablenode_policy.eval.lasa_train` (DTWD
 and discrete Frechet distance in mm, over twice the mean duration).
 
 Then 1000 random starts, uniform in the region, are integrated (by the model's own solver,
@@ -89,7 +89,7 @@ def fit_stablenode(
         times: their times ``(K, T)``, from 0.
         horizon: end of the generated time grid (1.5 times the longest mean duration).
         steps, lr: ``None`` takes the recipe's.
-        points, seed, progress: as in ``lasa_bench.train_lasa``.
+        points, seed, progress: as in ``lasa_train.train_lasa``.
         nominal: the nominal field; ``None`` builds ``MLP(2, 2, (64, 64))``.
 
     Returns:
@@ -99,7 +99,7 @@ def fit_stablenode(
 
     from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
     from stablenode_policy.datasets.lasa import resample
-    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON
+    from stablenode_policy.eval.lasa_train import TRAIN_HORIZON
     from stablenode_policy.lasa_model import LASA_RECIPES
     from stablenode_policy.model import SolverConfig
     from stablenode_policy.train import TrainConfig, fit, shooting_windows
@@ -215,14 +215,14 @@ def train_region(
     variant: str = "no-flow",
 ) -> Any:
     """Train the region-constrained StableNODE on one shape; returns a
-    :class:`~stablenode_policy.eval.lasa_bench.TrainedLasa` (for ``evaluate_lasa``)."""
+    :class:`~stablenode_policy.eval.lasa_train.TrainedLasa` (for ``evaluate_lasa``)."""
     from stablenode_policy import MLP, ConvexLyapunov
     from stablenode_policy.constraints import RegionLyapunov
-    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, TrainedLasa, mean_duration
+    from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, TrainedLasa, mean_duration
 
     demos_n = shape.normalized()
     torch.manual_seed(seed)
-    # Built in the order lasa_bench builds them, so the nominal field and V0 start from the
+    # Built in the order lasa_train builds them, so the nominal field and V0 start from the
     # same weights as the unconstrained LASA model of the same seed.
     nominal = MLP(2, 2, (64, 64))
     (o, R, obstacles) = region
@@ -385,7 +385,7 @@ def run_region(
     variant: str = "no-flow",
 ) -> tuple[Path, Path, dict[str, Any]]:
     """Train, score, check the random starts and write ``OUT/SHAPE.json`` and ``.png``."""
-    from stablenode_policy.eval.lasa_bench import (
+    from stablenode_policy.eval.lasa_train import (
         EVAL_HORIZON,
         EVAL_SAMPLES,
         evaluate_lasa,

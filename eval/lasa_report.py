@@ -1,5 +1,6 @@
-"""Reports of a ``stablenode lasa`` run beyond ``summary.md``: the per-shape table, Fig. 5-style
-box plots over seeds, and demos against reproductions with streamlines, one panel per method.
+"""Reports of a ``stablenode lasa`` run: ``summary.md`` with the paper's Fig. 5 box plots
+(:func:`summarize`), the sampling comparison, the per-shape table, box plots over seeds, and
+demos against reproductions with streamlines, one panel per method.
 
 Every function reads only the records (and, for the figure, retrains nothing: it reruns the
 training of the named shapes with the records' own settings, see :func:`plot_shapes`).
@@ -13,9 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.eval.lasa_bench import RECORD_METHODS, load_records
+from stablenode_policy.eval.lasa_records import RECORD_METHODS, load_records, sampling_folder
+from stablenode_policy.eval.lasa_train import METHODS
 
-__all__ = ["common_summary", "per_shape_table", "plot_seed_boxplots", "plot_shapes"]
+__all__ = [
+    "common_summary",
+    "per_shape_table",
+    "plot_seed_boxplots",
+    "plot_shapes",
+    "summarize",
+    "summarize_sampling",
+]
 
 
 def _by_method_shape(out: str | Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
@@ -146,7 +155,8 @@ def plot_shapes(out: str | Path, shapes: Sequence[str], path: str | Path, seed: 
     import torch
 
     from stablenode_policy.datasets.lasa import load_shape
-    from stablenode_policy.eval.lasa_bench import checkpoint_path, evaluate_lasa, train_lasa
+    from stablenode_policy.eval.lasa_records import checkpoint_path
+    from stablenode_policy.eval.lasa_train import evaluate_lasa, train_lasa
     from stablenode_policy.eval.verify import load_subject
 
     out = Path(out)
@@ -226,3 +236,138 @@ def _streamlines(ax: Any, trained: Any, method: str, n: int = 60) -> None:
         X, Y, _, field, _, _ = _grid_terms(trained.model, extent, n)
     ax.set_facecolor("#1c2b39")
     draw_streamlines(ax, X, Y, field, density=1.0, width=0.6)
+
+
+def summarize(out: str | Path) -> tuple[Path, Path]:
+    """Write ``summary.md`` (median and std of DTWD and FD per method, pooled over every demo
+    of every shape done, and mean training seconds per shape) and ``boxplots.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    records = load_records(out)
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        by_method.setdefault(r["method"], []).append(r)
+    lines = [
+        "# LASA benchmark",
+        "",
+        "DTWD and discrete Frechet distance (FD) in mm, pooled over every demo of every shape "
+        "done (7 per shape).",
+        "",
+        "| method | shapes | median DTWD | std DTWD | median FD | std FD | train s / shape |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for method, rs in by_method.items():
+        dtw = np.concatenate([r["dtw_mm"] for r in rs])
+        fd = np.concatenate([r["frechet_mm"] for r in rs])
+        train_s = np.mean([r["train_seconds"] for r in rs])
+        lines.append(
+            f"| {method} | {len(rs)} | {np.median(dtw):.1f} | {np.std(dtw):.1f} | "
+            f"{np.median(fd):.2f} | {np.std(fd):.2f} | {train_s:.1f} |"
+        )
+    seeds = sorted({r["seed"] for r in records})
+    if len(seeds) > 1:
+        lines += [
+            "",
+            f"Over {len(seeds)} seeds ({', '.join(map(str, seeds))}): the pooled median of each "
+            "seed, mean +- std over the seeds.",
+            "",
+            "| method | seeds | median DTWD | median FD |",
+            "|---|---:|---:|---:|",
+        ]
+        for method, rs in by_method.items():
+            per_seed = {}
+            for seed in seeds:
+                of_seed = [r for r in rs if r["seed"] == seed]
+                if of_seed:
+                    per_seed[seed] = [
+                        np.median(np.concatenate([r[key] for r in of_seed]))
+                        for key in ("dtw_mm", "frechet_mm")
+                    ]
+            dtw, fd = np.array(list(per_seed.values())).T
+            lines.append(
+                f"| {method} | {len(per_seed)} | {dtw.mean():.1f} +- {dtw.std():.1f} | "
+                f"{fd.mean():.2f} +- {fd.std():.2f} |"
+            )
+    shapes = sorted({r["shape"] for r in records})
+    lines += ["", f"Shapes: {', '.join(shapes) if shapes else '(none)'}", ""]
+    md = out / "summary.md"
+    out.mkdir(parents=True, exist_ok=True)
+    md.write_text("\n".join(lines))
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4), constrained_layout=True)
+    names = list(by_method)
+    for ax, key, label in zip(
+        axes, ("dtw_mm", "frechet_mm"), ("DTWD (mm)", "Frechet distance (mm)"), strict=True
+    ):
+        data = [np.concatenate([r[key] for r in by_method[m]]) for m in names]
+        if data:
+            ax.boxplot(data, tick_labels=names)
+        ax.set(ylabel=label, title=label.split(" (")[0], yscale="log")
+        ax.grid(axis="y", alpha=0.3)
+    png = out / "boxplots.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return md, png
+
+
+def summarize_sampling(out: str | Path, samplings: Sequence[tuple[str, int]]) -> tuple[Path, Path]:
+    """Accuracy against samples per demo: ``OUT/sampling.md`` (each method's pooled median
+    DTWD and FD for every sampling) and ``OUT/sampling.png`` (both against ``N``, uniform
+    solid, irregular dashed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    medians: dict[tuple[str, str, int], tuple[float, float, int]] = {}
+    for mode, n in samplings:
+        by_method: dict[str, list[dict[str, Any]]] = {}
+        for r in load_records(sampling_folder(out, (mode, n))):
+            by_method.setdefault(r["method"], []).append(r)
+        for method, rs in by_method.items():
+            dtw = np.median(np.concatenate([r["dtw_mm"] for r in rs]))
+            fd = np.median(np.concatenate([r["frechet_mm"] for r in rs]))
+            medians[method, mode, n] = (float(dtw), float(fd), len(rs))
+    methods = [m for m in METHODS if any(k[0] == m for k in medians)]
+    head = " | ".join(f"{m} DTWD" for m in methods) + " | " + " | ".join(f"{m} FD" for m in methods)
+    lines = [
+        "# LASA: accuracy against samples per demo",
+        "",
+        "Every method trained on N samples per demo (uniformly spaced, or at random sorted "
+        "times), scored against the full 1000-sample demos: median DTWD and FD (mm) pooled "
+        "over the demos of the shapes done (in brackets: how many shapes).",
+        "",
+        f"| sampling | N | {head} |",
+        "|---|---:|" + "---:|" * (2 * len(methods)),
+    ]
+    for mode, n in sorted(samplings):
+        cells = []
+        for i in (0, 1):
+            for m in methods:
+                v = medians.get((m, mode, n))
+                cells.append("-" if v is None else f"{v[i]:.{1 if i == 0 else 2}f} ({v[2]})")
+        lines.append(f"| {mode} | {n} | " + " | ".join(cells) + " |")
+    md = out / "sampling.md"
+    out.mkdir(parents=True, exist_ok=True)
+    md.write_text("\n".join(lines) + "\n")
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), constrained_layout=True)
+    for ax, i, label in zip(axes, (0, 1), ("median DTWD (mm)", "median FD (mm)"), strict=True):
+        for c, m in enumerate(methods):
+            for mode, style in (("uniform", "-o"), ("irregular", "--s")):
+                ns = sorted(n for (mm, md_, n) in medians if mm == m and md_ == mode)
+                if ns:
+                    ys = [medians[m, mode, n][i] for n in ns]
+                    ax.plot(ns, ys, style, color=f"C{c}", label=f"{m} {mode}", ms=4)
+        ax.set(xscale="log", yscale="log", xlabel="samples per demo N", ylabel=label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    png = out / "sampling.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return md, png

@@ -120,8 +120,8 @@ def _train(
     variant: str,
 ) -> tuple[Any, list[float], float]:
     from stablenode_policy import MLP, ConvexLyapunov, SigmoidBlendLyapunov
-    from stablenode_policy.eval.lasa_bench import TRAIN_HORIZON, mean_duration
     from stablenode_policy.eval.lasa_region import fit_stablenode
+    from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, mean_duration
 
     torch.manual_seed(seed)
     nominal = MLP(2, 2, (64, 64))
@@ -179,7 +179,7 @@ def run_two(
 ) -> tuple[Path, dict[str, Any]]:
     """Train, score and draw; writes the three files of the module docstring."""
     from stablenode_policy.eval.figures import plot_vector_fields
-    from stablenode_policy.eval.lasa_bench import TrainedLasa, evaluate_lasa, mean_duration
+    from stablenode_policy.eval.lasa_train import TrainedLasa, evaluate_lasa, mean_duration
     from stablenode_policy.theorem1 import critical_points
 
     wall0 = time.perf_counter()
@@ -303,7 +303,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from stablenode_policy.datasets.lasa import SHAPES
-    from stablenode_policy.eval.lasa_bench import parse_names
+    from stablenode_policy.eval.lasa_records import parse_names
 
     names = parse_names(args.shapes, SHAPES, "shape(s)")
     if len(names) != 2:

@@ -5,7 +5,8 @@ import pytest
 
 from stablenode_policy.cli import main
 from stablenode_policy.datasets.lasa import downsample
-from stablenode_policy.eval.lasa_bench import METHODS, parse_names
+from stablenode_policy.eval.lasa_records import parse_names
+from stablenode_policy.eval.lasa_train import METHODS
 
 SHAPES = ("Angle", "Sine")
 
@@ -135,7 +136,7 @@ def test_a_solver_underflow_keeps_the_last_weights_that_solved(monkeypatch):
     import torch
 
     import stablenode_policy.train
-    from stablenode_policy.eval.lasa_bench import _fit_until_stiff
+    from stablenode_policy.eval.lasa_train import _fit_until_stiff
 
     model = torch.nn.Linear(1, 1)
     torch.nn.init.zeros_(model.weight)
