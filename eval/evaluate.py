@@ -31,7 +31,7 @@ import os
 import queue
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +52,6 @@ BACKENDS = ("processes", "ray")
 #: Trials whose planned and executed paths are stored in their records (for the figure).
 PATH_TRIALS = 4
 # Test hook: "raise:3,kill:5" makes trial 3 raise and the worker running trial 5 exit.
-FAULTS_ENV = "STABLENODE_EVAL_FAULTS"
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -187,14 +186,6 @@ def _write_video(path: Path, frames: list[Any], fps: float) -> None:
     writer.release()
 
 
-def _parse_faults() -> dict[int, str]:
-    faults: dict[int, str] = {}
-    for item in filter(None, os.environ.get(FAULTS_ENV, "").split(",")):
-        kind, _, trial = item.partition(":")
-        faults[int(trial)] = kind
-    return faults
-
-
 class TrialRunner:
     """Runs trials one after another in one simulator and one policy, built on first use.
 
@@ -312,6 +303,7 @@ def evaluate(
     backend: str = "processes",
     address: str | None = None,
     trials_per_task: int = 8,
+    faults: Mapping[int, str] | None = None,
 ) -> list[dict[str, Any]]:
     """Runs (or resumes) one policy's trials; returns all its records, in trial order.
 
@@ -333,6 +325,9 @@ def evaluate(
         address: The Ray cluster to join (``"auto"``, ``"HOST:PORT"``); ``None`` starts a
             local instance with ``workers`` CPUs on the loopback interface.
         trials_per_task: Trials in one Ray task.
+        faults: Trials made to fail on purpose, ``{trial: "raise" | "kill"}`` (the trial
+            raises, or its worker exits with status 17): how tests check that failures are
+            recorded and the run goes on.
     """
     from tqdm.auto import tqdm
 
@@ -383,7 +378,10 @@ def evaluate(
     folder = Path(out) / policy
     folder.mkdir(parents=True, exist_ok=True)
     settings_path = folder / "run.json"
-    run_spec = {**spec, "video": video, "out": str(folder), "faults": _parse_faults()}
+    faults = dict(faults or {})
+    if any(kind not in ("raise", "kill") for kind in faults.values()):
+        raise ValueError(f"faults must map trials to 'raise' or 'kill', got {faults!r}")
+    run_spec = {**spec, "video": video, "out": str(folder), "faults": faults}
     run_spec["compile"] = compile  # how fast it plans, not what: resumes may differ in it
     if settings_path.exists():
         saved = json.loads(settings_path.read_text())

@@ -279,7 +279,7 @@ class StableNODE(nn.Module):
         # Pad to whole chunks with steps of length 0 (which leave the state as it is).
         pad = -len(dts) % PLAN_CHUNK
         dts = torch.cat([dts, dts.new_zeros(pad)])
-        for chunk in dts.split(PLAN_CHUNK):
+        for chunk in dts.split(PLAN_CHUNK) if len(dts) else ():  # one step: done already
             ys.append(self._compiled_steps(ys[-1][-1], chunk))
         Y = torch.cat(ys)[: len(grid)]  # (grid points, B, d)
         # Slots cover the outputs in order: output 0 is grid point 0, then one slot each.

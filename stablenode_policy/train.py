@@ -38,8 +38,8 @@ class TrainConfig:
         lr: Adam learning rate.
         batch_size: demos per step (``N_B``); ``None`` uses all of them every step.
         k: weight of the initial-point term of eq. (10).
-        k_end: weight of an end-point term (not in the paper; see
-            :func:`~stablenode_policy.losses.trajectory_loss`).
+        k_end: weight of an end-point term of the ``"ahd"`` loss (not in the paper; see
+            :func:`~stablenode_policy.losses.trajectory_loss`); ``"mse"`` refuses it.
         grad_clip: clip the global gradient norm to this value; ``None`` disables.
         seed: seed of the batch sampler.
         loss: ``"ahd"`` (eq. 8, time-invariant) or ``"mse"`` (time-aligned: the demos must
@@ -72,6 +72,11 @@ class TrainConfig:
             raise ValueError(f"grad_clip must be None or > 0, got {self.grad_clip!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.loss == "mse" and self.k_end:
+            raise ValueError(
+                f"k_end weights an end-point term of the 'ahd' loss; the time-aligned 'mse' loss "
+                f"already matches the end point, got k_end={self.k_end!r} with loss='mse'"
+            )
 
 
 def fit(

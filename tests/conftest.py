@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -9,3 +10,10 @@ def float64():
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(old)
+
+
+@pytest.fixture(autouse=True)
+def _seeded():
+    """Every test starts from the same random state, whatever ran before it."""
+    torch.manual_seed(0)
+    np.random.seed(0)  # noqa: NPY002 (the legacy global state, for code that draws from it)

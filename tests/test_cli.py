@@ -1,10 +1,11 @@
 import json
+import re
 import subprocess
 import sys
 
 import pytest
 
-from stablenode_policy.cli import main
+from stablenode_policy.cli import COMMANDS, build_parser, main
 
 
 def test_help_lists_every_command(capsys):
@@ -12,7 +13,15 @@ def test_help_lists_every_command(capsys):
         main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    assert "demo" in out and "collect" in out and "lasa" in out
+    block = out[out.index("  COMMAND\n") :].split("\n\n")[0]  # argparse's subcommand list
+    listed = {m.group(1) for m in re.finditer(r"^    (\S+)", block, re.M)}
+    assert listed == set(COMMANDS) and len(COMMANDS) == 8
+
+
+def test_a_command_whose_module_is_missing_is_an_error_not_a_silent_gap(monkeypatch):
+    monkeypatch.setitem(COMMANDS, "ghost", ("stablenode_policy.eval.no_such_module", "gone"))
+    with pytest.raises(ModuleNotFoundError, match="no_such_module"):
+        build_parser()
 
 
 def test_demo_trains_and_writes_figure_and_record(tmp_path):

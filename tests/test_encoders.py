@@ -52,3 +52,29 @@ def test_bad_conversions_and_arguments():
         ConvEncoder(0)
     with pytest.raises(TypeError, match="tensor"):
         ConvEncoder(6)(np.zeros((1, 3, 84, 84)))
+
+
+@pytest.mark.parametrize("head", ["linear", "keypoints"])
+def test_input_mean_and_scale_normalize_what_the_convolutions_see(head):
+    """With a stored mean image and a scale, the encoder reads (y - mean) * scale: the same
+    output as an encoder with neither, fed that image; the mean is saved with the weights."""
+    torch.manual_seed(0)
+    # frames whose mean is 0.3 everywhere; inputs in [0.32, 0.68], so (y - mean) * 2.5 lies
+    # in [0.05, 0.95], an image the plain encoder accepts
+    frames = 0.3 + 0.1 * torch.tensor([1.0, -1.0]).repeat(4)[:, None, None, None].expand(
+        8, 3, 84, 84
+    )
+    enc = ConvEncoder(6, head=head, input_scale=2.5)
+    enc.set_input_mean(frames)
+    torch.testing.assert_close(enc.input_mean, torch.full((3, 84, 84), 0.3))
+    plain = ConvEncoder(6, head=head)
+    plain.load_state_dict({k: v for k, v in enc.state_dict().items() if k != "input_mean"},
+                          strict=False)  # fmt: skip
+    y = 0.32 + 0.36 * torch.rand(3, 3, 84, 84)
+    torch.testing.assert_close(enc(y), plain((y - 0.3) * 2.5))
+    assert not torch.equal(enc(y), plain(y))  # the normalization does something
+    restored = ConvEncoder(6, head=head, input_scale=2.5)
+    restored.load_state_dict(enc.state_dict())
+    torch.testing.assert_close(restored(y), enc(y), rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"images must have shape \(B, 3, 84, 84\)"):
+        enc.set_input_mean(torch.rand(8, 3, 64, 64))

@@ -15,11 +15,25 @@ import pytest
 
 from stablenode_policy.checkpoint import load_checkpoint
 from stablenode_policy.cli import main as cli_main
-from stablenode_policy.eval.evaluate import FAULTS_ENV, load_records, wilson_interval
+from stablenode_policy.eval.evaluate import evaluate, load_records, wilson_interval
 
 pytestmark = pytest.mark.sim
 
 TINY_NETS = ["--hidden", "16", "--icnn-hidden", "8", "--flow-hidden", "8"]
+
+#: 95% Wilson intervals of k successes in 3 trials (z = 1.96), worked by hand.
+WILSON95_OF_3 = {0: (0.0, 0.5615), 1: (0.0615, 0.7923), 2: (0.2077, 0.9385), 3: (0.4385, 1.0)}
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "expected"),
+    # Newcombe (1998), Stat. Med. 17:857, Table I, method 3 (Wilson score without correction)
+    [(81, 263, (0.2553, 0.3662)), (15, 148, (0.0624, 0.1605)), (0, 20, (0.0, 0.1611))]
+    + [(k, 3, v) for k, v in WILSON95_OF_3.items()],
+)
+def test_wilson_interval_matches_published_values(k, n, expected):
+    assert wilson_interval(k, n) == pytest.approx(expected, abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +72,7 @@ def test_collect_train_evaluate_resume(trained, capsys):
         assert [r["seed"] for r in records] == [0, 1, 2]
         k = sum(r["success"] for r in records)
         assert summary[policy]["successes"] == k
-        assert summary[policy]["wilson95"] == pytest.approx(list(wilson_interval(k, 3)))
+        assert summary[policy]["wilson95"] == pytest.approx(WILSON95_OF_3[k], abs=1e-4)
     assert (out / "success_map.png").stat().st_size > 0
     assert (out / "paths.png").stat().st_size > 0
     # the trained policy's records carry its plan and the executed path
@@ -82,17 +96,16 @@ def test_collect_train_evaluate_resume(trained, capsys):
     assert "other settings" in capsys.readouterr().err
 
 
-def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
-    monkeypatch.setenv(FAULTS_ENV, "raise:0,kill:1")
+def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path):
     out = tmp_path / "eval"
-    assert cli_main([*evaluate_argv(out), "--policy", "blind"]) == 0
+    returned = evaluate(out, "blind", 3, progress=False, faults={0: "raise", 1: "kill"})
     records = {r["trial"]: r for r in load_records(out / "blind" / "trials.jsonl")}
-    assert sorted(records) == [0, 1, 2]
+    assert sorted(records) == [0, 1, 2] and [r["trial"] for r in returned] == [0, 1, 2]
     assert "injected fault" in records[0]["error"] and not records[0]["success"]
     assert records[1]["error"] == "worker exited (17)"
     assert records[2]["error"] is None
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["blind"]["errors"] == 2
+    with pytest.raises(ValueError, match="faults must map"):
+        evaluate(tmp_path / "other", "blind", 1, progress=False, faults={0: "hang"})
 
 
 def _without_timing(records):
@@ -117,11 +130,10 @@ def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained)
         assert _without_timing(got) == _without_timing(want)
 
 
-def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path, monkeypatch):
-    monkeypatch.setenv(FAULTS_ENV, "raise:0,kill:1")
+def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path):
     out = tmp_path / "eval"
-    argv = [*evaluate_argv(out), "--policy", "blind", "--backend", "ray"]
-    assert cli_main([*argv, "--trials-per-task", "3"]) == 0  # the kill hits mid-task
+    faults = {0: "raise", 1: "kill"}  # the kill hits mid-task
+    evaluate(out, "blind", 3, progress=False, backend="ray", trials_per_task=3, faults=faults)
     records = load_records(out / "blind" / "trials.jsonl")
     assert sorted(r["trial"] for r in records) == [0, 1, 2]
     by_trial = {r["trial"]: r for r in records}

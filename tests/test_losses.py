@@ -67,6 +67,7 @@ def test_zero_symmetric_and_rate_invariant():
 
 
 def test_differentiable_even_where_points_coincide():
+    torch.manual_seed(4)
     a = torch.randn(2, 10, 3, requires_grad=True)
     b = torch.cat([a.detach()[:, :5], torch.randn(2, 4, 3)], dim=1)
     loss = average_hausdorff(a, b).sum()

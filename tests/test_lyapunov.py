@@ -100,6 +100,7 @@ def test_blend_orientation_and_paper_form():
 
 
 def test_product_normalization_is_scale_free():
+    torch.manual_seed(3)
     centers = torch.randn(4, 2)
     Vs = ProductLyapunov([_convex(2, c, i) for i, c in enumerate(centers)])
     D = Vs.scales()
@@ -224,5 +225,5 @@ def test_a_solve_without_autograd_uses_the_same_field():
         fast = dyn.terms(x)
     slow = dyn.terms(x.clone().requires_grad_(True))
     for a, b in zip(fast, slow, strict=True):
-        torch.testing.assert_close(a, b.detach(), rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(a, b.detach(), rtol=1e-9, atol=1e-12)
     assert (fast.L > 0).any() and (fast.L <= 0).any()  # both branches of u exercised

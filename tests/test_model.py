@@ -176,6 +176,24 @@ def test_euler_loop_is_torchdiffeqs_euler_to_the_bit(dtype, step_size):
         assert model.nfe == (len(t) - 1 if step_size is None else math.ceil(t[-1] / step_size))
 
 
+@pytest.mark.parametrize("t_end", [1 / 24, 0.01, 0.5])
+def test_compiled_planning_on_a_two_point_time_grid(t_end):
+    """Output times [0, t_end]: one step, less than one step, and many steps between two
+    outputs; the compiled plan is the eager one."""
+    model = _image_model()
+    model.solver = SolverConfig(method="euler", step_size=1 / 24)
+    y = torch.rand(2, 3, 84, 84)
+    t = torch.tensor([0.0, t_end])
+    with torch.no_grad():
+        eager = model(y, t)
+        model.compile_planning()
+        compiled = model(y, t)
+    model.compile_planning(False)
+    assert compiled.shape == eager.shape == (2, 2, 6)
+    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(eager[:, 1], eager[:, 0])
+
+
 def test_compiled_planning_solves_as_the_eager_loop_and_leaves_training_exact():
     # Planning (no autograd) through compiled Euler steps: the same solution up to float
     # round-off, on and off the grid, at two batch sizes; the memo kept between plans follows

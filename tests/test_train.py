@@ -17,6 +17,10 @@ def test_loss_option_is_checked():
     assert TrainConfig().loss == "ahd"
     with pytest.raises(ValueError, match="loss must be one of"):
         TrainConfig(loss="l1")
+    # an end-point weight the mse loss would ignore is refused, not dropped
+    with pytest.raises(ValueError, match="k_end=2.0 with loss='mse'"):
+        TrainConfig(loss="mse", k_end=2.0)
+    assert TrainConfig(loss="ahd", k_end=2.0).k_end == 2.0
 
 
 def test_mse_loss_needs_demos_at_the_output_times():
