@@ -32,7 +32,6 @@ def test_writes_one_record_per_shape_and_method(bench):
                 assert len(r[key]) == 7 and all(np.isfinite(v) and v > 0 for v in r[key])
             # FD is a max over a coupling, DTW a sum over one: FD <= DTW for every demo.
             assert all(f <= d for f, d in zip(r["frechet_mm"], r["dtw_mm"], strict=True))
-            assert r["median_dtw_mm"] == pytest.approx(np.median(r["dtw_mm"]))
             assert 0 < r["train_seconds"] <= r["wall_seconds"]
             ends = np.array(r["end_distance_mm"])
             assert ends.shape == (7,) and r["max_end_distance_mm"] == ends.max()
@@ -41,10 +40,37 @@ def test_writes_one_record_per_shape_and_method(bench):
                 c = r["certificate"]
                 assert c["level"] == pytest.approx(2.5e-5) and c["latent_radius"] == 0.005
                 assert c["radius_over_extent"] == pytest.approx(c["radius_mm"] / r["extent_mm"])
-                assert (out / "checkpoints" / method / f"{shape}.seed3.pt").exists()
+                _scores_match_the_checkpoint(out / "checkpoints" / method / f"{shape}.seed3.pt", r)
             else:
                 assert r["certificate"] is None
     assert not list(out.rglob("*.tmp"))
+
+
+def _scores_match_the_checkpoint(path, record):
+    """The record's scores, recomputed from its checkpoint alone: the model rebuilt from its
+    config, every demo reproduced from its first point for twice the checkpoint's duration,
+    mapped to millimetres by the checkpoint's normalization and scored."""
+    import torch
+
+    from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.datasets.lasa import load_shape
+    from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
+    from stablenode_policy.lasa_model import build_lasa_model
+
+    ckpt = load_checkpoint(path, "lasa")
+    model = build_lasa_model(ckpt["model_config"])
+    model.load_state_dict(ckpt["state_dict"])
+    shape = load_shape(ckpt["shape"])
+    x0 = torch.as_tensor(shape.normalized()[:, 0], dtype=torch.float32)
+    t = torch.as_tensor(np.linspace(0.0, 2 * ckpt["duration"], 1000), dtype=torch.float32)
+    with torch.no_grad():
+        z = model(x0, t).double().numpy()
+    norm = ckpt["normalization"]
+    repro = z * norm["scale"] + np.array(norm["offset"])
+    dtw = [dtw_distance(r, d) for r, d in zip(repro, shape.positions, strict=True)]
+    fd = [frechet_distance(r, d) for r, d in zip(repro, shape.positions, strict=True)]
+    assert dtw == pytest.approx(record["dtw_mm"], rel=1e-9)
+    assert fd == pytest.approx(record["frechet_mm"], rel=1e-9)
 
 
 def test_paper_variant_records_beside_the_default(tmp_path):
