@@ -424,9 +424,7 @@ def run_region(
             "boundary_value_of_V": V.level,
             "width": width,
             "level_of_E": level_of_E(model.dynamics),
-            "invariance_guaranteed": V.guarantees_invariance(
-                model.dynamics.alpha, model.dynamics.s
-            ),
+            "invariance_guaranteed": V.guarantees_invariance(level_of_E(model.dynamics)),
         },
         "dtw_mm": dtw,
         "frechet_mm": fd,

@@ -194,10 +194,12 @@ class RegionLyapunov(Lyapunov):
         """The value of ``V`` on the region's boundary."""
         return self._level
 
-    def guarantees_invariance(self, alpha: float, s: float) -> bool:
-        r"""Whether :math:`1/(s\alpha)` < :attr:`level`: then every exact solution of eq. (4) with
-        these ``alpha`` and ``s`` that starts in the region stays in it."""
-        return 1.0 / (s * alpha) < self.level
+    def guarantees_invariance(self, level_of_E: float) -> bool:
+        r"""Whether Theorem 1's level :math:`1/(s\alpha)`
+        (:func:`~stablenode_policy.theorem1.level_of_E`) is below :attr:`level`: then every
+        exact solution of eq. (4) with that ``alpha`` and ``s`` that starts in the region stays
+        in it."""
+        return level_of_E < self.level
 
     def clearance(self, x: Tensor) -> Tensor:
         r""":math:`H(x)` with shape ``(B,)`` for ``x`` ``(B, d)``: in ``(0, 1]`` inside the

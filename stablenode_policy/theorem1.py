@@ -444,10 +444,3 @@ def _V_and_grad_norm(V_fn: torch.nn.Module, x: Tensor) -> tuple[Tensor, Tensor]:
         V = V_fn(xg)
         (grad_V,) = torch.autograd.grad(V.sum(), xg)
     return V.detach(), grad_V.norm(dim=-1)
-
-
-def _grad_norm(V_fn: torch.nn.Module, x: Tensor) -> Tensor:
-    with torch.enable_grad():
-        xg = x.detach().clone().requires_grad_(True)
-        (grad_V,) = torch.autograd.grad(V_fn(xg).sum(), xg)
-    return grad_V.norm(dim=-1)

@@ -10,7 +10,7 @@ from stablenode_policy import ConvexLyapunov, StableDynamics, StableNODE
 from stablenode_policy.cli import main
 from stablenode_policy.constraints import RegionLyapunov
 from stablenode_policy.eval.lasa_region import sample_region
-from stablenode_policy.theorem1 import critical_points
+from stablenode_policy.theorem1 import critical_points, level_of_E
 
 OUTER = ([0.3, 0.0], 1.0)
 OBSTACLES = [([-0.35, 0.3], 0.15), ([0.45, -0.4], 0.2)]
@@ -66,8 +66,8 @@ def test_region_is_the_sublevel_set_below_the_wall_level():
     walls, _ = _walls(V)
     torch.testing.assert_close(V(walls), torch.full((len(walls),), V.level), rtol=1e-9, atol=0)
     assert V.level == 1e3
-    assert V.guarantees_invariance(alpha=1e-3, s=20.0)  # 1/(s alpha) = 50 < 1000
-    assert not V.guarantees_invariance(alpha=1e-5, s=20.0)
+    assert V.guarantees_invariance(1.0 / (20.0 * 1e-3))  # 1/(s alpha) = 50 < 1000
+    assert not V.guarantees_invariance(1.0 / (20.0 * 1e-5))
 
 
 @pytest.mark.usefixtures("float64")
@@ -158,7 +158,7 @@ def test_random_starts_never_leave_the_region_and_converge():
     def solve(lyapunov):
         dyn = StableDynamics(_Spiral(8.0), lyapunov, alpha=0.5, eps=1e-5, s=20.0)
         assert not isinstance(lyapunov, RegionLyapunov) or lyapunov.guarantees_invariance(
-            dyn.alpha, dyn.s
+            level_of_E(dyn)
         )
         with torch.no_grad():
             return StableNODE(dyn, rtol=1e-5, atol=1e-7)(x0, t)
