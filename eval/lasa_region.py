@@ -101,7 +101,6 @@ def fit_stablenode(
     from stablenode_policy.datasets.lasa import resample
     from stablenode_policy.eval.lasa_train import TRAIN_HORIZON
     from stablenode_policy.lasa_model import LASA_RECIPES
-    from stablenode_policy.model import SolverConfig
     from stablenode_policy.train import TrainConfig, fit, shooting_windows
 
     recipe = LASA_RECIPES[variant]
@@ -141,7 +140,7 @@ def fit_stablenode(
         losses = fit(model, starts, targets, t, config, progress=progress)
     seconds = time.perf_counter() - t0
     # reproductions solve as the recipe says
-    model.solver = SolverConfig(method=c.method, rtol=c.rtol, atol=c.atol, step_size=c.step_size)
+    model.solver = c.solver_config()
     return model, losses, seconds
 
 

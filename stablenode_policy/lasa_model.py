@@ -86,9 +86,15 @@ class LasaModelConfig(ConfigDict):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
         if isinstance(self.eps, bool) or not isinstance(self.eps, (int, float)) or self.eps < 0:
             raise ValueError(f"eps must be a number >= 0, got {self.eps!r}")
-        SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size)
+        self.solver_config()  # validates the solver fields
         if self.grad_V not in GRAD_V:
             raise ValueError(f"grad_V must be one of {GRAD_V}, got {self.grad_V!r}")
+
+    def solver_config(self) -> SolverConfig:
+        """The :class:`SolverConfig` of ``method``, ``rtol``, ``atol`` and ``step_size``."""
+        return SolverConfig(
+            method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size
+        )
 
 
 def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) -> StableNODE:
@@ -113,9 +119,7 @@ def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) 
         s=config.s,
         grad_V=config.grad_V,
     )
-    solver = SolverConfig(
-        method=config.method, rtol=config.rtol, atol=config.atol, step_size=config.step_size
-    )
+    solver = config.solver_config()
     if not config.flow_layers:
         return StableNODE(dynamics, solver=solver)
     flow = CouplingFlow(d, n_layers=config.flow_layers, hidden=config.flow_hidden)
