@@ -30,6 +30,7 @@ import copy
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -207,16 +208,23 @@ def train_lasa(
     else:
         x, x_dot = finite_difference_velocities(ef_pos, ef_t, n=EF_SAMPLES, smooth_sigma=EF_SMOOTH)
         model = EuclideanizingFlow(2)
-        losses = fit_ef(
-            model,
-            torch.as_tensor(x.reshape(-1, 2), dtype=f32),
-            torch.as_tensor(x_dot.reshape(-1, 2), dtype=f32),
-            steps=steps,
-            lr=lr,
-            batch_size=EF_BATCH,
-            seed=seed,
-            progress=progress,
-        )
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            losses = fit_ef(
+                model,
+                torch.as_tensor(x.reshape(-1, 2), dtype=f32),
+                torch.as_tensor(x_dot.reshape(-1, 2), dtype=f32),
+                steps=steps,
+                lr=lr,
+                batch_size=EF_BATCH,
+                seed=seed,
+                progress=progress,
+            )
+        if len(losses) < steps:  # training broke down; fit_ef kept the best weights so far
+            settings["stopped_early"] = {
+                "step": len(losses),
+                "why": "; ".join(str(w.message) for w in caught) or "broke down",
+            }
         settings.update(
             resample=EF_SAMPLES,
             smooth_sigma_samples=EF_SMOOTH,

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from .model import StableNODE
 
-__all__ = ["Field", "cached", "integrate_each", "integrate_rows"]
+__all__ = ["Field", "cached", "integrate_each", "integrate_rows", "nearest_attractor"]
 
 
 # Dormand-Prince 5(4): stage rows (the last one holds the 5th-order weights) and the error
@@ -54,28 +54,31 @@ _ROS_E32 = 6.0 + math.sqrt(2.0)
 Field = Callable[[Tensor], Tensor]
 
 
-def _error_ratio(err: Tensor, x: Tensor, x_new: Tensor, rtol: float, atol: float) -> Tensor:
-    """Per row, max over components of ``|err| / (atol + rtol |x|)`` (float64; ``inf`` where
-    anything is not finite)."""
-    tol = atol + rtol * torch.maximum(x.abs(), x_new.abs())
+def _error_ratio(
+    err: Tensor, x: Tensor, x_new: Tensor, rtol: float, atol: float, origin: Tensor
+) -> Tensor:
+    """Per row, max over components of ``|err| / (atol + rtol |x - origin|)`` (float64;
+    ``inf`` where anything is not finite)."""
+    tol = atol + rtol * torch.maximum((x - origin).abs(), (x_new - origin).abs())
     ratio = (err.abs() / tol).amax(-1).double()
     good = torch.isfinite(x_new).all(-1) & torch.isfinite(ratio)
     return torch.where(good, ratio, torch.full_like(ratio, math.inf))
 
 
 def _dp_step(
-    field: Field, x: Tensor, f: Tensor, h: Tensor, rtol: float, atol: float
+    field: Field, x: Tensor, f: Tensor, h: Tensor, rtol: float, atol: float, origin: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """One dopri5 step per row of ``x`` ``(B, d)`` with ``f = field(x)`` and steps ``h``
-    ``(B,)`` (float64). Returns the 5th-order states, the field there (first-same-as-last),
-    each row's error ratio and its stiffness estimate ``h |lambda|``."""
+    ``(B,)`` (float64), errors relative to ``|x - origin|``. Returns the 5th-order states,
+    the field there (first-same-as-last), each row's error ratio and its stiffness estimate
+    ``h |lambda|``."""
     hx = h.to(x.dtype)[:, None]
     k, xs = [f], [x]
     for row in _DP_A:
         xs.append(x + hx * sum(a * kj for a, kj in zip(row, k, strict=True) if a))
         k.append(field(xs[-1]))
     err = hx * sum(e * kj for e, kj in zip(_DP_E, k, strict=True) if e)
-    ratio = _error_ratio(err, x, xs[-1], rtol, atol)
+    ratio = _error_ratio(err, x, xs[-1], rtol, atol, origin)
     ratio = torch.where(torch.isfinite(k[-1]).all(-1), ratio, torch.full_like(ratio, math.inf))
     # The last two stages sit at the same time: their difference quotient estimates |lambda|.
     h_lambda = h * ((k[-1] - k[-2]).norm(dim=-1) / (xs[-1] - xs[-2]).norm(dim=-1)).double()
@@ -92,7 +95,7 @@ def _jacobian(field: Field, x: Tensor, f: Tensor) -> Tensor:
 
 
 def _ros_step(
-    field: Field, x: Tensor, f: Tensor, h: Tensor, rtol: float, atol: float
+    field: Field, x: Tensor, f: Tensor, h: Tensor, rtol: float, atol: float, origin: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
     """One ode23s step per row (see :func:`_dp_step`; no stiffness estimate)."""
     hx = h.to(x.dtype)[:, None]
@@ -109,7 +112,7 @@ def _ros_step(
     x_new = x + hx * k2
     f_new = field(x_new)
     k3 = solve(f_new - _ROS_E32 * (k2 - f1) - 2.0 * (k1 - f))
-    ratio = _error_ratio(hx / 6.0 * (k1 - 2.0 * k2 + k3), x, x_new, rtol, atol)
+    ratio = _error_ratio(hx / 6.0 * (k1 - 2.0 * k2 + k3), x, x_new, rtol, atol, origin)
     ratio = torch.where(torch.isfinite(f_new).all(-1), ratio, torch.full_like(ratio, math.inf))
     return x_new, f_new, ratio
 
@@ -151,7 +154,9 @@ def integrate_rows(
     :func:`integrate_each`.
 
     Starts ``x0`` ``(N, d)`` integrate to their ``t_end`` ``(N,)``: dopri5 with the model's
-    field in ``x0``'s dtype; a start that turns stiff, or whose step overflows, continues with
+    field in ``x0``'s dtype, each step's error measured against ``atol + rtol |x - x^*|``
+    with :math:`x^*` the latent attractor nearest to the start (:func:`nearest_attractor`);
+    a start that turns stiff, or whose step overflows, continues with
     ode23s on ``stiff``'s field (float64) if given. Each step that passes the error control
     goes to ``on_step(rows, x, t, h)`` (new states as float64, new times, step sizes), which
     returns ``(stop, retry)`` masks over ``rows``: a retried step is undone and tried again 10
@@ -165,6 +170,7 @@ def integrate_rows(
     dt = x0.dtype
     N = x0.shape[0]
     x = x0.detach().double().clone()
+    origin = nearest_attractor(model, x)
     f = torch.zeros_like(x)
     t = torch.zeros(N, dtype=torch.float64)
     h = torch.zeros(N, dtype=torch.float64)
@@ -177,7 +183,7 @@ def integrate_rows(
     if active.numel():
         f[active] = field(x[active].to(dt)).double()
         time_scale = min(float(t_end[active].max()), 1.0 / model.dynamics.alpha)
-        h[active] = _first_step(x[active], f[active], time_scale)
+        h[active] = _first_step(x[active] - origin[active], f[active], time_scale)
     rounds = 0
     while active.numel():
         done = torch.zeros(N, dtype=torch.bool)
@@ -187,11 +193,13 @@ def integrate_rows(
                 continue
             ha = torch.minimum(h[rows], t_end[rows] - t[rows])
             if stiff_mode:
-                x_new, f_new, ratio = _ros_step(field64, x[rows], f[rows], ha, rtol, atol)
+                x_new, f_new, ratio = _ros_step(
+                    field64, x[rows], f[rows], ha, rtol, atol, origin[rows]
+                )
                 h[rows] = _next_step(ha, ratio, order=3)
             else:
                 x_new, f_new, ratio, h_lambda = _dp_step(
-                    field, x[rows].to(dt), f[rows].to(dt), ha, rtol, atol
+                    field, x[rows].to(dt), f[rows].to(dt), ha, rtol, atol, origin[rows].to(dt)
                 )
                 x_new, f_new = x_new.double(), f_new.double()
                 h[rows] = _next_step(ha, ratio, order=5)
@@ -234,6 +242,16 @@ def integrate_rows(
         if progress is not None and (rounds % 20 == 0 or not active.numel()):
             progress(float(t[active].min()) if active.numel() else float(t_end.max()), len(active))
     return x, t, broke, counter
+
+
+def nearest_attractor(model: StableNODE, x: Tensor) -> Tensor:
+    r"""Per row of ``x`` ``(N, d)``, the latent attractor of ``model`` nearest to it
+    ``(N, d)`` (in ``x``'s dtype): the origin the per-start solvers measure relative errors
+    from. The field is the same in any translated frame, so the error control should be too;
+    relative to :math:`|x|` it is not, and a latent attractor far from the origin (where
+    :math:`\psi^{-1}(0)` happens to land) makes ``rtol |x|`` swamp the motion near it."""
+    X_e = model.latent_attractors().detach().to(x)
+    return X_e[torch.cdist(x, X_e).argmin(-1)]
 
 
 def _first_step(x: Tensor, f: Tensor, time_scale: float) -> Tensor:

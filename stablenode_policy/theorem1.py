@@ -316,7 +316,8 @@ def settle_each(
     """Integrate latent starts ``x0`` ``(N, d)`` of ``model``'s field, each with its own step.
 
     A batched dopri5 whose step size and error control (max norm of the error over
-    ``atol + rtol |x|``) are per start (:func:`~stablenode_policy.solvers.integrate_rows`).
+    ``atol + rtol |x - x^*|``, :math:`x^*` the start's nearest latent attractor) are per
+    start (:func:`~stablenode_policy.solvers.integrate_rows`).
     After every step ``V`` is evaluated; a start leaves the batch when
     ``V <= level (1 + rise_tol)`` (it entered :math:`E`'s sublevel set), when
     ``|grad V| <= critical_tol`` has held for ``critical_time`` (it sits at a critical point)

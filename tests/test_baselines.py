@@ -177,20 +177,45 @@ def test_ef_with_the_benchmark_recipe_does_not_diverge_on_snake():
 
 
 def test_ef_ends_with_the_weights_of_its_lowest_full_loss():
-    """Where a too-large learning rate makes the loss climb late, the weights that had the
-    lowest loss over all points (checked every 5 steps) come back; without the check the last
-    ones stay."""
+    """With the check every 5 steps, the model ends with the weights that had the lowest loss
+    over all points among those after 5, 10, ..., 60 steps: the same as the lowest of 12 runs
+    of 5, 10, ..., 60 steps without it (the check draws no random numbers, so each such run is
+    a prefix of the checked one). The learning rate is too large, so the loss may climb late
+    (it did on one machine: 0.63 at the best against 2855 at the end); the equality holds
+    whether it does or not."""
 
-    def trained(keep):
+    def trained(steps, keep):
         torch.manual_seed(0)
         x = torch.rand(300, 2) * 2 - 1
         v = -x + 0.3 * torch.sin(3 * x)
         ef = EuclideanizingFlow(2, n_layers=4, n_features=30)
-        fit_ef(ef, x, v, steps=60, lr=0.03, batch_size=64, progress=False, keep_best_every=keep)
+        fit_ef(ef, x, v, steps=steps, lr=0.03, batch_size=64, progress=False, keep_best_every=keep)
         with torch.no_grad():
             return float(torch.nn.functional.smooth_l1_loss(ef(x), v))
 
-    best, last = trained(5), trained(None)
-    assert best < 0.01 * last  # 0.63 against 2855 here
+    prefixes = [trained(steps, None) for steps in range(5, 61, 5)]
+    assert trained(60, 5) == min(prefixes)
     with pytest.raises(ValueError, match="keep_best_every"):
         fit_ef(EuclideanizingFlow(2), torch.zeros(4, 2), torch.zeros(4, 2), 1, keep_best_every=0)
+
+
+def test_ef_training_that_breaks_down_stops_with_a_warning_and_keeps_the_best_weights():
+    # lr 1 without clipping: the first step blows a scale e^{s_k} up until J_psi is singular
+    # in float32 at a batch point. With the best-weights check, training stops there, warns,
+    # and the model keeps the initial weights (the identity flow, so x_dot = -x); without it,
+    # the step raises.
+    def run(keep):
+        torch.manual_seed(0)
+        x = torch.rand(300, 2) * 2 - 1
+        ef = EuclideanizingFlow(2, n_layers=4, n_features=30)
+        v = -x + 0.3 * torch.sin(3 * x)
+        kw = dict(steps=50, lr=1.0, batch_size=64, progress=False, grad_clip=None, loss="mse")
+        return ef, x, fit_ef(ef, x, v, keep_best_every=keep, **kw)
+
+    with pytest.warns(RuntimeWarning, match="EF training stopped at step 1 of 50: J_psi"):
+        ef, x, losses = run(5)
+    assert len(losses) == 1
+    with torch.no_grad():
+        assert torch.allclose(ef(x), -x, atol=1e-6)
+    with pytest.raises(FloatingPointError, match="broke down at step 1"):
+        run(None)

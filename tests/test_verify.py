@@ -147,6 +147,60 @@ def test_integrate_each_switches_to_the_stiff_solver_and_stays_accurate():
         assert len(t_s) < len(t) / 5, (len(t_s), len(t))  # dopri5 is held at h < 3.3e-3
 
 
+class _Shifted(Lyapunov):
+    """V(x - c) of a Lyapunov function V with its attractor at the origin."""
+
+    def __init__(self, base, c):
+        super().__init__()
+        self.base, self.dim = base, base.dim
+        self.register_buffer("c", c)
+
+    @property
+    def attractors(self):
+        return self.c[None]
+
+    def forward(self, x):
+        return self.base(x - self.c)
+
+    def value_and_grad(self, x):
+        return self.base.value_and_grad(x - self.c)
+
+
+class _ShiftedField(torch.nn.Module):
+    def __init__(self, f, c):
+        super().__init__()
+        self.f, self.c = f, c
+
+    def forward(self, x):
+        return self.f(x - self.c)
+
+
+def _translated(model, c):
+    dyn = model.dynamics
+    V = _Shifted(dyn.lyapunov, c)
+    return StableNODE(StableDynamics(_ShiftedField(dyn.nominal, c), V, dyn.alpha, dyn.eps, dyn.s))
+
+
+def test_error_control_is_the_same_in_a_translated_frame():
+    # The same field with its attractor at the origin and at c, far from it (where a flow's
+    # psi^-1(0) may land): the per-start solver must take the same steps in both frames, and
+    # settle the same starts into E. Relative to |x|, rtol |c| ~ 4e-3 would swamp the motion.
+    _, model = _lasa_like()
+    model = model.double()
+    c = torch.tensor([-12.6, 36.3], dtype=torch.float64)
+    here, far = _translated(model, torch.zeros(2, dtype=torch.float64)), _translated(model, c)
+    x0 = torch.tensor([[0.3, -0.2], [-0.05, 0.02], [1.0, 1.0]], dtype=torch.float64)
+    for (t, x), (t_c, x_c) in zip(
+        integrate_each(here, x0, 3.0), integrate_each(far, x0 + c, 3.0), strict=True
+    ):
+        assert len(t) == len(t_c) > 5
+        assert torch.allclose(t, t_c, rtol=1e-9, atol=1e-12)
+        assert torch.allclose(x_c - c, x, rtol=0, atol=1e-9)
+    a, b = settle_each(here, x0, horizon=50.0), settle_each(far, x0 + c, horizon=50.0)
+    assert a.in_E.all() and b.in_E.all()
+    assert torch.allclose(a.t_settled, b.t_settled, rtol=1e-6)
+
+
 def test_pointwise_check_is_tight_on_eq4_and_catches_the_nominal_field():
     _, model = _lasa_like()
     model = model.double()

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -286,7 +287,11 @@ def fit_ef(
             points is taken, and the model ends with the weights that had the lowest, as the
             original's training loop returns its best model. Adam at this learning rate can
             still jump late in training (Worm: loss from 0.002 to 1e5 at step ~490 of 600);
-            ``None`` keeps the last weights.
+            ``None`` keeps the last weights. With it, a step that breaks down (a loss that is
+            not finite, or a :math:`J_\psi` that is singular in float32 at a batch point,
+            where a scale :math:`e^{s_k}` under- or overflowed) also ends training with a
+            warning that names the step, and the model keeps the best of the weights checked
+            so far and the initial ones; without it, such a step raises.
 
     Returns:
         The loss of every step.
@@ -313,7 +318,10 @@ def fit_ef(
 
     def full_loss() -> float:
         with torch.no_grad():  # the field takes J_psi by autograd itself, without a graph
-            pred = torch.cat([model(x[i : i + 4096]) for i in range(0, n, 4096)])
+            try:
+                pred = torch.cat([model(x[i : i + 4096]) for i in range(0, n, 4096)])
+            except torch.linalg.LinAlgError:
+                return math.inf
         if loss == "mse":
             return float(((pred - x_dot) ** 2).sum(-1).mean())
         return float(F.smooth_l1_loss(pred, x_dot))
@@ -326,19 +334,36 @@ def fit_ef(
         if math.isfinite(value) and (best is None or value < best[0]):
             best = (value, copy.deepcopy(model.state_dict()))
 
+    initial = None if keep_best_every is None else copy.deepcopy(model.state_dict())
     model.train()
     bar = tqdm(range(steps), desc="train ef", disable=not progress, dynamic_ncols=True)
     for step in bar:
         if keep_best_every is not None and step % keep_best_every == 0 and step > 0:
             consider()
         idx = torch.randperm(n, generator=gen)[:batch] if batch < n else slice(None)
-        pred = model(x[idx])
-        if loss == "mse":
-            objective = ((pred - x_dot[idx]) ** 2).sum(-1).mean()
+        try:
+            pred = model(x[idx])
+        except torch.linalg.LinAlgError as err:
+            broke = f"J_psi is singular at a batch point ({err})"
         else:
-            objective = F.smooth_l1_loss(pred, x_dot[idx])
-        if not math.isfinite(objective.item()):
-            raise FloatingPointError(f"loss became {objective.item()} at step {step}")
+            if loss == "mse":
+                objective = ((pred - x_dot[idx]) ** 2).sum(-1).mean()
+            else:
+                objective = F.smooth_l1_loss(pred, x_dot[idx])
+            value = objective.item()
+            broke = None if math.isfinite(value) else f"the loss became {value}"
+        if broke is not None:
+            if keep_best_every is None:
+                raise FloatingPointError(f"EF training broke down at step {step}: {broke}")
+            warnings.warn(
+                f"EF training stopped at step {step} of {steps}: {broke}; the model keeps its "
+                f"best weights so far",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            model.load_state_dict(initial)  # a candidate too: the last ones broke down
+            consider()
+            break
         opt.zero_grad(set_to_none=True)
         objective.backward()
         if grad_clip is not None:
@@ -348,7 +373,6 @@ def fit_ef(
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
     if keep_best_every is not None and steps > 0:
         consider()
-        if best is not None:
-            model.load_state_dict(best[1])
+        model.load_state_dict(initial if best is None else best[1])
     model.eval()
     return losses
