@@ -16,8 +16,10 @@ Run: ``python -m stablenode_policy.eval.bench_lasa_train --records eval/results/
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -43,8 +45,16 @@ def train_seconds_table(seconds: dict[str, list[float]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def time_training(shapes: Iterable[str], methods: Iterable[str], seed: int = 0):
-    """Train every (method, shape) here on one thread; seconds per method."""
+def time_training(
+    shapes: Iterable[str],
+    methods: Iterable[str],
+    seed: int = 0,
+    lines: list[str] | None = None,
+    steps: int | None = None,
+) -> dict[str, list[float]]:
+    """Train every (method, shape) here on one thread; seconds per method. Each result is
+    printed, and appended to ``lines`` as a markdown table row when given. ``steps``
+    overrides every method's own number of steps (``None``: their settings)."""
     from stablenode_policy.datasets.lasa import load_shape
 
     torch.set_num_threads(1)
@@ -55,11 +65,13 @@ def time_training(shapes: Iterable[str], methods: Iterable[str], seed: int = 0):
             method, _, variant = label.partition("-")
             t0 = time.perf_counter()
             trained = train_lasa(
-                method, shape, seed=seed, progress=False, variant=variant or "default"
+                method, shape, steps, seed=seed, progress=False, variant=variant or "default"
             )
             wall = time.perf_counter() - t0
             seconds.setdefault(label, []).append(trained.train_seconds)
             print(f"{name:>18} {label:>17}: train {trained.train_seconds:7.1f} s (wall {wall:.1f})")
+            if lines is not None:
+                lines.append(f"| {name} | {label} | {trained.train_seconds:.1f} | {wall:.1f} |")
     return seconds
 
 
@@ -72,7 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         default="stablenode,dsd,ef",
         help="with --shapes: stablenode, stablenode-paper, dsd, ef (default: stablenode,dsd,ef)",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="with --shapes: the seed (default: 0)")
+    p.add_argument(
+        "--steps", type=int, help="with --shapes: every method's steps (default: its own)"
+    )
+    p.add_argument(
+        "--out", help="with --shapes: also write the tables, per shape and summed up, to this file"
+    )
     args = p.parse_args(argv)
     if not args.records and not args.shapes:
         p.error("give --records OUT or --shapes A,B")
@@ -88,9 +106,20 @@ def main(argv: list[str] | None = None) -> int:
         bad = [m for m in methods if m not in RECORD_METHODS]
         if bad:
             p.error(f"unknown method(s) {bad}; valid: {', '.join(RECORD_METHODS)}")
-        seconds = time_training(args.shapes.split(","), methods, args.seed)
+        rows = ["| shape | method | train s | wall s |", "|---|---|---:|---:|"]
+        load = os.getloadavg()[0]
+        seconds = time_training(args.shapes.split(","), methods, args.seed, rows, args.steps)
+        table = train_seconds_table(seconds)
         print("\nTrained here, one after another on one thread:\n")
-        print(train_seconds_table(seconds))
+        print(table)
+        if args.out:
+            head = (
+                f"Training seconds on one torch thread, seed {args.seed}, one method after "
+                f"another in one process (`python -m stablenode_policy.eval.bench_lasa_train "
+                f"--shapes ... --methods {','.join(methods)}`); {os.cpu_count()} CPUs, load "
+                f"average {load:.2f} at the start and {os.getloadavg()[0]:.2f} at the end.\n"
+            )
+            Path(args.out).write_text(f"{head}\n{table}\n" + "\n".join(rows) + "\n")
     return 0
 
 

@@ -290,3 +290,20 @@ def test_common_summary_pools_only_the_pairs_every_method_has(bench, tmp_path):
         row = next(line for line in text.splitlines() if line.startswith(f"| {m} |"))
         assert row.split("|")[2].strip() == f"{np.median(r['dtw_mm']):.1f}"
         assert row.split("|")[4].strip() == f"{np.median(r['frechet_mm']):.2f}"
+
+
+def test_training_benchmark_trains_each_method_here_and_writes_its_table(tmp_path, capsys):
+    from stablenode_policy.eval.bench_lasa_train import main as bench_main
+
+    out = tmp_path / "bench.md"
+    args = ["--shapes", "Angle,Sine", "--methods", "stablenode,ef", "--steps", "2", "--out"]
+    assert bench_main([*args, str(out)]) == 0
+    text = out.read_text()
+    assert "one torch thread, seed 0" in text and "load average" in text
+    rows = [line.split("|") for line in text.splitlines() if line.startswith("| Angle |")]
+    rows += [line.split("|") for line in text.splitlines() if line.startswith("| Sine |")]
+    assert sorted(r[2].strip() for r in rows) == ["ef", "ef", "stablenode", "stablenode"]
+    ef = [float(r[3]) for r in rows if r[2].strip() == "ef"]
+    assert f"| ef | 2 | {np.median(ef):.1f} | {max(ef):.1f} |" in text
+    assert "| stablenode | 2 |" in text and "1.00 |" in text
+    assert "Trained here" in capsys.readouterr().out
