@@ -7,7 +7,7 @@ path to end there:
 
 .. math:: p'(t) = p(t) + \min(1, t / t_g)\, [\Delta_x, \Delta_y, 0]
 
-with :math:`t_g` the demo's grasp step (:func:`~stablenode_policy.lift_model.approach_end`)
+with :math:`t_g` the demo's grasp step (:func:`~stablenode_policy.lift.model.approach_end`)
 and :math:`\Delta` the new cube position minus the demo's grasp point, so the path starts where
 the demo starts and reaches the grasp and then the lift shifted by :math:`\Delta`.
 
@@ -27,7 +27,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from stablenode_policy.lift_model import approach_end
+from stablenode_policy.lift.model import approach_end
 
 from .robomimic import Demos
 

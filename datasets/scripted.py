@@ -4,7 +4,7 @@ Each demonstration draws a :class:`DemoStyle` (hover height, speed profile, late
 pauses, grasp offset, path noise, lift height) and plans a path through four phases: approach a
 hover point above the cube along a curved, time-warped minimum-jerk path; pause; descend;
 close the gripper and wait; lift. :class:`ScriptedLiftExpert` tracks that plan with the same
-control law as :class:`~stablenode_policy.envs.WaypointTracker` in ``"timed"`` mode (the
+control law as :class:`~stablenode_policy.lift.tracker.WaypointTracker` in ``"timed"`` mode (the
 plan's own gripper channel, in time), so a demonstration looks like what a trained policy would
 produce.
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stablenode_policy.envs.tracker import TrackerConfig, WaypointTracker
+from stablenode_policy.lift.tracker import TrackerConfig, WaypointTracker
 
 __all__ = ["DemoStyle", "ScriptedLiftExpert", "plan_lift"]
 
@@ -161,7 +161,7 @@ class ScriptedLiftExpert:
 
     Args:
         tracker_config: Gains of the tracking law (shared with
-            :class:`~stablenode_policy.envs.WaypointTracker`).
+            :class:`~stablenode_policy.lift.tracker.WaypointTracker`).
         replan_tolerance: Replan when the live cube reading moves this far (metres) from the
             position the plan was made for.
     """

@@ -4,7 +4,7 @@ Trial ``i`` resets ``StableNODE/Lift-v0`` with seed ``--seed + i`` (which fixes 
 position and yaw and the arm's start-pose noise) and runs one policy until the cube is lifted
 or the horizon ends. Every policy named in ``--policy`` runs the same trials:
 
-- ``checkpoint``: :class:`~stablenode_policy.policy.StableNODEPolicy` from ``--checkpoint``;
+- ``checkpoint``: :class:`~stablenode_policy.lift.policy.StableNODEPolicy` from ``--checkpoint``;
 - ``blind``: the scripted grasp aimed at the rectangle's centre, never told where the cube is
   (what the rectangle's size alone allows);
 - ``expert``: the scripted demonstrator told the true cube position (the ceiling).
@@ -92,7 +92,7 @@ class _Scripted:
 
 class _Learned:
     def __init__(self, checkpoint: str, gripper: str | None, compile: bool = False) -> None:
-        from stablenode_policy.policy import StableNODEPolicy
+        from stablenode_policy.lift.policy import StableNODEPolicy
 
         self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper, compile=compile)
 
@@ -331,7 +331,7 @@ def evaluate(
     """
     from tqdm.auto import tqdm
 
-    from stablenode_policy.lift_model import GRASP_HEIGHT
+    from stablenode_policy.lift.model import GRASP_HEIGHT
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")

@@ -99,7 +99,10 @@ def fingerprint(tree: Path, frames_path: Path, work: Path, trials: int, compiled
     torch.set_num_threads(1)
     out: dict[str, Any] = {"lasa": {}}
     frames = np.load(frames_path)["frames"]
-    from stablenode_policy.policy import StableNODEPolicy
+    try:  # the task layer's home since the restructure; stablenode_policy.policy before
+        from stablenode_policy.lift.policy import StableNODEPolicy
+    except ImportError:
+        from stablenode_policy.policy import StableNODEPolicy
 
     plans = {}
     for ckpt in sorted((ROOT / "checkpoints").glob("*.pt")):

@@ -1,7 +1,7 @@
 """``stablenode train``: fit the image-to-trajectory StableNODE to Lift demonstrations.
 
 Reads the first ``--demos`` demos of a robomimic HDF5 file (ours or robomimic's), builds the
-paper's model (:mod:`stablenode_policy.lift_model`), trains it with eq. (10) and writes
+paper's model (:mod:`stablenode_policy.lift.model`), trains it with eq. (10) and writes
 ``OUT/model.pt`` atomically every ``--checkpoint-every`` steps and at the end. A checkpoint holds
 the weights, the optimizer state, the model and training configuration, the output
 normalization, the dataset's ``env_args``, the code revision and the command line;
@@ -75,7 +75,7 @@ def train_lift(
         dataset: robomimic HDF5 file.
         out: Output folder; the checkpoint is ``out/model.pt``.
         n_demos: Demos to train on (the file's first ``n_demos``).
-        model_overrides: :class:`~stablenode_policy.lift_model.LiftModelConfig` fields.
+        model_overrides: :class:`~stablenode_policy.lift.model.LiftModelConfig` fields.
         train_config: A :class:`~stablenode_policy.train.TrainConfig`.
         resume: Continue from ``out/model.pt``; its configuration must match.
         force: Start over even if ``out/model.pt`` exists.
@@ -93,7 +93,7 @@ def train_lift(
     from stablenode_policy.checkpoint import code_revision, load_checkpoint, save_checkpoint
     from stablenode_policy.datasets import load_demos
     from stablenode_policy.encoders import images_to_tensor
-    from stablenode_policy.lift_model import (
+    from stablenode_policy.lift.model import (
         LiftModelConfig,
         OutputNormalization,
         build_lift_model,
@@ -294,7 +294,7 @@ def _tensorboard_writer(out: Path) -> Any:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from stablenode_policy.lift_model import GRIPPER_MODES
+    from stablenode_policy.lift.model import GRIPPER_MODES
 
     p.add_argument("--dataset", type=Path, default=Path("datasets/lift_scripted.hdf5"))
     p.add_argument("--demos", type=int, default=120, help="demos to train on (file order)")

@@ -284,7 +284,7 @@ def _output_attractors(model: StableNODE) -> np.ndarray:
 
 
 def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
-    from stablenode_policy.lift_model import (
+    from stablenode_policy.lift.model import (
         GRASP_HEIGHT,
         LiftModelConfig,
         OutputNormalization,

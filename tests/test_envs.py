@@ -14,15 +14,14 @@ import numpy as np
 import pytest
 
 from stablenode_policy.datasets.scripted import DemoStyle, ScriptedLiftExpert, plan_lift
-from stablenode_policy.envs import (
-    LiftConfig,
-    LiftEnv,
+from stablenode_policy.envs import LiftConfig, LiftEnv
+from stablenode_policy.lift.tracker import (
     TrackerConfig,
     WaypointTracker,
+    _quat_multiply,
     rotation_error,
     tracking_action,
 )
-from stablenode_policy.envs.tracker import _quat_multiply
 
 # ---------------------------------------------------------------------------------------------
 # Helpers

@@ -14,7 +14,7 @@ from stablenode_policy.checkpoint import save_checkpoint
 from stablenode_policy.cli import main
 from stablenode_policy.eval.verify import verify
 from stablenode_policy.lasa_model import LasaModelConfig, build_lasa_model
-from stablenode_policy.lift_model import LiftModelConfig, OutputNormalization, build_lift_model
+from stablenode_policy.lift.model import LiftModelConfig, OutputNormalization, build_lift_model
 from stablenode_policy.solvers import integrate_each
 from stablenode_policy.theorem1 import check_decrease, settle_each
 

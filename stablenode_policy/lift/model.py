@@ -37,13 +37,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import ConfigDict
-from .dynamics import StableDynamics
-from .encoders import ConvEncoder
-from .flows import CouplingFlow
-from .lyapunov import ConvexLyapunov, ProductLyapunov
-from .model import SolverConfig, StableNODE
-from .nets import MLP
+from ..checkpoint import ConfigDict
+from ..dynamics import StableDynamics
+from ..encoders import ConvEncoder
+from ..flows import CouplingFlow
+from ..lyapunov import ConvexLyapunov, ProductLyapunov
+from ..model import SolverConfig, StableNODE
+from ..nets import MLP
 
 __all__ = [
     "DESCENT_STEP",

@@ -12,7 +12,7 @@
 
 On the first call after :meth:`reset` the policy plans a whole end-effector path from
 ``obs["agentview_image"]`` (the paper's one image of the initial scene); every call then returns
-the :class:`~stablenode_policy.envs.WaypointTracker`'s OSC_POSE action along that plan. Planned
+the :class:`~.tracker.WaypointTracker`'s OSC_POSE action along that plan. Planned
 waypoints are the model's outputs at control-step times, ``tau_k = k / steps_per_time`` in ODE
 time, for ``plan_steps`` steps; afterwards the tracker holds the last one. A ``"privileged"``
 model (the paper's) closes the gripper near the cube from ``obs["cube_pos"]`` and lifts; a
@@ -31,10 +31,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint
-from .encoders import images_to_tensor
-from .lift_model import LiftModelConfig, OutputNormalization, build_lift_model
-from .model import StableNODE
+from ..checkpoint import load_checkpoint
+from ..encoders import images_to_tensor
+from ..model import StableNODE
+from .model import LiftModelConfig, OutputNormalization, build_lift_model
+from .tracker import WaypointTracker
 
 __all__ = ["PLAN_HORIZON", "StableNODEPolicy"]
 
@@ -46,12 +47,12 @@ class StableNODEPolicy:
     """Plans from the first frame with a Lift StableNODE, then tracks the plan.
 
     Args:
-        model: A Lift StableNODE (:func:`~stablenode_policy.lift_model.build_lift_model`).
+        model: A Lift StableNODE (:func:`~stablenode_policy.lift.model.build_lift_model`).
         config: Its configuration.
         norm: Its output normalization.
         plan_steps: Waypoints per plan; default ``PLAN_HORIZON`` times the demos' mean length.
         tracker_config: Gains of the tracker
-            (:class:`~stablenode_policy.envs.TrackerConfig`); default its defaults.
+            (:class:`~.tracker.TrackerConfig`); default its defaults.
         gripper: ``"privileged"`` runs a ``"learned"`` model with the privileged grasp rule;
             default: the model's own mode.
         compile: Plan through a compiled Euler step
@@ -70,8 +71,6 @@ class StableNODEPolicy:
         gripper: str | None = None,
         compile: bool = False,
     ) -> None:
-        from .envs.tracker import WaypointTracker
-
         self.model = model.eval()
         if compile:
             self.model.compile_planning()
@@ -103,7 +102,7 @@ class StableNODEPolicy:
             FileNotFoundError: no such file.
             CheckpointError: not a Lift checkpoint, truncated, missing keys or NaN weights.
         """
-        from .checkpoint import CheckpointError
+        from ..checkpoint import CheckpointError
 
         ckpt = load_checkpoint(path, kind="lift", require=("normalization",))
         try:
