@@ -267,7 +267,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="skip stablenode verify on the StableNODE checkpoints not verified yet (run by "
         "default; its verdict goes into each record and OUT/certificates.md)",
     )
+    p.add_argument(
+        "--tables-only",
+        action="store_true",
+        help="train and verify nothing: rewrite OUT's tables and figures from its records",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def write_tables(
+    out: str | Path, samplings: list[tuple[str, int] | None], verify: bool, progress: bool
+) -> Path:
+    """After a run: ``verify`` the StableNODE checkpoints not verified yet, then rewrite
+    ``OUT``'s tables and figures from its records (``summary.md``, ``per_shape.md``,
+    ``common.md``, ``certificates.md`` and the box plots; with samplings, each one's summary
+    and ``sampling.md``). Returns the summary's path."""
+    out = Path(out)
+    if samplings != [None]:
+        for sampling in samplings:
+            summarize(sampling_folder(out, sampling))
+        return summarize_sampling(out, samplings)[0]
+    from stablenode_policy.eval.lasa_certify import certificate_table, certify
+    from stablenode_policy.eval.lasa_report import (
+        common_summary,
+        per_shape_table,
+        plot_seed_boxplots,
+    )
+
+    if verify:
+        certify(out, progress=progress)
+    md, _ = summarize(out)
+    (out / "per_shape.md").write_text(per_shape_table(out))
+    (out / "common.md").write_text(common_summary(out))
+    plot_seed_boxplots(out, out / "boxplots_seeds.png")
+    if any(r["method"] == "stablenode" for r in load_records(out)):
+        (out / "certificates.md").write_text(certificate_table(out))
+    return md
 
 
 def run(args: argparse.Namespace) -> int:
@@ -285,6 +320,10 @@ def run(args: argparse.Namespace) -> int:
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(1)
+    if args.tables_only:
+        md = write_tables(args.out, samplings, verify=False, progress=False)
+        print(md.read_text())
+        return 0
     written = run_benchmark(
         shapes,
         methods,
@@ -299,28 +338,8 @@ def run(args: argparse.Namespace) -> int:
         samplings=samplings,
         variant=args.variant,
     )
-    if args.sampling is None:
-        from stablenode_policy.eval.lasa_certify import certificate_table, certify
-        from stablenode_policy.eval.lasa_report import (
-            common_summary,
-            per_shape_table,
-            plot_seed_boxplots,
-        )
-
-        if not args.no_verify:
-            certify(args.out, progress=not args.no_progress)
-        md, png = summarize(args.out)
-        out = Path(args.out)
-        (out / "per_shape.md").write_text(per_shape_table(out))
-        (out / "common.md").write_text(common_summary(out))
-        plot_seed_boxplots(out, out / "boxplots_seeds.png")
-        if any(r["method"] == "stablenode" for r in load_records(out)):
-            (out / "certificates.md").write_text(certificate_table(out))
-    else:
-        for sampling in samplings:
-            summarize(sampling_folder(Path(args.out), sampling))
-        md, png = summarize_sampling(args.out, samplings)
+    md = write_tables(args.out, samplings, not args.no_verify, not args.no_progress)
     skipped = len(shapes) * len(methods) * args.seeds * len(samplings) - len(written)
-    print(f"lasa: {len(written)} pair(s) trained, {skipped} already done; {md}, {png}")
+    print(f"lasa: {len(written)} pair(s) trained, {skipped} already done; {md}")
     print(md.read_text())
     return 0

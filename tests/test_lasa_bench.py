@@ -303,7 +303,31 @@ def test_training_benchmark_trains_each_method_here_and_writes_its_table(tmp_pat
     rows = [line.split("|") for line in text.splitlines() if line.startswith("| Angle |")]
     rows += [line.split("|") for line in text.splitlines() if line.startswith("| Sine |")]
     assert sorted(r[2].strip() for r in rows) == ["ef", "ef", "stablenode", "stablenode"]
-    ef = [float(r[3]) for r in rows if r[2].strip() == "ef"]
-    assert f"| ef | 2 | {np.median(ef):.1f} | {max(ef):.1f} |" in text
+    ef = [float(r[3]) for r in rows if r[2].strip() == "ef"]  # each rounded to 0.1 s
+    (summary,) = [line.split("|") for line in text.splitlines() if line.startswith("| ef | 2 |")]
+    median, largest = float(summary[3]), float(summary[4])
+    assert largest == max(ef) and min(ef) - 0.05 <= median <= max(ef) + 0.05
     assert "| stablenode | 2 |" in text and "1.00 |" in text
     assert "Trained here" in capsys.readouterr().out
+
+
+def test_tables_only_rewrites_the_tables_from_the_records_and_trains_nothing(bench, tmp_path):
+    import shutil
+
+    out, argv = bench
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # the tables a plain re-run writes (every pair done, so it trains nothing)
+    assert (
+        main([*argv[: argv.index("--out")], "--out", str(copy), *argv[argv.index("--seed") :]]) == 0
+    )
+    tables = ["summary.md", "per_shape.md", "common.md", "certificates.md"]
+    before = {name: (copy / name).read_text() for name in tables}
+    records = sorted(p.relative_to(copy) for p in copy.rglob("*.json"))
+    for name in tables:
+        (copy / name).unlink()
+    # more shapes than the records hold: nothing is trained for the missing ones
+    argv = ["lasa", "--shapes", "single", "--out", str(copy), "--tables-only"]
+    assert main(argv) == 0
+    assert {name: (copy / name).read_text() for name in tables} == before
+    assert sorted(p.relative_to(copy) for p in copy.rglob("*.json")) == records
