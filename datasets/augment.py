@@ -27,6 +27,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from stablenode_policy.checks import check_int
 from stablenode_policy.lift.model import approach_end
 
 from .robomimic import Demos
@@ -155,8 +156,7 @@ def augment_demos(
     Returns:
         A :class:`Demos` of ``len(demos) + n``; synthetic names are ``"{name}+{k}"``.
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-        raise ValueError(f"n must be an int >= 0, got {n!r}")
+    check_int("n", n, 0)
     if n == 0:
         return demos
     grasp, centroids = _grasp_points(demos), _centroids(demos)

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from stablenode_policy.checks import check_int
 from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame, seed_episode_rng
 
 from .robomimic import RobomimicWriter
@@ -240,10 +241,8 @@ def collect_demos(
     Returns:
         :class:`CollectSummary`.
     """
-    if isinstance(n_demos, bool) or not isinstance(n_demos, int) or n_demos < 1:
-        raise ValueError(f"n_demos must be a positive int, got {n_demos!r}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    check_int("n_demos", n_demos, 1)
+    check_int("workers", workers, 1)
     if not 0 <= valid_fraction < 1:  # checked now, not after an hour of collecting
         raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction!r}")
     config = config or LiftConfig()

@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import contextlib
 import io
-import math
-import numbers
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from stablenode_policy.checks import check_int, check_number
 
 __all__ = [
     "SHAPES",
@@ -96,16 +96,13 @@ class Normalization:
     offset: np.ndarray
 
     def __post_init__(self) -> None:
-        scale = self.scale
-        if isinstance(scale, bool) or not isinstance(scale, numbers.Real):
-            raise ValueError(f"scale must be a positive finite float, got {scale!r}")
-        if not (math.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be a positive finite float, got {scale!r}")
+        what = "a positive finite float"
+        scale = check_number("scale", self.scale, 0, strict=True, finite=True, what=what)
         offset = np.array(self.offset, dtype=np.float64)
         if offset.shape != (2,) or not np.all(np.isfinite(offset)):
             raise ValueError(f"offset must be a finite array of shape (2,), got {self.offset!r}")
         offset.setflags(write=False)
-        object.__setattr__(self, "scale", float(scale))
+        object.__setattr__(self, "scale", scale)
         object.__setattr__(self, "offset", offset)
 
     @classmethod
@@ -219,8 +216,7 @@ def downsample(positions: np.ndarray, times: np.ndarray, n: int) -> tuple[np.nda
             f"{positions.shape}, got {times.shape}"
         )
     T = positions.shape[-2]
-    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 2 <= n <= T:
-        raise ValueError(f"n must be an integer with 2 <= n <= T = {T}, got {n!r}")
+    check_int("n", n, 2, T, what=f"an integer with 2 <= n <= T = {T}")
     idx = np.rint(np.linspace(0, T - 1, int(n))).astype(np.intp)
     return positions[..., idx, :], times[..., idx]
 
@@ -246,8 +242,7 @@ def resample(positions: np.ndarray, times: np.ndarray, n: int) -> np.ndarray:
         raise ValueError(
             f"positions must be (K, M, d) and times (K, M), got {positions.shape}, {times.shape}"
         )
-    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 2:
-        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    check_int("n", n, 2)
     if not (np.diff(times, axis=1) > 0).all():
         raise ValueError("times must be strictly increasing within every demo")
     out = np.empty((positions.shape[0], int(n), positions.shape[2]))
@@ -287,8 +282,7 @@ def subsample(
             f"positions must be (K, T, d) and times (K, T), got {positions.shape}, {times.shape}"
         )
     T = positions.shape[1]
-    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 2 <= n <= T:
-        raise ValueError(f"n must be an integer with 2 <= n <= T = {T}, got {n!r}")
+    check_int("n", n, 2, T, what=f"an integer with 2 <= n <= T = {T}")
     rng = np.random.default_rng(seed)
     idx = np.stack(
         [

@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from stablenode_policy.checks import check_int
+
 __all__ = ["DemoFileError", "Demos", "RobomimicWriter", "load_demos"]
 
 
@@ -105,8 +107,8 @@ def load_demos(
         raise FileNotFoundError(2, "no such demonstration file", path)
     if not h5py.is_hdf5(path):
         raise DemoFileError(f"{path}: not an HDF5 file")
-    if max_demos is not None and (isinstance(max_demos, bool) or max_demos < 1):
-        raise ValueError(f"max_demos must be a positive int or None, got {max_demos!r}")
+    if max_demos is not None:
+        check_int("max_demos", max_demos, 1, what="a positive int or None")
 
     try:
         f = h5py.File(path, "r")

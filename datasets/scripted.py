@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.lift.tracker import TrackerConfig, WaypointTracker
 
 __all__ = ["DemoStyle", "ScriptedLiftExpert", "plan_lift"]
@@ -65,15 +66,9 @@ class DemoStyle:
 
     def __post_init__(self) -> None:
         for name in ("approach_steps", "descend_steps", "lift_steps", "hover_pause", "close_steps"):
-            value, least = getattr(self, name), 0 if name in ("hover_pause", "close_steps") else 1
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
+            check_int(name, getattr(self, name), 0 if name in ("hover_pause", "close_steps") else 1)
         for name in ("hover_height", "lift_height", "noise_scale", "time_warp"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0) or (name == "time_warp" and value == 0):
-                raise ValueError(
-                    f"{name} must be a finite number >= 0 (> 0 for time_warp), got {value!r}"
-                )
+            check_number(name, getattr(self, name), 0, strict=name == "time_warp", finite=True)
         if len(self.grasp_offset) != 3 or not np.isfinite(self.grasp_offset).all():
             raise ValueError(f"grasp_offset must be 3 finite numbers, got {self.grasp_offset!r}")
 

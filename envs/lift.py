@@ -40,6 +40,8 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
+from stablenode_policy.checks import check_int, check_number
+
 __all__ = [
     "LiftConfig",
     "LiftEnv",
@@ -114,22 +116,15 @@ class LiftConfig:
             if lo > hi:
                 raise ValueError(f"yaw_range must have low <= high, got {self.yaw_range!r}")
             object.__setattr__(self, "yaw_range", (lo, hi))
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ValueError(f"horizon must be a positive int, got {self.horizon!r}")
-        if (
-            isinstance(self.image_size, bool)
-            or not isinstance(self.image_size, int)
-            or not 8 <= self.image_size <= 1024
-        ):
-            raise ValueError(f"image_size must be an int in [8, 1024], got {self.image_size!r}")
-        if not (isinstance(self.control_freq, (int, float)) and self.control_freq > 0):
-            raise ValueError(f"control_freq must be a positive number, got {self.control_freq!r}")
+        # Stored as Python ints, NumPy ones too: collect writes the config into JSON env_args.
+        object.__setattr__(self, "horizon", check_int("horizon", self.horizon, 1))
+        object.__setattr__(self, "image_size", check_int("image_size", self.image_size, 8, 1024))
+        check_number("control_freq", self.control_freq, 0, strict=True)
         if self.later_frames not in ("repeat", "zeros"):
             raise ValueError(f"later_frames must be 'repeat' or 'zeros', got {self.later_frames!r}")
-        if self.scene_seed is not None and (
-            isinstance(self.scene_seed, bool) or not isinstance(self.scene_seed, int)
-        ):
-            raise ValueError(f"scene_seed must be an int or None, got {self.scene_seed!r}")
+        if self.scene_seed is not None:
+            seed = check_int("scene_seed", self.scene_seed, what="an int or None")
+            object.__setattr__(self, "scene_seed", seed)
 
     def replace(self, **changes: Any) -> LiftConfig:
         """A copy with ``changes`` applied; an unknown field is a ``TypeError`` naming it."""

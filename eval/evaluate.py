@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from stablenode_policy.checks import check_int
+
 __all__ = [
     "POLICIES",
     "add_arguments",
@@ -348,8 +350,7 @@ def evaluate(
         ("trials-per-task", trials_per_task),
     ):
         least = least_values[name]
-        if isinstance(value, bool) or not isinstance(value, int) or value < least:
-            raise ValueError(f"--{name} must be an int >= {least}, got {value!r}")
+        check_int(f"--{name}", value, least, what=f"an int >= {least}")
     if policy == "checkpoint" and checkpoint is None:
         raise ValueError("--policy checkpoint needs --checkpoint PATH")
     lift_config = dict(lift_config or {})

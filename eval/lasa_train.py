@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from stablenode_policy.checks import check_int
 from stablenode_policy.datasets.lasa import (
     LasaShape,
     downsample,
@@ -145,8 +146,7 @@ def train_lasa(
     recipe = LASA_RECIPES[variant]
     if steps is None:
         steps = recipe.steps if method == "stablenode" else DEFAULT_STEPS[method]
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+    check_int("steps", steps, 0)
     if lr is None:
         lr = recipe.lr if method == "stablenode" else DEFAULT_LR[method]
     torch.manual_seed(seed)

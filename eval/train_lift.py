@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import math
 import os
 import shlex
 import sys
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.train import rank_and_world
 
 __all__ = ["CHECKPOINT_NAME", "add_arguments", "dataset_rectangle", "run", "train_lift"]
@@ -45,12 +45,6 @@ def dataset_rectangle(env_args: dict[str, Any]) -> dict[str, tuple[float, float]
     """The cube rectangle recorded by ``stablenode collect`` (empty for other files)."""
     config = env_args.get("stablenode", {}).get("lift_config", {})
     return {key: tuple(config[key]) for key in ("x_range", "y_range") if key in config}
-
-
-def _positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return value
 
 
 def train_lift(
@@ -104,10 +98,9 @@ def train_lift(
 
     rank = rank_and_world()[0]
     device = torch.device(device)
-    n_demos = _positive_int("--demos", n_demos)
-    if isinstance(augment, bool) or not isinstance(augment, int) or augment < 0:
-        raise ValueError(f"--augment must be an int >= 0, got {augment!r}")
-    checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
+    n_demos = check_int("--demos", n_demos, 1)
+    augment = check_int("--augment", augment, 0)
+    checkpoint_every = check_int("--checkpoint-every", checkpoint_every, 1)
     train_config = train_config or TrainConfig(steps=1000, k=15.0, batch_size=120)
     out = Path(out)
     path = out / CHECKPOINT_NAME
@@ -352,18 +345,13 @@ def run(args: argparse.Namespace) -> int:
     from stablenode_policy.train import TrainConfig
 
     if args.threads is not None:
-        torch.set_num_threads(_positive_int("--threads", args.threads))
+        torch.set_num_threads(check_int("--threads", args.threads, 1))
     for name in ("eps", "s", "alpha", "lr"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"--{name} must be a positive number, got {value}")
+        check_number(f"--{name}", getattr(args, name), 0, strict=True, finite=True)
     for name in ("k", "k_end"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value >= 0):
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
-    _positive_int("--batch-size", args.batch_size)
-    if args.steps < 0:
-        raise ValueError(f"--steps must be >= 0, got {args.steps}")
+        check_number(f"--{name.replace('_', '-')}", getattr(args, name), 0, finite=True)
+    check_int("--batch-size", args.batch_size, 1)
+    check_int("--steps", args.steps, 0)
     config = TrainConfig(
         steps=args.steps,
         lr=args.lr,

@@ -67,6 +67,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.model import StableNODE
 from stablenode_policy.solvers import integrate_each
 from stablenode_policy.theorem1 import SettleResult, check_decrease, level_of_E, settle_each
@@ -375,15 +376,12 @@ def sample_box(
 
 
 def _check_args(samples: int, box: float, horizon: float | None, rtol: float, atol: float) -> None:
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise ValueError(f"--samples must be an int >= 1, got {samples!r}")
-    if not (isinstance(box, (int, float)) and math.isfinite(box) and box > 0):
-        raise ValueError(f"--box must be a finite number > 0, got {box!r}")
-    if horizon is not None and not (math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"--horizon must be a finite number > 0, got {horizon!r}")
+    check_int("--samples", samples, 1)
+    check_number("--box", box, 0, strict=True, finite=True)
+    if horizon is not None:
+        check_number("--horizon", horizon, 0, strict=True, finite=True)
     for name, v in (("--rtol", rtol), ("--atol", atol)):
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        check_number(name, v, 0, strict=True, finite=True)
 
 
 def verify(

@@ -13,12 +13,12 @@ References:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
+from .checks import check_number
 from .lyapunov import Lyapunov
 
 __all__ = ["RegionLyapunov"]
@@ -37,12 +37,8 @@ def _point(name: str, value: object, dim: int) -> Tensor:
 
 
 def _radius(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return value
+    """A positive finite length; a value that is no real number at all is a ``TypeError``."""
+    return check_number(name, value, 0, strict=True, finite=True, type_error=True)
 
 
 class RegionLyapunov(Lyapunov):

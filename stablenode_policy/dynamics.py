@@ -26,22 +26,12 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from .checks import check_number
 from .lyapunov import ConvexLyapunov, Lyapunov
 
 __all__ = ["GRAD_V", "StableDynamics", "DynamicsTerms"]
 
 GRAD_V = ("autograd", "analytic")
-
-
-def _positive(name: str, value: object, allow_zero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
-    value = float(value)
-    ok = value >= 0 if allow_zero else value > 0
-    if not ok or value != value or value == float("inf"):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be finite and {bound}, got {value!r}")
-    return value
 
 
 class DynamicsTerms(NamedTuple):
@@ -92,9 +82,9 @@ class StableDynamics(nn.Module):
             raise TypeError(f"lyapunov must be a stablenode_policy Lyapunov, got {lyapunov!r}")
         self.nominal = nominal
         self.lyapunov = lyapunov
-        self.alpha = _positive("alpha", alpha)
-        self.eps = _positive("eps", eps, allow_zero=True)
-        self.s = _positive("s", s)
+        self.alpha = check_number("alpha", alpha, 0, strict=True, finite=True, type_error=True)
+        self.eps = check_number("eps", eps, 0, finite=True, type_error=True)
+        self.s = check_number("s", s, 0, strict=True, finite=True, type_error=True)
         if grad_V not in GRAD_V:
             raise ValueError(f"grad_V must be one of {GRAD_V}, got {grad_V!r}")
         if grad_V == "analytic" and not isinstance(lyapunov, ConvexLyapunov):

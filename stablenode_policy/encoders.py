@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from .checks import check_int, check_number
+
 __all__ = ["ConvEncoder", "ENCODER_HEADS", "images_to_tensor"]
 
 ENCODER_HEADS = ("linear", "keypoints")
@@ -74,9 +76,8 @@ class ConvEncoder(nn.Module):
         input_scale: float = 1.0,
     ) -> None:
         super().__init__()
-        for name, v in (("latent_dim", latent_dim), ("image_size", image_size)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        check_int("latent_dim", latent_dim, 1)
+        check_int("image_size", image_size, 1)
         if len(channels) != 4:
             raise ValueError(f"channels must list 4 conv widths, got {channels!r}")
         if len(strides) != 4 or any(isinstance(v, bool) or v not in (1, 2) for v in strides):
@@ -92,11 +93,7 @@ class ConvEncoder(nn.Module):
             if side < 1:
                 raise ValueError(f"image_size {image_size} is too small for strides {strides}")
         self.conv = nn.Sequential(*layers)
-        if isinstance(input_scale, bool) or not (
-            isinstance(input_scale, (int, float)) and input_scale > 0
-        ):
-            raise ValueError(f"input_scale must be a positive number, got {input_scale!r}")
-        self.input_scale = float(input_scale)
+        self.input_scale = check_number("input_scale", input_scale, 0, strict=True)
         self.register_buffer("input_mean", torch.zeros(3, image_size, image_size))
         if head == "linear":
             self.head = nn.Linear(c_in * side * side, latent_dim)

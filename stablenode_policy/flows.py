@@ -28,6 +28,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from .checks import check_int, check_widths
+
 __all__ = ["AffineCoupling", "CouplingFlow", "FlowInverse", "mlp_conditioner"]
 
 Conditioner = Callable[[int, int], nn.Module]
@@ -39,9 +41,7 @@ def mlp_conditioner(hidden: Sequence[int] = (64, 64)) -> Conditioner:
     The last layer starts at zero, so a new flow is exactly the identity; tanh keeps
     :math:`s_k, t_k` bounded, so the flow stays bi-Lipschitz far from the data.
     """
-    widths = tuple(hidden)
-    if not widths or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in widths):
-        raise ValueError(f"hidden must be a non-empty sequence of positive ints, got {hidden!r}")
+    widths = check_widths("hidden", hidden)
 
     def make(n_in: int, n_out: int) -> nn.Module:
         layers: list[nn.Module] = []
@@ -68,8 +68,7 @@ class AffineCoupling(nn.Module):
 
     def __init__(self, dim: int, swap: bool = False, conditioner: Conditioner | None = None):
         super().__init__()
-        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 2:
-            raise ValueError(f"a coupling layer needs an int dim >= 2, got {dim!r}")
+        dim = check_int("dim", dim, 2, what="an int with dim >= 2")
         self.dim, self.swap = dim, bool(swap)
         half = dim // 2
         self.n_cond, self.n_tr = (dim - half, half) if swap else (half, dim - half)
@@ -125,8 +124,7 @@ class CouplingFlow(nn.Module):
         conditioner: Conditioner | None = None,
     ) -> None:
         super().__init__()
-        if isinstance(n_layers, bool) or not isinstance(n_layers, int) or n_layers < 1:
-            raise ValueError(f"n_layers must be a positive int, got {n_layers!r}")
+        check_int("n_layers", n_layers, 1)
         make = conditioner or mlp_conditioner(hidden)
         self.dim = dim
         self.layers = nn.ModuleList(

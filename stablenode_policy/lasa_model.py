@@ -24,6 +24,7 @@ from typing import Any
 import torch
 
 from .checkpoint import ConfigDict
+from .checks import check_int, check_number
 from .dynamics import GRAD_V, StableDynamics
 from .flows import CouplingFlow, FlowInverse
 from .lyapunov import ConvexLyapunov
@@ -70,22 +71,13 @@ class LasaModelConfig(ConfigDict):
     grad_V: str = "autograd"
 
     def __post_init__(self) -> None:
-        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim < 1:
-            raise ValueError(f"dim must be a positive int, got {self.dim!r}")
-        if (
-            isinstance(self.flow_layers, bool)
-            or not isinstance(self.flow_layers, int)
-            or self.flow_layers < 0
-        ):
-            raise ValueError(f"flow_layers must be an int >= 0, got {self.flow_layers!r}")
+        object.__setattr__(self, "dim", check_int("dim", self.dim, 1))
+        object.__setattr__(self, "flow_layers", check_int("flow_layers", self.flow_layers, 0))
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden"):
             object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
         for name in ("q", "alpha", "s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if isinstance(self.eps, bool) or not isinstance(self.eps, (int, float)) or self.eps < 0:
-            raise ValueError(f"eps must be a number >= 0, got {self.eps!r}")
+            check_number(name, getattr(self, name), 0, strict=True)
+        check_number("eps", self.eps, 0)
         self.solver_config()  # validates the solver fields
         if self.grad_V not in GRAD_V:
             raise ValueError(f"grad_V must be one of {GRAD_V}, got {self.grad_V!r}")
@@ -225,8 +217,7 @@ class LasaRecipe(ConfigDict):
 
 
 def _check_duration(duration: object) -> None:
-    if isinstance(duration, bool) or not (isinstance(duration, (int, float)) and duration > 0):
-        raise ValueError(f"duration must be a positive number of seconds, got {duration!r}")
+    check_number("duration", duration, 0, strict=True, what="a positive number of seconds")
 
 
 _DEFAULT = LasaRecipe(

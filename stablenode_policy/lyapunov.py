@@ -25,27 +25,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .checks import check_int, check_number, check_widths
+
 T = TypeVar("T")
 
 __all__ = ["ICNN", "Lyapunov", "ConvexLyapunov", "SigmoidBlendLyapunov", "ProductLyapunov"]
-
-
-def _check_dim(dim: object) -> int:
-    if isinstance(dim, bool) or not isinstance(dim, int):
-        raise TypeError(f"dim must be an int, got {type(dim).__name__} {dim!r}")
-    if dim < 1:
-        raise ValueError(f"dim must be >= 1, got {dim}")
-    return dim
-
-
-def _check_hidden(hidden: object) -> tuple[int, ...]:
-    if not isinstance(hidden, Sequence) or len(hidden) == 0:
-        raise ValueError(f"hidden must be a non-empty sequence of layer widths, got {hidden!r}")
-    widths = tuple(hidden)
-    for w in widths:
-        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
-            raise ValueError(f"hidden widths must be positive ints, got {hidden!r}")
-    return widths
 
 
 def _check_input(x: Tensor, dim: int, who: str) -> None:
@@ -78,8 +62,8 @@ class ICNN(nn.Module):
         self, dim: int, hidden: Sequence[int] = (64, 64), affine_output: bool = True
     ) -> None:
         super().__init__()
-        self.dim = _check_dim(dim)
-        self.hidden = _check_hidden(hidden)
+        self.dim = check_int("dim", dim, 1, type_error=True)
+        self.hidden = check_widths("hidden", hidden)
         widths = (*self.hidden, 1)
         # W_k: unconstrained skip connections from the input to every hidden layer.
         self.W = nn.ModuleList(nn.Linear(self.dim, w) for w in self.hidden)
@@ -242,10 +226,8 @@ class ConvexLyapunov(Lyapunov):
         q: float = 1e-2,
     ) -> None:
         super().__init__()
-        self.dim = _check_dim(dim)
-        if isinstance(q, bool) or not isinstance(q, (int, float)) or not q > 0:
-            raise ValueError(f"q must be a positive number, got {q!r}")
-        self.q = float(q)
+        self.dim = check_int("dim", dim, 1, type_error=True)
+        self.q = check_number("q", q, 0, strict=True)
         self.g = ICNN(self.dim, hidden, affine_output=False)
         if center is None:
             center = torch.zeros(self.dim)
@@ -350,11 +332,10 @@ class SigmoidBlendLyapunov(Lyapunov):
                 raise TypeError(f"{name} must be a single-attractor Lyapunov, got {v!r}")
         if v1.dim != v2.dim:
             raise ValueError(f"v1 and v2 must share dim, got {v1.dim} and {v2.dim}")
-        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not gamma > 0:
-            raise ValueError(f"gamma must be a positive number, got {gamma!r}")
+        gamma = check_number("gamma", gamma, 0, strict=True)
         if form not in ("harmonic", "convex"):
             raise ValueError(f"form must be 'harmonic' or 'convex', got {form!r}")
-        self.v1, self.v2, self.gamma, self.form, self.dim = v1, v2, float(gamma), form, v1.dim
+        self.v1, self.v2, self.gamma, self.form, self.dim = v1, v2, gamma, form, v1.dim
 
     @property
     def attractors(self) -> Tensor:

@@ -22,6 +22,7 @@ import torch
 import torchdiffeq
 from torch import Tensor, nn
 
+from .checks import check_number
 from .dynamics import StableDynamics
 from .flows import CouplingFlow
 
@@ -53,13 +54,10 @@ class SolverConfig:
         if self.method not in SOLVERS:
             raise ValueError(f"method must be one of {SOLVERS}, got {self.method!r}")
         for name in ("rtol", "atol"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if self.step_size is not None and not (
-            isinstance(self.step_size, (int, float)) and self.step_size > 0
-        ):
-            raise ValueError(f"step_size must be None or a positive number, got {self.step_size!r}")
+            check_number(name, getattr(self, name), 0, strict=True)
+        if self.step_size is not None:
+            what = "None or a positive number"
+            check_number("step_size", self.step_size, 0, strict=True, what=what)
         if not isinstance(self.adjoint, bool):
             raise TypeError(f"adjoint must be a bool, got {self.adjoint!r}")
 

@@ -7,6 +7,8 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
+from .checks import check_int, check_widths
+
 __all__ = ["MLP"]
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "softplus": nn.Softplus, "silu": nn.SiLU, "elu": nn.ELU}
@@ -33,11 +35,11 @@ class MLP(nn.Module):
             raise ValueError(
                 f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
             )
-        widths = (n_in, *hidden, n_out)
-        if any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in widths):
-            raise ValueError(
-                f"n_in, n_out and hidden must be positive ints, got {n_in!r}, {n_out!r}, {hidden!r}"
-            )
+        widths = (
+            check_int("n_in", n_in, 1),
+            *check_widths("hidden", hidden, allow_empty=True),
+            check_int("n_out", n_out, 1),
+        )
         layers: list[nn.Module] = []
         for w_in, w_out in zip(widths[:-2], widths[1:-1], strict=True):
             layers += [nn.Linear(w_in, w_out), _ACTIVATIONS[activation]()]

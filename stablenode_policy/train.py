@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from .checks import check_int, check_number
 from .losses import initial_point_loss, mse_trajectory_loss, trajectory_loss
 from .model import StableNODE
 
@@ -56,20 +57,16 @@ class TrainConfig:
     loss: str = "ahd"
 
     def __post_init__(self) -> None:
-        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
-            raise ValueError(f"steps must be an int >= 0, got {self.steps!r}")
-        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
-            raise ValueError(f"lr must be > 0, got {self.lr!r}")
-        if self.batch_size is not None and not (
-            isinstance(self.batch_size, int) and self.batch_size >= 1
-        ):
-            raise ValueError(f"batch_size must be None or an int >= 1, got {self.batch_size!r}")
+        object.__setattr__(self, "steps", check_int("steps", self.steps, 0))
+        check_number("lr", self.lr, 0, strict=True)
+        if self.batch_size is not None:
+            batch = check_int("batch_size", self.batch_size, 1, what="None or an int >= 1")
+            object.__setattr__(self, "batch_size", batch)
         for name in ("k", "k_end"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and value >= 0):
-                raise ValueError(f"{name} must be >= 0, got {value!r}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ValueError(f"grad_clip must be None or > 0, got {self.grad_clip!r}")
+            check_number(name, getattr(self, name), 0)
+        if self.grad_clip is not None:
+            what = "None or a positive number"
+            check_number("grad_clip", self.grad_clip, 0, strict=True, what=what)
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.loss == "mse" and self.k_end:
@@ -132,8 +129,7 @@ def fit(
             f"but t has {t.shape[0]} times"
         )
     batch = n if config.batch_size is None else min(config.batch_size, n)
-    if isinstance(start_step, bool) or not isinstance(start_step, int) or start_step < 0:
-        raise ValueError(f"start_step must be an int >= 0, got {start_step!r}")
+    check_int("start_step", start_step, 0)
     rank, world = rank_and_world()
     if world > 1 and world > batch:
         raise ValueError(
@@ -222,9 +218,8 @@ def shooting_windows(
     """
     if not isinstance(demos, Tensor) or demos.ndim != 3 or demos.shape[1] < 1:
         raise ValueError(f"demos must be a tensor (K, N, d), got {getattr(demos, 'shape', demos)}")
-    for name, value, low in (("window", window, 1), ("stride", stride, 1), ("hold", hold, 0)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    window, stride = check_int("window", window, 1), check_int("stride", stride, 1)
+    hold = check_int("hold", hold, 0)
     K, N, _ = demos.shape
     rest = demos[:, -1:].expand(K, hold + window * stride, demos.shape[2])
     padded = torch.cat([demos, rest], dim=1)

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from ..checks import check_int, check_number
 from ..flows import CouplingFlow
 
 __all__ = [
@@ -73,10 +74,8 @@ class RandomFourierFeatures(nn.Module):
 
     def __init__(self, n_in: int, n_out: int, n_features: int = 100, lengthscale: float = 0.45):
         super().__init__()
-        if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
-            raise ValueError(f"n_features must be a positive int, got {n_features!r}")
-        if not (isinstance(lengthscale, (int, float)) and lengthscale > 0):
-            raise ValueError(f"lengthscale must be > 0, got {lengthscale!r}")
+        check_int("n_features", n_features, 1)
+        check_number("lengthscale", lengthscale, 0, strict=True)
         self.register_buffer("W", torch.randn(n_features, n_in) / lengthscale)
         self.register_buffer("b", 2 * math.pi * torch.rand(n_features))
         self.linear = nn.Linear(2 * n_features, n_out)
@@ -189,8 +188,7 @@ def rk4(f: Callable[[Tensor], Tensor], x0: Tensor, t: Tensor, substeps: int = 1)
     t = torch.as_tensor(t, dtype=x0.dtype)
     if t.ndim != 1 or t.numel() < 1 or not (t[1:] > t[:-1]).all():
         raise ValueError("t must be a 1-D strictly increasing tensor")
-    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
-        raise ValueError(f"substeps must be a positive int, got {substeps!r}")
+    check_int("substeps", substeps, 1)
     xs, x = [x0], x0
     for dt in (t[1:] - t[:-1]).tolist():
         h = dt / substeps
@@ -229,8 +227,7 @@ def finite_difference_velocities(
         raise ValueError(
             f"positions must be (K, T, d) and times (K, T), got {positions.shape}, {times.shape}"
         )
-    if isinstance(n, bool) or not isinstance(n, int) or n < 3:
-        raise ValueError(f"n must be an int >= 3, got {n!r}")
+    check_int("n", n, 3)
     if not smooth_sigma >= 0:
         raise ValueError(f"smooth_sigma must be >= 0, got {smooth_sigma!r}")
     xs, vs = [], []
@@ -300,8 +297,7 @@ def fit_ef(
         raise ValueError(
             f"x and x_dot must both be (N, {model.dim}), got {tuple(x.shape)}, {tuple(x_dot.shape)}"
         )
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
+    check_int("steps", steps, 0)
     if loss not in EF_LOSSES:
         raise ValueError(f"loss must be one of {EF_LOSSES}, got {loss!r}")
     n = x.shape[0]
@@ -309,12 +305,8 @@ def fit_ef(
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(seed)
     losses: list[float] = []
-    if keep_best_every is not None and (
-        isinstance(keep_best_every, bool)
-        or not isinstance(keep_best_every, int)
-        or keep_best_every < 1
-    ):
-        raise ValueError(f"keep_best_every must be None or an int >= 1, got {keep_best_every!r}")
+    if keep_best_every is not None:
+        check_int("keep_best_every", keep_best_every, 1, what="None or an int >= 1")
 
     def full_loss() -> float:
         with torch.no_grad():  # the field takes J_psi by autograd itself, without a graph

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import ConfigDict
+from ..checks import check_int, check_number
 from ..dynamics import StableDynamics
 from ..encoders import ConvEncoder
 from ..flows import CouplingFlow
@@ -135,13 +136,10 @@ class LiftModelConfig(ConfigDict):
             object.__setattr__(self, name, (lo, hi))
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden", "channels", "strides"):
             object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
-        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 2:
-            raise ValueError(f"samples must be an int >= 2, got {self.samples!r}")
+        object.__setattr__(self, "samples", check_int("samples", self.samples, 2))
         positive = ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms", "input_scale")
         for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+            check_number(name, getattr(self, name), 0, strict=True)
         # Fail here, not at the first solve.
         SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size)
 

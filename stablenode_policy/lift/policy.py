@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import load_checkpoint
+from ..checks import check_int
 from ..encoders import images_to_tensor
 from ..model import StableNODE
 from .model import LiftModelConfig, OutputNormalization, build_lift_model
@@ -77,9 +78,7 @@ class StableNODEPolicy:
         self.config, self.norm = config, norm
         if plan_steps is None:
             plan_steps = math.ceil(PLAN_HORIZON * norm.steps_per_time)
-        if isinstance(plan_steps, bool) or not isinstance(plan_steps, int) or plan_steps < 1:
-            raise ValueError(f"plan_steps must be a positive int, got {plan_steps!r}")
-        self.plan_steps = plan_steps
+        self.plan_steps = check_int("plan_steps", plan_steps, 1)
         if gripper == "learned" and config.gripper != "learned":
             raise ValueError("gripper='learned' needs a model trained with --gripper learned")
         self.tracker = WaypointTracker(gripper or config.gripper, tracker_config)

@@ -21,6 +21,8 @@ from typing import Literal
 
 import numpy as np
 
+from ..checks import check_int, check_number
+
 __all__ = [
     "POSITION_SCALE",
     "ROTATION_SCALE",
@@ -68,15 +70,10 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         for name in ("gain", "orientation_gain", "grasp_distance", "lift_height"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if not (isinstance(self.max_action, (int, float)) and 0 < self.max_action <= 1):
-            raise ValueError(f"max_action must be in (0, 1], got {self.max_action!r}")
+            check_number(name, getattr(self, name), 0, strict=True, finite=True)
+        check_number("max_action", self.max_action, 0, 1, strict=True)
         for name in ("lookahead", "close_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be a non-negative int, got {value!r}")
+            object.__setattr__(self, name, check_int(name, getattr(self, name), 0))
 
 
 def _saturate(v: np.ndarray, limit: float) -> np.ndarray:
