@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from .checkpoint import ConfigDict
-from .checks import check_int, check_number
+from .checks import check_int, check_number, check_widths
 from .dynamics import GRAD_V, StableDynamics
 from .flows import CouplingFlow, FlowInverse
 from .lyapunov import ConvexLyapunov
@@ -74,7 +74,7 @@ class LasaModelConfig(ConfigDict):
         object.__setattr__(self, "dim", check_int("dim", self.dim, 1))
         object.__setattr__(self, "flow_layers", check_int("flow_layers", self.flow_layers, 0))
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden"):
-            object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
+            object.__setattr__(self, name, check_widths(name, getattr(self, name)))
         for name in ("q", "alpha", "s"):
             check_number(name, getattr(self, name), 0, strict=True)
         check_number("eps", self.eps, 0)

@@ -150,3 +150,9 @@ def test_fixed_steps_hop_around_an_attractor_where_the_nominal_field_does_not_va
         ends[name] = x[:, -3:].norm(dim=-1)
     assert (ends["dopri5"] <= radius).all()
     assert (ends["euler"] > 3 * radius).all()
+
+
+@pytest.mark.parametrize("hidden", [(64.5,), (True, 64), (), "64", (0, 8)])
+def test_config_refuses_widths_that_are_not_positive_ints(hidden):
+    with pytest.raises(ValueError, match="icnn_hidden must be a non-empty sequence"):
+        LasaModelConfig(icnn_hidden=hidden)

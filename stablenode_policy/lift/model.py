@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import ConfigDict
-from ..checks import check_int, check_number
+from ..checks import check_int, check_number, check_widths
 from ..dynamics import StableDynamics
 from ..encoders import ConvEncoder
 from ..flows import CouplingFlow
@@ -135,7 +135,7 @@ class LiftModelConfig(ConfigDict):
                 raise ValueError(f"{name} must be a finite (low, high) with low < high")
             object.__setattr__(self, name, (lo, hi))
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden", "channels", "strides"):
-            object.__setattr__(self, name, tuple(int(w) for w in getattr(self, name)))
+            object.__setattr__(self, name, check_widths(name, getattr(self, name)))
         object.__setattr__(self, "samples", check_int("samples", self.samples, 2))
         positive = ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms", "input_scale")
         for name in positive:
