@@ -184,6 +184,7 @@ class RegionLyapunov(Lyapunov):
     def attractors(self, value: Tensor) -> None:
         self.base.attractors = value
         self._check_inside(self.base.attractors)
+        self._forget()
 
     @property
     def level(self) -> float:

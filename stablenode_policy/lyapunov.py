@@ -153,6 +153,11 @@ class Lyapunov(nn.Module):
             for m in parts:
                 m._cache = None
 
+    def _forget(self) -> None:
+        """Drop this function's memo (its attractors changed); its parts drop their own."""
+        if self._cache is not None:
+            self._cache.clear()
+
     def _memo(self, name: str, like: Tensor, compute: Callable[[], T]) -> T:
         # Keyed by grad mode too: a term computed without a graph must not serve a solve that
         # backpropagates through it.
@@ -244,8 +249,7 @@ class ConvexLyapunov(Lyapunov):
         # that carries a graph (psi^{-1}(z*) during training) is used as is until replaced.
         self.center = value.detach().clone()
         self._live_center = value if value.requires_grad else None
-        if self._cache is not None:
-            self._cache.clear()
+        self._forget()
 
     def _center(self) -> Tensor:
         live = self.__dict__.get("_live_center")
@@ -345,6 +349,7 @@ class SigmoidBlendLyapunov(Lyapunov):
     def attractors(self, value: Tensor) -> None:
         value = self._check_attractors(value, 2)
         self.v1.attractors, self.v2.attractors = value[:1], value[1:]
+        self._forget()
 
     def weight(self, x: Tensor) -> Tensor:
         r""":math:`\sigma_\gamma(x)` with shape ``(B,)``: 1 towards ``v1``'s attractor."""
@@ -405,6 +410,7 @@ class ProductLyapunov(Lyapunov):
         value = self._check_attractors(value, len(self.vs))
         for i, v in enumerate(self.vs):
             v.attractors = value[i : i + 1]
+        self._forget()  # the scales D_i and the stacked anchors depend on them
 
     def scales(self) -> Tensor:
         r""":math:`D_i` with shape ``(K,)``."""

@@ -227,3 +227,20 @@ def test_a_solve_without_autograd_uses_the_same_field():
     for a, b in zip(fast, slow, strict=True):
         torch.testing.assert_close(a, b.detach(), rtol=1e-9, atol=1e-12)
     assert (fast.L > 0).any() and (fast.L <= 0).any()  # both branches of u exercised
+
+
+@pytest.mark.parametrize("name", ["product", "product_raw"])
+def test_attractors_moved_inside_cached_take_effect_at_once(name):
+    # A solve memoizes the terms that depend only on weights and attractors; moving the
+    # attractors inside cached() must drop them (the product's scales and stacked anchors).
+    V = _candidates()[name].double()
+    moved = V.attractors.double() + 0.05
+    x = torch.randn(16, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    with V.cached():
+        V(x), V.value_and_grad(x)  # fill the memo at the old attractors
+        V.attractors = moved
+        inside = V(x), *V.value_and_grad(x), V(moved)
+    expected = V(x), *V.value_and_grad(x), V(moved)
+    for a, b in zip(inside, expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-15)
+    assert inside[-1].abs().max() < 1e-12
