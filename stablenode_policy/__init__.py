@@ -31,14 +31,13 @@ from .losses import (  # noqa: E402
     trajectory_loss,
 )
 from .lyapunov import (  # noqa: E402
-    ICNN,
     ConvexLyapunov,
     Lyapunov,
     ProductLyapunov,
     SigmoidBlendLyapunov,
 )
 from .model import SolverConfig, StableNODE  # noqa: E402
-from .nets import MLP  # noqa: E402
+from .nets import ICNN, MLP  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -25,11 +25,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .checks import check_int, check_number, check_widths
+from .checks import check_int, check_number
+from .nets import ICNN
 
 T = TypeVar("T")
 
-__all__ = ["ICNN", "Lyapunov", "ConvexLyapunov", "SigmoidBlendLyapunov", "ProductLyapunov"]
+__all__ = ["Lyapunov", "ConvexLyapunov", "SigmoidBlendLyapunov", "ProductLyapunov"]
 
 
 def _check_input(x: Tensor, dim: int, who: str) -> None:
@@ -37,83 +38,6 @@ def _check_input(x: Tensor, dim: int, who: str) -> None:
         raise TypeError(f"{who} expects a torch.Tensor x, got {type(x).__name__}")
     if x.ndim != 2 or x.shape[1] != dim:
         raise ValueError(f"{who} expects x with shape (B, {dim}), got {tuple(x.shape)}")
-
-
-class ICNN(nn.Module):
-    r"""Input-convex neural network :math:`g: \mathbb{R}^d \to \mathbb{R}` (Amos et al. 2017).
-
-    .. math::
-        h_1 = \sigma(W_0 x + b_0), \quad
-        h_{k+1} = \sigma(U_k h_k + W_k x + b_k), \quad
-        g(x) = U_K h_K + W_K x + b_K
-
-    with :math:`U_k \ge 0` elementwise and :math:`\sigma` = softplus (convex, non-decreasing and
-    smooth, so :math:`\nabla g` is smooth too). Non-negativity is a reparameterization,
-    :math:`U_k = \mathrm{softplus}(\tilde U_k)`, so every parameter value is a convex network.
-
-    Arguments:
-        dim: input dimension :math:`d`.
-        hidden: widths of the hidden layers.
-        affine_output: include the output skip :math:`W_K x + b_K`. An affine term cancels in
-            a first-order anchored :class:`ConvexLyapunov`, which therefore leaves it out.
-    """
-
-    def __init__(
-        self, dim: int, hidden: Sequence[int] = (64, 64), affine_output: bool = True
-    ) -> None:
-        super().__init__()
-        self.dim = check_int("dim", dim, 1, type_error=True)
-        self.hidden = check_widths("hidden", hidden)
-        widths = (*self.hidden, 1)
-        # W_k: unconstrained skip connections from the input to every hidden layer.
-        self.W = nn.ModuleList(nn.Linear(self.dim, w) for w in self.hidden)
-        self.W_out = nn.Linear(self.dim, 1) if affine_output else None
-        # U_k: raw hidden-to-hidden weights; softplus keeps them non-negative.
-        self.U_raw = nn.ParameterList(
-            nn.Parameter(self._init_raw(w_out, w_in))
-            for w_in, w_out in zip(widths[:-1], widths[1:], strict=True)
-        )
-
-    @staticmethod
-    def _init_raw(w_out: int, w_in: int) -> Tensor:
-        # softplus(raw) ~ U(0, 2/w_in): non-negative with mean 1/w_in, so activations keep their
-        # scale through the depth at initialization.
-        u = torch.rand(w_out, w_in) * (2.0 / w_in) + 1e-6
-        return torch.log(torch.expm1(u))
-
-    def forward(self, x: Tensor) -> Tensor:
-        r"""Evaluate :math:`g(x)`; ``x`` with shape ``(B, d)``, returns shape ``(B,)``."""
-        # Index instead of slicing: slicing a ModuleList builds a new container on every call.
-        W, U_raw = self.W, self.U_raw
-        h = F.softplus(W[0](x))
-        for k in range(1, len(W)):
-            h = F.softplus(F.linear(h, F.softplus(U_raw[k - 1])) + W[k](x))
-        out = F.linear(h, F.softplus(U_raw[len(W) - 1]))
-        if self.W_out is not None:
-            out = out + self.W_out(x)
-        return out.squeeze(-1)
-
-    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        r""":math:`g(x)` ``(B,)`` and :math:`\nabla g(x)` ``(B, d)`` by one hand-written
-        backward pass (the chain rule through the layers; softplus' = sigmoid), a few matrix
-        products instead of autograd's graph: what planning calls at every solver step."""
-        W, U_raw = self.W, self.U_raw
-        U = [F.softplus(u) for u in U_raw]
-        pre = [W[0](x)]
-        h = F.softplus(pre[0])
-        for k in range(1, len(W)):
-            pre.append(F.linear(h, U[k - 1]) + W[k](x))
-            h = F.softplus(pre[-1])
-        out = F.linear(h, U[-1]).squeeze(-1)
-        delta = U[-1] * torch.sigmoid(pre[-1])  # d out / d pre_K, (B, w_K)
-        grad = delta @ W[-1].weight
-        for k in range(len(W) - 1, 0, -1):
-            delta = (delta @ U[k - 1]) * torch.sigmoid(pre[k - 1])
-            grad = grad + delta @ W[k - 1].weight
-        if self.W_out is not None:
-            out = out + self.W_out(x).squeeze(-1)
-            grad = grad + self.W_out.weight
-        return out, grad
 
 
 class Lyapunov(nn.Module):

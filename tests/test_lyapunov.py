@@ -2,11 +2,11 @@ import pytest
 import torch
 
 from stablenode_policy.lyapunov import (
-    ICNN,
     ConvexLyapunov,
     ProductLyapunov,
     SigmoidBlendLyapunov,
 )
+from stablenode_policy.nets import ICNN
 
 pytestmark = pytest.mark.usefixtures("float64")
 
