@@ -11,9 +11,13 @@ import os
 
 def _default_headless_gl() -> None:
     # MuJoCo reads MUJOCO_GL when it first renders; choose a headless backend before any
-    # simulator import: EGL where an NVIDIA GPU is present, OSMesa (predictable on CPU) otherwise.
+    # simulator import: EGL where an NVIDIA GPU is present or libOSMesa is missing, OSMesa
+    # (predictable on CPU) otherwise.
     if "MUJOCO_GL" not in os.environ:
-        os.environ["MUJOCO_GL"] = "egl" if os.path.exists("/dev/nvidiactl") else "osmesa"
+        import ctypes.util
+
+        egl = os.path.exists("/dev/nvidiactl") or ctypes.util.find_library("OSMesa") is None
+        os.environ["MUJOCO_GL"] = "egl" if egl else "osmesa"
     if "PYOPENGL_PLATFORM" not in os.environ:
         os.environ["PYOPENGL_PLATFORM"] = os.environ["MUJOCO_GL"]
 

@@ -6,6 +6,7 @@ Importing stablenode_policy (any submodule) selects headless OSMesa rendering fi
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import warnings
@@ -451,3 +452,26 @@ def test_learned_tracker_waits_for_the_hand_at_the_plans_closing_point_then_lift
     assert first_closed > 6
     assert np.linalg.norm(hand[first_closed] - waypoints[6]) < tracker.config.grasp_distance
     assert np.linalg.norm(hand[first_closed - 1] - waypoints[6]) >= tracker.config.grasp_distance
+
+
+@pytest.mark.sim
+def test_without_libosmesa_the_package_picks_egl_and_lift_still_renders():
+    # A machine without libOSMesa: rendering must not fail inside PyOpenGL; the package picks
+    # EGL (Mesa's, on a CPU machine) and the env's first frame renders.
+    code = (
+        "import ctypes.util, os\n"
+        "ctypes.util.find_library = lambda name: None\n"
+        "import stablenode_policy\n"
+        "from stablenode_policy.envs import LiftEnv\n"
+        "env = LiftEnv()\n"
+        "obs, _ = env.reset(seed=0)\n"
+        "img = obs['agentview_image']\n"
+        "print(os.environ['MUJOCO_GL'], img.shape, img.dtype, int(img.std() > 5))\n"
+        "env.close()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "egl (84, 84, 3) uint8 1", out.stdout
