@@ -29,12 +29,12 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
-    from stablenode_policy.eval.evaluate import _Learned, run_trial
     from stablenode_policy.eval.train_lift import dataset_rectangle
+    from stablenode_policy.eval.trials import LearnedPolicy, run_trial
 
     torch.set_num_threads(1)
-    policy = _Learned(checkpoint, None)
-    compiled = _Learned(checkpoint, None, compile=True).policy
+    policy = LearnedPolicy(checkpoint, None)
+    compiled = LearnedPolicy(checkpoint, None, compile=True).policy
     rect = dataset_rectangle(load_checkpoint(checkpoint, kind="lift").get("env_args", {}))
     env = LiftEnv(LiftConfig(**rect))
     obs, _ = env.reset(seed=0)

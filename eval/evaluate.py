@@ -19,25 +19,31 @@ the worker rebuilds its env; a worker that dies is replaced and its trial record
 ``OUT/summary.md`` and ``OUT/summary.json`` compare the policies (success rate with a 95%
 Wilson interval, steps to success); ``OUT/success_map.png`` shows outcomes over the cube
 rectangle and ``OUT/paths.png`` planned against executed end-effector paths.
+
+The worker side (the policies, one trial, the worker processes and the Ray actors' class) is in
+:mod:`stablenode_policy.eval.trials`, the reports in :mod:`stablenode_policy.eval.lift_report`
+(imported when the command line runs, since it reads the records through :func:`load_records`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing as mp
 import os
 import queue
-import time
-import traceback
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from stablenode_policy.checks import check_int
+from stablenode_policy.eval.trials import (
+    FAULTS,
+    LearnedPolicy,
+    TrialRunner,
+    failed_record,
+    pool_worker,
+)
 
 __all__ = [
     "POLICIES",
@@ -45,220 +51,10 @@ __all__ = [
     "evaluate",
     "load_records",
     "run",
-    "summarize",
-    "wilson_interval",
 ]
 
 POLICIES = ("checkpoint", "blind", "expert")
 BACKENDS = ("processes", "ray")
-#: Trials whose planned and executed paths are stored in their records (for the figure).
-PATH_TRIALS = 4
-# Test hook: "raise:3,kill:5" makes trial 3 raise and the worker running trial 5 exit.
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-# ---------------------------------------------------------------- policies (worker side)
-
-
-class _Scripted:
-    """The scripted grasp, told the true cube position (expert) or the centre (blind)."""
-
-    def __init__(self, blind: bool, centre: Sequence[float]) -> None:
-        from stablenode_policy.datasets.scripted import ScriptedLiftExpert
-
-        self.expert = ScriptedLiftExpert()
-        self.blind, self.centre = blind, np.asarray(centre, dtype=np.float64)
-        self.last_plan: np.ndarray | None = None
-
-    def reset(self, obs: dict[str, np.ndarray]) -> None:
-        self.expert.reset(self.centre if self.blind else obs["cube_pos"])
-        self.last_plan = None
-
-    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        if self.blind:  # never let it see the cube
-            obs = {k: v for k, v in obs.items() if k != "cube_pos"}
-        action = self.expert(obs)
-        if self.last_plan is None:
-            self.last_plan = self.expert.plan[0].copy()
-        return action
-
-
-class _Learned:
-    def __init__(self, checkpoint: str, gripper: str | None, compile: bool = False) -> None:
-        from stablenode_policy.lift.policy import StableNODEPolicy
-
-        self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper, compile=compile)
-
-    @property
-    def last_plan(self) -> np.ndarray | None:
-        plan = self.policy.last_plan
-        return None if plan is None else plan[:, :3]
-
-    def reset(self, obs: dict[str, np.ndarray]) -> None:
-        self.policy.reset()
-
-    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        return self.policy(obs)
-
-
-def _make_policy(spec: dict[str, Any]) -> Any:
-    if spec["policy"] == "checkpoint":
-        return _Learned(spec["checkpoint"], spec["gripper"], spec.get("compile", False))
-    return _Scripted(spec["policy"] == "blind", spec["centre"])
-
-
-def _make_env(spec: dict[str, Any]) -> Any:
-    from stablenode_policy.envs.lift import LiftEnv
-
-    return LiftEnv(**spec["lift_config"])
-
-
-def _cube_yaw(env: Any) -> float:
-    sim_env = env.sim_env
-    w, x, y, z = sim_env.sim.data.body_xquat[sim_env.cube_body_id]
-    return float(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def run_trial(
-    env: Any, policy: Any, trial: int, seed: int, keep_path: bool, video: Path | None = None
-) -> dict[str, Any]:
-    """One episode; its record. With ``video``, every step is also rendered into that mp4."""
-    t0 = time.perf_counter()
-    obs, _ = env.reset(seed=seed)
-    frames = [] if video is None else [_video_frame(env)]
-    record: dict[str, Any] = {
-        "trial": trial,
-        "seed": seed,
-        "cube": [round(float(v), 6) for v in obs["cube_pos"]],
-        "cube_yaw": round(_cube_yaw(env), 6),
-        "success": False,
-        "steps": 0,
-    }
-    policy.reset(obs)
-    path = [obs["robot0_eef_pos"].copy()]
-    success, steps = False, 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(policy(obs))
-        steps += 1
-        path.append(obs["robot0_eef_pos"].copy())
-        if video is not None:
-            frames.append(_video_frame(env))
-        if terminated or truncated:
-            success = bool(info["is_success"])
-            break
-    record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
-    if keep_path:
-        record["executed"] = np.round(np.array(path), 5).tolist()
-        plan = policy.last_plan
-        record["planned"] = None if plan is None else np.round(plan, 5).tolist()
-    if video is not None:
-        _write_video(video, frames, env.config.control_freq)
-        record["video"] = video.name
-    record["error"] = None
-    return record
-
-
-VIDEO_SIZE = 256
-
-
-def _video_frame(env: Any) -> Any:
-    from stablenode_policy.envs.lift import render_frame
-
-    return render_frame(env.sim_env, env.config.camera, VIDEO_SIZE)
-
-
-def _write_video(path: Path, frames: list[Any], fps: float) -> None:
-    import cv2
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(
-        str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (VIDEO_SIZE, VIDEO_SIZE)
-    )
-    for frame in frames:
-        writer.write(frame[..., ::-1])  # RGB -> BGR
-    writer.release()
-
-
-class TrialRunner:
-    """Runs trials one after another in one simulator and one policy, built on first use.
-
-    Both backends use it, the local worker processes and the Ray actors, so a trial gives
-    the same record wherever it runs. A trial that raises is recorded as failed with its
-    message, and the env is rebuilt for the next one.
-    """
-
-    def __init__(self, spec: dict[str, Any]) -> None:
-        import torch
-
-        torch.set_num_threads(1)
-        self.spec = spec
-        self.faults = {int(k): v for k, v in spec.get("faults", {}).items()}
-        self.env: Any = None
-        self.policy: Any = None
-
-    def run(self, trial: int, seed: int) -> dict[str, Any]:
-        spec = self.spec
-        try:
-            if self.env is None:
-                self.env = _make_env(spec)
-            if self.policy is None:
-                self.policy = _make_policy(spec)
-            if self.faults.get(trial) == "kill":
-                os._exit(17)
-            if self.faults.get(trial) == "raise":
-                raise RuntimeError(f"injected fault in trial {trial}")
-            video = None
-            if trial < spec["video"]:
-                video = Path(spec["out"]) / "videos" / f"trial_{trial:04d}.mp4"
-            return run_trial(self.env, self.policy, trial, seed, trial < PATH_TRIALS, video)
-        except Exception as e:  # recorded, and the run goes on with a fresh env
-            record = _failed(trial, seed, f"{type(e).__name__}: {e}")
-            record["traceback"] = traceback.format_exc(limit=5)
-            self.close()
-            return record
-
-    def run_batch(self, batch: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
-        """Records of ``(trial, seed)`` pairs, in order (one Ray task)."""
-        return [self.run(trial, seed) for trial, seed in batch]
-
-    def close(self) -> None:
-        if self.env is not None:
-            try:
-                self.env.close()
-            except Exception:
-                pass
-        self.env = None
-
-
-def _worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> None:
-    runner = TrialRunner(spec)
-    parent = os.getppid()
-    while True:
-        try:
-            task = tasks.get(timeout=1.0)
-        except queue.Empty:
-            if os.getppid() != parent:  # the run was killed: do not linger as an orphan
-                break
-            continue
-        if task is None:
-            break
-        trial, seed = task
-        results.put(("start", worker_id, trial))
-        results.put(("done", worker_id, runner.run(trial, seed)))
-    runner.close()
-
-
-def _failed(trial: int, seed: int, error: str) -> dict[str, Any]:
-    return {"trial": trial, "seed": seed, "success": False, "steps": 0, "error": error}
 
 
 # ---------------------------------------------------------------- the run (main side)
@@ -380,7 +176,7 @@ def evaluate(
     folder.mkdir(parents=True, exist_ok=True)
     settings_path = folder / "run.json"
     faults = dict(faults or {})
-    if any(kind not in ("raise", "kill") for kind in faults.values()):
+    if any(kind not in FAULTS for kind in faults.values()):
         raise ValueError(f"faults must map trials to 'raise' or 'kill', got {faults!r}")
     run_spec = {**spec, "video": video, "out": str(folder), "faults": faults}
     run_spec["compile"] = compile  # how fast it plans, not what: resumes may differ in it
@@ -391,7 +187,7 @@ def evaluate(
     else:
         settings_path.write_text(json.dumps(spec, indent=1) + "\n")
     if policy == "checkpoint":  # fail here, not in every worker
-        _Learned(spec["checkpoint"], gripper)
+        LearnedPolicy(spec["checkpoint"], gripper)
 
     log_path = folder / "trials.jsonl"
     done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
@@ -435,7 +231,7 @@ def _run_pool(spec: dict[str, Any], pending: list[int], seed: int, n: int, write
     def start() -> None:
         nonlocal next_id
         tasks = ctx.Queue()
-        proc = ctx.Process(target=_worker, args=(spec, tasks, results, next_id), daemon=True)
+        proc = ctx.Process(target=pool_worker, args=(spec, tasks, results, next_id), daemon=True)
         proc.start()
         workers[next_id], running[next_id] = (proc, tasks), None
         feed(next_id)
@@ -464,7 +260,9 @@ def _run_pool(spec: dict[str, Any], pending: list[int], seed: int, n: int, write
                     trial = running.pop(wid, None)
                     del workers[wid]
                     if trial is not None:
-                        write(_failed(trial, seed + trial, f"worker exited ({proc.exitcode})"))
+                        write(
+                            failed_record(trial, seed + trial, f"worker exited ({proc.exitcode})")
+                        )
                     if todo:
                         start()
                 continue
@@ -517,102 +315,13 @@ def _run_ray(
                 idle.append(actor_class.remote(spec))
                 if len(batch) == 1:
                     trial, trial_seed = batch[0]
-                    write(_failed(trial, trial_seed, f"worker exited ({type(e).__name__})"))
+                    write(failed_record(trial, trial_seed, f"worker exited ({type(e).__name__})"))
                 else:
                     todo.extend([pair] for pair in reversed(batch))
                 continue
             for record in records:
                 write(record)
             idle.append(actor)
-
-
-# ---------------------------------------------------------------- reports
-
-
-def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str, Any]:
-    """Writes ``summary.json``, ``summary.md`` and the figures; returns the summary."""
-    out = Path(out)
-    rows = {}
-    for policy in policies:
-        records = [r for r in load_records(out / policy / "trials.jsonl") if r["trial"] < trials]
-        n = len(records)
-        k = sum(bool(r["success"]) for r in records)
-        lo, hi = wilson_interval(k, n)
-        steps = [r["steps"] for r in records if r["success"]]
-        seconds = [r["seconds"] for r in records if "seconds" in r]
-        rows[policy] = {
-            "trials": n,
-            "successes": k,
-            "success_rate": k / n if n else float("nan"),
-            "wilson95": [lo, hi],
-            "median_steps_to_success": float(np.median(steps)) if steps else None,
-            "mean_seconds_per_trial": float(np.mean(seconds)) if seconds else None,
-            "errors": sum(r.get("error") is not None for r in records),
-        }
-    (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
-    lines = [
-        "| policy | trials | success | 95% Wilson | median steps to success | errors |",
-        "|---|---|---|---|---|---|",
-    ]
-    for policy, row in rows.items():
-        steps = row["median_steps_to_success"]
-        lines.append(
-            f"| {policy} | {row['trials']} | {row['success_rate']:.2%} | "
-            f"{row['wilson95'][0]:.2%} - {row['wilson95'][1]:.2%} | "
-            f"{'-' if steps is None else f'{steps:.0f}'} | {row['errors']} |"
-        )
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
-    _figures(out, policies, trials)
-    return rows
-
-
-def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(policies), figsize=(4 * len(policies), 3.6), squeeze=False)
-    for ax, policy in zip(axes[0], policies, strict=True):
-        records = [r for r in load_records(out / policy / "trials.jsonl") if r["trial"] < trials]
-        cubes = np.array([r["cube"][:2] if "cube" in r else [np.nan] * 2 for r in records])
-        ok = np.array([bool(r["success"]) for r in records])
-        if len(records):
-            ax.scatter(*cubes[ok].T * 100, s=6, c="tab:green", label="lifted")
-            ax.scatter(*cubes[~ok].T * 100, s=10, c="tab:red", marker="x", label="failed")
-        ax.set_title(f"{policy}: {ok.mean() if len(ok) else float('nan'):.1%} of {len(ok)}")
-        ax.set_xlabel("cube x (cm)")
-        ax.set_ylabel("cube y (cm)")
-        ax.set_aspect("equal")
-        ax.legend(loc="upper right", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "success_map.png", dpi=120)
-    plt.close(fig)
-
-    shown = ["checkpoint"] if "checkpoint" in policies else list(policies)
-    with_paths = [
-        (policy, r)
-        for policy in shown
-        for r in load_records(out / policy / "trials.jsonl")
-        if r.get("executed") and r.get("planned")
-    ]
-    if not with_paths:
-        return
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
-    for i, (policy, r) in enumerate(with_paths[: 2 * PATH_TRIALS]):
-        color = f"C{i % 10}"
-        planned, executed = np.array(r["planned"]), np.array(r["executed"])
-        for ax, (a, b) in zip(axes, ((0, 2), (0, 1)), strict=True):
-            ax.plot(planned[:, a], planned[:, b], "--", color=color, lw=1)
-            ax.plot(executed[:, a], executed[:, b], "-", color=color, lw=1.2)
-            ax.plot(*np.array(r["cube"])[[a, b]], "s", color=color, ms=5)
-        axes[0].plot([], [], "-", color=color, label=f"{policy} trial {r['trial']}")
-    axes[0].set(xlabel="x (m)", ylabel="z (m)", title="side view: planned -- / executed -")
-    axes[1].set(xlabel="x (m)", ylabel="y (m)", title="top view")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "paths.png", dpi=120)
-    plt.close(fig)
 
 
 # ---------------------------------------------------------------- command line
@@ -666,6 +375,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.eval.lift_report import summarize
 
     names = args.policy or ("checkpoint,blind,expert" if args.checkpoint else "blind,expert")
     policies = [name.strip() for name in names.split(",") if name.strip()]

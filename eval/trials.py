@@ -1,0 +1,237 @@
+"""The worker side of ``stablenode evaluate``: one trial in one simulator, with one policy.
+
+Holds the policies a trial runs (:class:`ScriptedPolicy`, the expert and the blind grasp;
+:class:`LearnedPolicy`, a checkpoint), :func:`run_trial` (one episode and its record, with an
+optional mp4), :class:`TrialRunner` (trials one after another, a failure recorded and the env
+rebuilt; the Ray actors' class), :func:`pool_worker` (one worker process of the processes
+backend) and the injected faults (:data:`FAULTS`) that tests use. Imports only numpy at module
+level; torch, the env, the policy and OpenCV are imported where they are first needed, in the
+worker. :mod:`stablenode_policy.eval.evaluate` runs these; nothing here imports it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import time
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FAULTS",
+    "PATH_TRIALS",
+    "LearnedPolicy",
+    "ScriptedPolicy",
+    "TrialRunner",
+    "failed_record",
+    "pool_worker",
+    "run_trial",
+]
+
+#: Trials whose planned and executed paths are stored in their records (for the figure).
+PATH_TRIALS = 4
+#: Faults a trial can be given on purpose (``evaluate(..., faults={trial: kind})``, for tests):
+#: ``"raise"`` makes the trial raise, ``"kill"`` makes the worker running it exit (status 17).
+FAULTS = ("raise", "kill")
+
+
+class ScriptedPolicy:
+    """The scripted grasp, told the true cube position (expert) or the centre (blind)."""
+
+    def __init__(self, blind: bool, centre: Sequence[float]) -> None:
+        from stablenode_policy.datasets.scripted import ScriptedLiftExpert
+
+        self.expert = ScriptedLiftExpert()
+        self.blind, self.centre = blind, np.asarray(centre, dtype=np.float64)
+        self.last_plan: np.ndarray | None = None
+
+    def reset(self, obs: dict[str, np.ndarray]) -> None:
+        self.expert.reset(self.centre if self.blind else obs["cube_pos"])
+        self.last_plan = None
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.blind:  # never let it see the cube
+            obs = {k: v for k, v in obs.items() if k != "cube_pos"}
+        action = self.expert(obs)
+        if self.last_plan is None:
+            self.last_plan = self.expert.plan[0].copy()
+        return action
+
+
+class LearnedPolicy:
+    """A trained :class:`~stablenode_policy.lift.policy.StableNODEPolicy`, as a trial runs it."""
+
+    def __init__(self, checkpoint: str, gripper: str | None, compile: bool = False) -> None:
+        from stablenode_policy.lift.policy import StableNODEPolicy
+
+        self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper, compile=compile)
+
+    @property
+    def last_plan(self) -> np.ndarray | None:
+        plan = self.policy.last_plan
+        return None if plan is None else plan[:, :3]
+
+    def reset(self, obs: dict[str, np.ndarray]) -> None:
+        self.policy.reset()
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return self.policy(obs)
+
+
+def _make_policy(spec: dict[str, Any]) -> Any:
+    if spec["policy"] == "checkpoint":
+        return LearnedPolicy(spec["checkpoint"], spec["gripper"], spec.get("compile", False))
+    return ScriptedPolicy(spec["policy"] == "blind", spec["centre"])
+
+
+def _make_env(spec: dict[str, Any]) -> Any:
+    from stablenode_policy.envs.lift import LiftEnv
+
+    return LiftEnv(**spec["lift_config"])
+
+
+def _cube_yaw(env: Any) -> float:
+    sim_env = env.sim_env
+    w, x, y, z = sim_env.sim.data.body_xquat[sim_env.cube_body_id]
+    return float(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def run_trial(
+    env: Any, policy: Any, trial: int, seed: int, keep_path: bool, video: Path | None = None
+) -> dict[str, Any]:
+    """One episode; its record. With ``video``, every step is also rendered into that mp4."""
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    frames = [] if video is None else [_video_frame(env)]
+    record: dict[str, Any] = {
+        "trial": trial,
+        "seed": seed,
+        "cube": [round(float(v), 6) for v in obs["cube_pos"]],
+        "cube_yaw": round(_cube_yaw(env), 6),
+        "success": False,
+        "steps": 0,
+    }
+    policy.reset(obs)
+    path = [obs["robot0_eef_pos"].copy()]
+    success, steps = False, 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        steps += 1
+        path.append(obs["robot0_eef_pos"].copy())
+        if video is not None:
+            frames.append(_video_frame(env))
+        if terminated or truncated:
+            success = bool(info["is_success"])
+            break
+    record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
+    if keep_path:
+        record["executed"] = np.round(np.array(path), 5).tolist()
+        plan = policy.last_plan
+        record["planned"] = None if plan is None else np.round(plan, 5).tolist()
+    if video is not None:
+        _write_video(video, frames, env.config.control_freq)
+        record["video"] = video.name
+    record["error"] = None
+    return record
+
+
+VIDEO_SIZE = 256
+
+
+def _video_frame(env: Any) -> Any:
+    from stablenode_policy.envs.lift import render_frame
+
+    return render_frame(env.sim_env, env.config.camera, VIDEO_SIZE)
+
+
+def _write_video(path: Path, frames: list[Any], fps: float) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(
+        str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (VIDEO_SIZE, VIDEO_SIZE)
+    )
+    for frame in frames:
+        writer.write(frame[..., ::-1])  # RGB -> BGR
+    writer.release()
+
+
+class TrialRunner:
+    """Runs trials one after another in one simulator and one policy, built on first use.
+
+    Both backends use it, the local worker processes and the Ray actors, so a trial gives
+    the same record wherever it runs. A trial that raises is recorded as failed with its
+    message, and the env is rebuilt for the next one.
+    """
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        self.spec = spec
+        self.faults = {int(k): v for k, v in spec.get("faults", {}).items()}
+        self.env: Any = None
+        self.policy: Any = None
+
+    def run(self, trial: int, seed: int) -> dict[str, Any]:
+        spec = self.spec
+        try:
+            if self.env is None:
+                self.env = _make_env(spec)
+            if self.policy is None:
+                self.policy = _make_policy(spec)
+            if self.faults.get(trial) == "kill":  # see FAULTS
+                os._exit(17)
+            if self.faults.get(trial) == "raise":
+                raise RuntimeError(f"injected fault in trial {trial}")
+            video = None
+            if trial < spec["video"]:
+                video = Path(spec["out"]) / "videos" / f"trial_{trial:04d}.mp4"
+            return run_trial(self.env, self.policy, trial, seed, trial < PATH_TRIALS, video)
+        except Exception as e:  # recorded, and the run goes on with a fresh env
+            record = failed_record(trial, seed, f"{type(e).__name__}: {e}")
+            record["traceback"] = traceback.format_exc(limit=5)
+            self.close()
+            return record
+
+    def run_batch(self, batch: Sequence[tuple[int, int]]) -> list[dict[str, Any]]:
+        """Records of ``(trial, seed)`` pairs, in order (one Ray task)."""
+        return [self.run(trial, seed) for trial, seed in batch]
+
+    def close(self) -> None:
+        if self.env is not None:
+            try:
+                self.env.close()
+            except Exception:
+                pass
+        self.env = None
+
+
+def pool_worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> None:
+    """One worker process of the processes backend (spawned, so module level): runs the
+    ``(trial, seed)`` tasks it gets until ``None``, reporting ``("start" | "done", ...)``."""
+    runner = TrialRunner(spec)
+    parent = os.getppid()
+    while True:
+        try:
+            task = tasks.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:  # the run was killed: do not linger as an orphan
+                break
+            continue
+        if task is None:
+            break
+        trial, seed = task
+        results.put(("start", worker_id, trial))
+        results.put(("done", worker_id, runner.run(trial, seed)))
+    runner.close()
+
+
+def failed_record(trial: int, seed: int, error: str) -> dict[str, Any]:
+    """The record of a trial that failed with ``error`` before it could give its own."""
+    return {"trial": trial, "seed": seed, "success": False, "steps": 0, "error": error}
