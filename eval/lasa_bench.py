@@ -280,8 +280,8 @@ def write_tables(
 ) -> Path:
     """After a run: ``verify`` the StableNODE checkpoints not verified yet, then rewrite
     ``OUT``'s tables and figures from its records (``summary.md``, ``per_shape.md``,
-    ``common.md``, ``certificates.md`` and the box plots; with samplings, each one's summary
-    and ``sampling.md``). Returns the summary's path."""
+    ``common.md``, ``variants.md``, ``certificates.md`` and the box plots; with samplings,
+    each one's summary and ``sampling.md``). Returns the summary's path."""
     out = Path(out)
     if samplings != [None]:
         for sampling in samplings:
@@ -292,6 +292,7 @@ def write_tables(
         common_summary,
         per_shape_table,
         plot_seed_boxplots,
+        variants_summary,
     )
 
     if verify:
@@ -299,6 +300,9 @@ def write_tables(
     md, _ = summarize(out)
     (out / "per_shape.md").write_text(per_shape_table(out))
     (out / "common.md").write_text(common_summary(out))
+    variants = variants_summary(out)
+    if variants:
+        (out / "variants.md").write_text(variants)
     plot_seed_boxplots(out, out / "boxplots_seeds.png")
     if any(r["method"] == "stablenode" for r in load_records(out)):
         (out / "certificates.md").write_text(certificate_table(out))

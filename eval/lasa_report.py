@@ -19,6 +19,7 @@ from stablenode_policy.eval.lasa_train import METHODS
 
 __all__ = [
     "common_summary",
+    "variants_summary",
     "per_shape_table",
     "plot_seed_boxplots",
     "plot_shapes",
@@ -40,7 +41,7 @@ def per_shape_table(out: str | Path) -> str:
     demos, averaged over the seeds done (in brackets when fewer than the most seeds of any
     method); the best of each row in bold."""
     table = _by_method_shape(out)
-    methods = [m for m in RECORD_METHODS if m in table]
+    methods = [m for m in METHODS if m in table]
     shapes = sorted({s for m in methods for s in table[m]})
     most = max((len(rs) for m in methods for rs in table[m].values()), default=0)
     head = " | ".join(f"{m} DTWD" for m in methods) + " | " + " | ".join(f"{m} FD" for m in methods)
@@ -65,14 +66,15 @@ def per_shape_table(out: str | Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def common_summary(out: str | Path) -> str:
-    """Markdown: the pooled comparison restricted to the (shape, seed) pairs that every method
+def common_summary(out: str | Path, methods: Sequence[str] = METHODS) -> str:
+    """Markdown: the pooled comparison of ``methods`` (default: the benchmark's three, with
+    StableNODE's default recipe) restricted to the (shape, seed) pairs that every one of them
     has a record of, so that a run still in progress compares like with like. Per method: the
     pairs, the pooled median and std of DTWD and FD over their demos, the mean over seeds of
     each seed's pooled median (with the std over seeds), and the training seconds (median and
     max)."""
     table = _by_method_shape(out)
-    methods = [m for m in RECORD_METHODS if m in table]
+    methods = [m for m in methods if m in table]
     keys = [{(r["shape"], r["seed"]) for rs in table[m].values() for r in rs} for m in methods]
     common = set.intersection(*keys) if keys else set()
     shapes = sorted({s for s, _ in common})
@@ -108,6 +110,15 @@ def common_summary(out: str | Path) -> str:
             f"{np.median(secs):.1f} | {secs.max():.1f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def variants_summary(out: str | Path) -> str:
+    """Markdown: every StableNODE variant with records in ``out`` (``stablenode-paper``, the
+    ablations) against the default recipe on the pairs both have (:func:`common_summary` of
+    the two); empty if there is none."""
+    variants = [m for m in _by_method_shape(out) if m.startswith("stablenode-")]
+    blocks = [common_summary(out, ("stablenode", m)) for m in RECORD_METHODS if m in variants]
+    return "\n".join(blocks)
 
 
 def plot_seed_boxplots(out: str | Path, path: str | Path) -> Path:
@@ -157,7 +168,7 @@ def plot_shapes(out: str | Path, shapes: Sequence[str], path: str | Path, seed: 
     from stablenode_policy.datasets.lasa import load_shape
     from stablenode_policy.eval.lasa_records import checkpoint_path
     from stablenode_policy.eval.lasa_train import evaluate_lasa, train_lasa
-    from stablenode_policy.eval.verify import load_subject
+    from stablenode_policy.eval.verify_subjects import load_subject
 
     out = Path(out)
     table = _by_method_shape(out)
