@@ -1,10 +1,12 @@
 """Figures drawn from trained models (matplotlib, headless Agg backend): vector fields and
-streamlines of eq. (4), and candidate Lyapunov functions as contours with their attractors and
-critical points (the paper's Fig. 2 and 3)."""
+streamlines of eq. (4), candidate Lyapunov functions as contours with their attractors and
+critical points (the paper's Fig. 2 and 3), and the sampled trajectories of ``stablenode
+verify``."""
 
 from __future__ import annotations
 
 import copy
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -13,11 +15,22 @@ import numpy as np
 import torch
 
 from stablenode_policy.dynamics import StableDynamics
+from stablenode_policy.eval.verify_subjects import Subject
 from stablenode_policy.lyapunov import Lyapunov
 from stablenode_policy.model import StableNODE
-from stablenode_policy.theorem1 import CriticalPoint
+from stablenode_policy.solvers import integrate_each
+from stablenode_policy.theorem1 import CriticalPoint, SettleResult
 
-__all__ = ["draw_lyapunov", "draw_streamlines", "lyapunov_grid", "plot_vector_fields"]
+__all__ = [
+    "draw_lyapunov",
+    "draw_streamlines",
+    "draw_verify",
+    "lyapunov_grid",
+    "plot_vector_fields",
+]
+
+_PLOTTED = 32  # box starts drawn in the verify figure
+_PLOTTED_GRID = 49  # grid starts drawn
 
 
 def _grid_terms(
@@ -165,3 +178,78 @@ def draw_lyapunov(
         ax.plot(*p.x, "o", color="#e8203b", ms=8, mec="k", zorder=5)
     ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal")
     return cs
+
+
+def draw_verify(
+    subject: Subject, detail: dict[str, Any], report: dict[str, Any], path: str | Path
+) -> Path:
+    """The figure of ``stablenode verify``: sampled trajectories in output space, each drawn
+    until it entered the sublevel set of :math:`E` (or stopped) and then for ``subject.tail``
+    more; workspace-grid starts on top, box starts below, one column per ``subject.panels``.
+
+    Arguments:
+        subject: the verified model and how to read its spaces.
+        detail: the per-start arrays of :func:`~stablenode_policy.eval.verify.verify` with
+            ``details=True``.
+        report: its report (``box`` and ``verdict`` are drawn).
+        path: output image file (``.png``).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    model: StableNODE = detail["model"]
+    check: StableNODE = detail["check"]
+    r: SettleResult = detail["result"]
+    n_box, n_grid = len(detail["x_box"]), len(detail["x_grid"])
+    pick_grid = np.unique(np.linspace(0, n_grid - 1, min(_PLOTTED_GRID, n_grid)).astype(int))
+    rows = [
+        ("workspace-grid starts", n_box + pick_grid),
+        (f"starts in the box x{report['box']:g}", np.arange(min(_PLOTTED, n_box))),
+    ]
+    stop = torch.where(torch.isfinite(r.t_settled), r.t_settled, r.t_final).double()
+    fig, axes = plt.subplots(
+        2, len(subject.panels), figsize=(5.5 * len(subject.panels), 10), squeeze=False
+    )
+    x0_all = torch.cat([torch.as_tensor(detail["x_box"]).float(), detail["x_grid"]])
+    for row, (label, idx) in enumerate(rows):
+        if len(idx) == 0:
+            for ax in axes[row]:
+                ax.set_axis_off()
+            continue
+        idx_t = torch.as_tensor(idx)
+        paths = integrate_each(model, x0_all[idx_t], stop[idx_t] + subject.tail, stiff=check)
+        drawn = []
+        for _, x in paths:
+            with torch.no_grad():
+                z = check.decode(x).numpy()
+            if np.isfinite(z).all():
+                drawn.append(subject.to_plot(z))
+        t_max = float((stop[idx_t] + subject.tail).max())
+        for ax, (i, j, xl, yl) in zip(axes[row], subject.panels, strict=True):
+            for q in drawn:
+                ax.plot(q[:, i], q[:, j], lw=0.8, color="#4878a8", alpha=0.8)
+            if drawn:
+                starts = np.array([q[0] for q in drawn])
+                ends = np.array([q[-1] for q in drawn])
+                ax.plot(starts[:, i], starts[:, j], "o", ms=3, color="#555555", label="start")
+                ax.plot(ends[:, i], ends[:, j], "x", ms=5, color="#d62728", label="end")
+            ax.plot(
+                subject.attractors[:, i],
+                subject.attractors[:, j],
+                "*",
+                ms=13,
+                color="#7CFC00",
+                mec="k",
+                label="attractors",
+            )
+            ax.set(xlabel=xl, ylabel=yl, title=f"{label}, t up to {t_max:.3g}")
+            ax.legend(loc="best", fontsize=8)
+    fig.suptitle(textwrap.fill(report["verdict"], 60 * len(subject.panels)), fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

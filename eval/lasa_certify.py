@@ -51,7 +51,8 @@ def certify(out: str | Path, samples: int = 10_000, progress: bool = True) -> li
     records updated."""
     from tqdm.auto import tqdm
 
-    from stablenode_policy.eval.verify import load_subject, verify
+    from stablenode_policy.eval.verify import verify
+    from stablenode_policy.eval.verify_subjects import load_subject
 
     out = Path(out)
     todo = []

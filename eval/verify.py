@@ -27,23 +27,13 @@ The certificate fails (exit status 1) on a NaN or inf, a rise of ``V`` outside t
 set beyond tolerance, a pointwise violation, or a start that reached neither the sublevel set
 nor a critical point. Ending at a critical point is allowed by Theorem 1 and reported.
 
-Models:
+Models: ``lift`` and ``lasa`` checkpoints, restored by
+:func:`~stablenode_policy.eval.verify_subjects.load_subject` (see its module for their latent
+boxes and workspace grids).
 
-- ``lift`` checkpoints (``stablenode train``): output :math:`z` = end-effector position and
-  velocity (and gripper) in model units. Training latent range: the checkpoint's
-  ``latent_range``; older checkpoints lack it, and the range of :math:`\psi^{-1}` over the
-  output box (workspace positions, velocities in ``[-1, 1]`` model units, one RMS of the
-  training velocities, gripper in ``[-1, 1]``) is used instead. Workspace: the box spanning the
-  cube rectangle at the attractors' height and the demos' start region around the Panda's home
-  end-effector position :data:`LIFT_HOME` (demos start within 3 cm of it), padded by 3 cm; the
-  grid has zero velocity (and an open gripper).
-- ``lasa`` checkpoints (``stablenode demo`` and ``stablenode lasa``): output = normalized
-  position, latent = output for the paper's identity maps, :math:`\psi^{-1}` of it for the
-  default recipe's flow; the workspace grid covers :math:`[-1.2, 1.2]^2` in normalized units,
-  the default training range (when the checkpoint has none) :math:`[-1, 1]^2`.
-
-Writes ``OUT/verify.json`` and ``OUT/verify.png`` (sampled trajectories in output space: the
-workspace-grid starts on top, box starts below) and prints a one-line verdict.
+Writes ``OUT/verify.json`` and ``OUT/verify.png`` (sampled trajectories in output space, drawn by
+:func:`~stablenode_policy.eval.figures.draw_verify`: the workspace-grid starts on top, box starts
+below) and prints a one-line verdict.
 
 References:
     Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
@@ -57,9 +47,7 @@ import copy
 import dataclasses
 import json
 import math
-import textwrap
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,21 +56,12 @@ import torch
 from torch import Tensor
 
 from stablenode_policy.checks import check_int, check_number
+from stablenode_policy.eval.figures import draw_verify
+from stablenode_policy.eval.verify_subjects import load_subject
 from stablenode_policy.model import StableNODE
-from stablenode_policy.solvers import integrate_each
 from stablenode_policy.theorem1 import SettleResult, check_decrease, level_of_E, settle_each
 
-__all__ = [
-    "DECREASE_TOL",
-    "LIFT_HOME",
-    "RISE_TOL",
-    "Subject",
-    "add_arguments",
-    "load_subject",
-    "run",
-    "sample_box",
-    "verify",
-]
+__all__ = ["DECREASE_TOL", "RISE_TOL", "add_arguments", "run", "sample_box", "verify"]
 
 #: Relative tolerance of the pointwise decrease check (float64 round-off is ~1e-15 of the
 #: cancelling terms; this leaves room for ill-conditioned points near critical points of V).
@@ -91,43 +70,6 @@ DECREASE_TOL = 1e-8
 #: max(that value, 1/(s alpha)): the solver's slack. An error of rtol = 1e-4 in x moves a V of
 #: polynomial degree ~10 (a product of five quadratic-like factors) by up to ~1e-3 relative.
 RISE_TOL = 1e-3
-#: World position (m) of the Panda's end effector at reset in Lift; demos start around it.
-LIFT_HOME = (-0.11, 0.0, 1.01)
-_LIFT_START_RADIUS = 0.03
-_LIFT_PAD = 0.03
-_LIFT_VEL_RANGE = 1.0
-_LASA_WORKSPACE = 1.2
-_PLOTTED = 32  # box starts drawn in the figure
-_PLOTTED_GRID = 49  # grid starts drawn
-
-
-@dataclasses.dataclass
-class Subject:
-    """A model to verify and how to read its spaces.
-
-    Attributes:
-        kind: ``"lift"`` or ``"lasa"`` (or any label for a model built in code).
-        model: the StableNODE.
-        latent_low, latent_high: per-dimension range of latent states seen in training ``(d,)``.
-        latent_source: where that range came from.
-        grid_z: output-space workspace grid ``(M, d)``.
-        to_plot: output ``(..., d)`` to plotted coordinates ``(..., P)``.
-        panels: ``(i, j, x label, y label)`` per figure column: the plotted coordinates drawn.
-        attractors: attractors in plotted coordinates ``(K, P)``.
-        tail: ODE time each drawn path continues after it entered the sublevel set of
-            :math:`E` (figure only).
-    """
-
-    kind: str
-    model: StableNODE
-    latent_low: np.ndarray
-    latent_high: np.ndarray
-    latent_source: str
-    grid_z: np.ndarray
-    to_plot: Callable[[np.ndarray], np.ndarray]
-    panels: list[tuple[int, int, str, str]]
-    attractors: np.ndarray
-    tail: float = 1.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -188,173 +130,11 @@ def run(args: argparse.Namespace) -> int:
         "latent_box": {**report["latent_box"], "source": subject.latent_source},
     }
     out.mkdir(parents=True, exist_ok=True)
-    figure = _plot(subject, detail, report, out / "verify.png")
+    figure = draw_verify(subject, detail, report, out / "verify.png")
     report["figure"] = str(figure)
     (out / "verify.json").write_text(json.dumps(report, indent=2))
     print(report["verdict"])
     return 0 if report["pass"] else 1
-
-
-# --------------------------------------------------------------------------------------------
-# Loading
-
-
-def load_subject(path: str | Path, grid: int | None = None) -> Subject:
-    """Restore a ``lift`` or ``lasa`` checkpoint and its workspace.
-
-    Arguments:
-        path: the checkpoint.
-        grid: points per axis of the workspace grid; ``None`` for the kind's default.
-
-    Raises:
-        FileNotFoundError: no such file.
-        CheckpointError: not a usable checkpoint, or of another kind.
-    """
-    from stablenode_policy.checkpoint import CheckpointError, load_checkpoint
-
-    ckpt = load_checkpoint(path)
-    kind = ckpt["kind"]
-    if grid is not None and (isinstance(grid, bool) or grid < 0 or grid == 1):
-        raise ValueError(f"--grid must be 0 (none) or >= 2 points per axis, got {grid}")
-    try:
-        if kind == "lift":
-            subject = _lift_subject(ckpt, grid)
-        elif kind == "lasa":
-            subject = _lasa_subject(ckpt, grid)
-        else:
-            raise CheckpointError(f"{path}: cannot verify a {kind!r} checkpoint (lift or lasa)")
-    except (KeyError, TypeError) as e:
-        raise CheckpointError(f"{path}: bad model_config or normalization: {e}") from None
-    except RuntimeError as e:
-        raise CheckpointError(f"{path}: weights do not fit the model: {e}") from None
-    subject.model.eval()
-    return subject
-
-
-def _latent_range(ckpt: dict[str, Any], d: int) -> tuple[np.ndarray, np.ndarray] | None:
-    rng = ckpt.get("latent_range")
-    if rng is None:
-        return None
-    low = np.asarray(rng["low"], dtype=np.float64)
-    high = np.asarray(rng["high"], dtype=np.float64)
-    if low.shape != (d,) or high.shape != (d,) or not np.all(np.isfinite(low) & (low <= high)):
-        raise TypeError(f"latent_range must hold finite low <= high of length {d}")
-    return low, high
-
-
-def _load_without_encoder(model: StableNODE, state: dict[str, Tensor]) -> None:
-    """Load every weight but the image encoder's, which plays no part in the certificate (a
-    checkpoint from an older encoder layout still verifies)."""
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    bad = [k for k in (*missing, *unexpected) if not k.startswith("encoder.")]
-    if bad:
-        raise RuntimeError(f"missing or unexpected weights {bad}")
-
-
-def _lasa_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
-    from stablenode_policy.lasa_model import build_lasa_model
-
-    model = build_lasa_model(ckpt["model_config"])
-    model.load_state_dict(ckpt["state_dict"])
-    d = model.dim
-    rng = _latent_range(ckpt, d)
-    source = "checkpoint latent_range"
-    if rng is None:
-        rng, source = (-np.ones(d), np.ones(d)), "default [-1, 1] (normalized demos)"
-    n = 30 if grid is None else grid
-    axes = [np.linspace(-_LASA_WORKSPACE, _LASA_WORKSPACE, n)] * d
-    grid_z = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d) if n else None
-    duration = float(ckpt.get("duration", 5.0))
-    return Subject(
-        kind="lasa",
-        model=model,
-        latent_low=rng[0],
-        latent_high=rng[1],
-        latent_source=source,
-        grid_z=np.zeros((0, d)) if grid_z is None else grid_z,
-        to_plot=lambda z: np.asarray(z)[..., :2],
-        panels=[(0, 1, "x (normalized)", "y (normalized)")],
-        attractors=_output_attractors(model)[:, :2],
-        tail=20.0 * duration,
-    )
-
-
-def _output_attractors(model: StableNODE) -> np.ndarray:
-    with torch.no_grad():
-        return model.decode(model.latent_attractors()).numpy()
-
-
-def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
-    from stablenode_policy.lift.model import (
-        GRASP_HEIGHT,
-        LiftModelConfig,
-        OutputNormalization,
-        attractor_positions,
-        build_lift_model,
-    )
-
-    config = LiftModelConfig.from_dict(ckpt["model_config"])
-    norm = OutputNormalization.from_dict(ckpt["normalization"])
-    model = build_lift_model(config, norm)
-    _load_without_encoder(model, ckpt["state_dict"])
-    d = config.dim
-    attractors = attractor_positions(config)
-    height = GRASP_HEIGHT + (config.lift_height if config.gripper == "learned" else 0.0)
-    home = np.asarray(LIFT_HOME)
-    corners = np.array(
-        [
-            [config.x_range[0], config.y_range[0], height],
-            [config.x_range[1], config.y_range[1], height],
-            home - _LIFT_START_RADIUS,
-            home + _LIFT_START_RADIUS,
-        ]
-    )
-    lo, hi = corners.min(0) - _LIFT_PAD, corners.max(0) + _LIFT_PAD
-
-    def outputs(pos: np.ndarray, vel: np.ndarray, grip: np.ndarray) -> np.ndarray:
-        z = norm.encode(pos, np.zeros_like(pos))
-        z[:, 3:6] = vel
-        return np.concatenate([z, grip[:, None]], 1) if d == 7 else z
-
-    n = 10 if grid is None else grid
-    if n:
-        axes = [np.linspace(lo[k], hi[k], n) for k in range(3)]
-        pos = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        grid_z = outputs(pos, np.zeros_like(pos), -np.ones(len(pos)))
-    else:
-        grid_z = np.zeros((0, d))
-    rng = _latent_range(ckpt, d)
-    source = "checkpoint latent_range"
-    if rng is None:
-        # psi^{-1} of the output box: random points and every corner.
-        g = np.random.default_rng(0)
-        n_rand = 20_000
-        u = g.uniform(size=(n_rand, 7))
-        box_corners = np.array(np.meshgrid(*[[0.0, 1.0]] * 7, indexing="ij")).reshape(7, -1).T
-        u = np.concatenate([u, box_corners])
-        pos = lo + (hi - lo) * u[:, :3]
-        vel = _LIFT_VEL_RANGE * (2 * u[:, 3:6] - 1)
-        z = outputs(pos, vel, 2 * u[:, 6] - 1)
-        with torch.no_grad():
-            x = model.flow.inverse(torch.as_tensor(z, dtype=torch.float32)).double().numpy()
-        rng = x.min(0), x.max(0)
-        source = (
-            "flow inverse of the output box (workspace positions, velocities in "
-            f"[-{_LIFT_VEL_RANGE:g}, {_LIFT_VEL_RANGE:g}] model units); the checkpoint has no "
-            "latent_range"
-        )
-    return Subject(
-        kind="lift",
-        model=model,
-        latent_low=rng[0],
-        latent_high=rng[1],
-        latent_source=source,
-        grid_z=grid_z,
-        to_plot=norm.positions,
-        panels=[(0, 1, "x (m)", "y (m)"), (0, 2, "x (m)", "z (m)")],
-        attractors=attractors,
-        tail=1.0,
-    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -669,70 +449,3 @@ class _Bar:
 
 def _progress_bar(total: float, starts: int, show: bool) -> _Bar | None:
     return _Bar(total, starts) if show else None
-
-
-# --------------------------------------------------------------------------------------------
-# The figure
-
-
-def _plot(subject: Subject, detail: dict[str, Any], report: dict[str, Any], path: Path) -> Path:
-    """Sampled trajectories in output space, each drawn until it entered the sublevel set of
-    :math:`E` (or stopped) and then for ``subject.tail`` more."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    model: StableNODE = detail["model"]
-    check: StableNODE = detail["check"]
-    r: SettleResult = detail["result"]
-    n_box, n_grid = len(detail["x_box"]), len(detail["x_grid"])
-    pick_grid = np.unique(np.linspace(0, n_grid - 1, min(_PLOTTED_GRID, n_grid)).astype(int))
-    rows = [
-        ("workspace-grid starts", n_box + pick_grid),
-        (f"starts in the box x{report['box']:g}", np.arange(min(_PLOTTED, n_box))),
-    ]
-    stop = torch.where(torch.isfinite(r.t_settled), r.t_settled, r.t_final).double()
-    fig, axes = plt.subplots(
-        2, len(subject.panels), figsize=(5.5 * len(subject.panels), 10), squeeze=False
-    )
-    x0_all = torch.cat([torch.as_tensor(detail["x_box"]).float(), detail["x_grid"]])
-    for row, (label, idx) in enumerate(rows):
-        if len(idx) == 0:
-            for ax in axes[row]:
-                ax.set_axis_off()
-            continue
-        idx_t = torch.as_tensor(idx)
-        paths = integrate_each(model, x0_all[idx_t], stop[idx_t] + subject.tail, stiff=check)
-        drawn = []
-        for _, x in paths:
-            with torch.no_grad():
-                z = check.decode(x).numpy()
-            if np.isfinite(z).all():
-                drawn.append(subject.to_plot(z))
-        t_max = float((stop[idx_t] + subject.tail).max())
-        for ax, (i, j, xl, yl) in zip(axes[row], subject.panels, strict=True):
-            for q in drawn:
-                ax.plot(q[:, i], q[:, j], lw=0.8, color="#4878a8", alpha=0.8)
-            if drawn:
-                starts = np.array([q[0] for q in drawn])
-                ends = np.array([q[-1] for q in drawn])
-                ax.plot(starts[:, i], starts[:, j], "o", ms=3, color="#555555", label="start")
-                ax.plot(ends[:, i], ends[:, j], "x", ms=5, color="#d62728", label="end")
-            ax.plot(
-                subject.attractors[:, i],
-                subject.attractors[:, j],
-                "*",
-                ms=13,
-                color="#7CFC00",
-                mec="k",
-                label="attractors",
-            )
-            ax.set(xlabel=xl, ylabel=yl, title=f"{label}, t up to {t_max:.3g}")
-            ax.legend(loc="best", fontsize=8)
-    fig.suptitle(textwrap.fill(report["verdict"], 60 * len(subject.panels)), fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
