@@ -22,6 +22,7 @@ from stablenode_policy.solvers import integrate_each
 from stablenode_policy.theorem1 import CriticalPoint, SettleResult
 
 __all__ = [
+    "save_figure",
     "draw_lyapunov",
     "draw_streamlines",
     "draw_verify",
@@ -31,6 +32,17 @@ __all__ = [
 
 _PLOTTED = 32  # box starts drawn in the verify figure
 _PLOTTED_GRID = 49  # grid starts drawn
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
+    """Write ``fig`` to ``path`` (its folder made if missing), close it, return the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
 
 
 def _grid_terms(
@@ -102,11 +114,7 @@ def plot_vector_fields(
         ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal", title=label)
     if title:
         fig.suptitle(title + "  (dark green: L(x) > 0, where the corrective term acts)")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def draw_streamlines(ax, X, Y, field, density: float = 1.3, width: float = 0.7) -> None:
@@ -248,8 +256,4 @@ def draw_verify(
             ax.legend(loc="best", fontsize=8)
     fig.suptitle(textwrap.fill(report["verdict"], 60 * len(subject.panels)), fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

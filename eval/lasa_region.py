@@ -40,6 +40,7 @@ import torch
 from torch import Tensor
 
 from stablenode_policy.datasets.lasa import LasaShape, downsample, load_shape
+from stablenode_policy.eval.figures import save_figure
 
 __all__ = [
     "IDENTITY_MAP_VARIANTS",
@@ -362,10 +363,7 @@ def _figure(trained: Any, repro_n: np.ndarray, paths: np.ndarray, critical: list
     ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal")
     ax.set_title(f"(b) {len(paths)} random starts (black), 300 of their paths")
     fig.suptitle(f"LASA {trained.shape.name}: StableNODE confined to a region")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def run_region(

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from stablenode_policy.eval.figures import save_figure
 from stablenode_policy.eval.lasa_records import RECORD_METHODS, load_records, sampling_folder
 from stablenode_policy.eval.lasa_train import METHODS
 
@@ -147,11 +148,7 @@ def plot_seed_boxplots(out: str | Path, path: str | Path) -> Path:
             ax.plot([i + 0.3] * len(medians), medians, "D", color="C3", ms=4)
         ax.set(ylabel=label, yscale="log", title=label.split(" (")[0] + " (diamonds: seed medians)")
         ax.grid(axis="y", alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_shapes(out: str | Path, shapes: Sequence[str], path: str | Path, seed: int = 0) -> Path:
@@ -206,11 +203,7 @@ def plot_shapes(out: str | Path, shapes: Sequence[str], path: str | Path, seed: 
                 fontsize=9,
             )
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 class _Reloaded:
@@ -319,10 +312,7 @@ def summarize(out: str | Path) -> tuple[Path, Path]:
             ax.boxplot(data, tick_labels=names)
         ax.set(ylabel=label, title=label.split(" (")[0], yscale="log")
         ax.grid(axis="y", alpha=0.3)
-    png = out / "boxplots.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return md, png
+    return md, save_figure(fig, out / "boxplots.png")
 
 
 def summarize_sampling(out: str | Path, samplings: Sequence[tuple[str, int]]) -> tuple[Path, Path]:
@@ -378,7 +368,4 @@ def summarize_sampling(out: str | Path, samplings: Sequence[tuple[str, int]]) ->
         ax.set(xscale="log", yscale="log", xlabel="samples per demo N", ylabel=label)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    png = out / "sampling.png"
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
-    return md, png
+    return md, save_figure(fig, out / "sampling.png")

@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from stablenode_policy.datasets.lasa import LasaShape, Normalization, load_shape
+from stablenode_policy.eval.figures import save_figure
 from stablenode_policy.eval.lasa_region import add_recipe_arguments
 
 __all__ = [
@@ -159,10 +160,7 @@ def _lyapunov_figure(V: Any, demos: np.ndarray, critical: list, path: Path, titl
         fig.colorbar(cs, ax=ax, shrink=0.8, label="V (levels: quantiles)")
     kinds = ", ".join(p.kind for p in critical) or "none found"
     fig.suptitle(f"{title}: attractors (green), critical points of V (red: {kinds})")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def run_two(

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from stablenode_policy.eval.evaluate import load_records
+from stablenode_policy.eval.figures import save_figure
 from stablenode_policy.eval.trials import PATH_TRIALS
 
 __all__ = ["summarize", "wilson_interval"]
@@ -91,8 +92,7 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
         ax.set_aspect("equal")
         ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "success_map.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "success_map.png", dpi=120)
 
     shown = ["checkpoint"] if "checkpoint" in policies else list(policies)
     with_paths = [
@@ -116,5 +116,4 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
     axes[1].set(xlabel="x (m)", ylabel="y (m)", title="top view")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "paths.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "paths.png", dpi=120)
