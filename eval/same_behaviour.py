@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.abc
-import importlib.util
 import json
 import math
 import os
@@ -34,8 +32,6 @@ import sys
 import tempfile
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Record fields that differ between any two runs.
@@ -70,19 +66,37 @@ LASA_RUNS = (
 
 def use_tree(tree: Path) -> None:
     """Import ``stablenode_policy`` (and the packages it maps, per the tree's
-    ``pyproject.toml``) from ``tree``, ahead of any installed copy."""
-    mapping = tomllib.loads((tree / "pyproject.toml").read_text())["tool"]["setuptools"]
-    dirs = {name: tree / path for name, path in mapping["package-dir"].items()}
+    ``pyproject.toml``) from ``tree``, ahead of any installed copy: in this process, and in
+    every Python process started below it (``stablenode evaluate``'s spawned workers), through
+    a ``sitecustomize`` on ``PYTHONPATH`` that installs the same finder at start-up."""
+    source = _SITECUSTOMIZE.format(tree=str(tree))
+    exec(compile(source, "sitecustomize", "exec"), {"__name__": "sitecustomize"})
+    boot = Path(tempfile.mkdtemp(prefix="same_behaviour_site_"))
+    (boot / "sitecustomize.py").write_text(source)
+    os.environ["PYTHONPATH"] = str(boot)
 
-    class Finder(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):  # noqa: ANN001
-            if name not in dirs:
-                return None
-            return importlib.util.spec_from_file_location(
-                name, dirs[name] / "__init__.py", submodule_search_locations=[str(dirs[name])]
-            )
 
-    sys.meta_path.insert(0, Finder())
+# The finder, standalone: a spawned worker must install it before importing the package.
+_SITECUSTOMIZE = """
+import importlib.abc, importlib.util, sys, tomllib
+from pathlib import Path
+
+_tree = Path({tree!r})
+_map = tomllib.loads((_tree / "pyproject.toml").read_text())["tool"]["setuptools"]
+_dirs = {{name: _tree / path for name, path in _map["package-dir"].items()}}
+
+
+class _Finder(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name not in _dirs:
+            return None
+        return importlib.util.spec_from_file_location(
+            name, _dirs[name] / "__init__.py", submodule_search_locations=[str(_dirs[name])]
+        )
+
+
+sys.meta_path.insert(0, _Finder())
+"""
 
 
 # --------------------------------------------------------------------------------------------

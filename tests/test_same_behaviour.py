@@ -26,7 +26,8 @@ def test_missing_fields_lengths_and_types_are_differences():
 
 
 def test_use_tree_imports_the_package_from_the_given_tree(tmp_path):
-    """A copy of the tree with one changed constant: the child process sees the copy's."""
+    """A copy of the tree with one changed constant: the child process sees the copy's, and so
+    does a Python process it starts (as `stablenode evaluate` spawns its workers)."""
     tree = tmp_path / "tree"
     tree.mkdir()
     (tree / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text())
@@ -36,7 +37,9 @@ def test_use_tree_imports_the_package_from_the_given_tree(tmp_path):
     code = (
         "import sys; sys.path.insert(0, sys.argv[1]); import same_behaviour as sb; "
         "from pathlib import Path; sb.use_tree(Path(sys.argv[2])); "
-        "import stablenode_policy; print(stablenode_policy.MARK, stablenode_policy.__file__)"
+        "import stablenode_policy; print(stablenode_policy.MARK, stablenode_policy.__file__); "
+        "import subprocess; subprocess.run([sys.executable, '-c', "
+        "'import stablenode_policy; print(stablenode_policy.MARK)'], check=True)"
     )
     out = subprocess.run(
         [sys.executable, "-c", code, str(ROOT / "eval"), str(tree)],
@@ -44,4 +47,4 @@ def test_use_tree_imports_the_package_from_the_given_tree(tmp_path):
         text=True,
         check=True,
     ).stdout.split()
-    assert out == ["copy", str(pkg / "__init__.py")]
+    assert out == ["copy", str(pkg / "__init__.py"), "copy"]
