@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from stablenode_policy.dynamics import StableDynamics
-from stablenode_policy.eval.verify_subjects import Subject
+from stablenode_policy.eval.verify_subjects import Subject, output_attractors
 from stablenode_policy.lyapunov import Lyapunov
 from stablenode_policy.model import StableNODE
 from stablenode_policy.solvers import integrate_each
@@ -135,8 +135,7 @@ def draw_streamlines(ax, X, Y, field, density: float = 1.3, width: float = 0.7) 
 
 def _output_attractors(subject: StableDynamics | StableNODE) -> np.ndarray:
     if isinstance(subject, StableNODE):
-        with torch.no_grad():
-            return subject.decode(subject.latent_attractors()).numpy()
+        return output_attractors(subject)
     return subject.lyapunov.attractors.detach().numpy()
 
 

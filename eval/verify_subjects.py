@@ -29,7 +29,7 @@ from torch import Tensor
 
 from stablenode_policy.model import StableNODE
 
-__all__ = ["LIFT_HOME", "Subject", "load_subject"]
+__all__ = ["LIFT_HOME", "Subject", "load_subject", "output_attractors"]
 
 #: World position (m) of the Panda's end effector at reset in Lift; demos start around it.
 LIFT_HOME = (-0.11, 0.0, 1.01)
@@ -143,12 +143,13 @@ def _lasa_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
         grid_z=np.zeros((0, d)) if grid_z is None else grid_z,
         to_plot=lambda z: np.asarray(z)[..., :2],
         panels=[(0, 1, "x (normalized)", "y (normalized)")],
-        attractors=_output_attractors(model)[:, :2],
+        attractors=output_attractors(model)[:, :2],
         tail=20.0 * duration,
     )
 
 
-def _output_attractors(model: StableNODE) -> np.ndarray:
+def output_attractors(model: StableNODE) -> np.ndarray:
+    """The model's attractors in output space, :math:`\\psi(X_e)`, ``(K, d)`` (numpy)."""
     with torch.no_grad():
         return model.decode(model.latent_attractors()).numpy()
 
