@@ -31,7 +31,7 @@ import argparse
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +62,7 @@ Region = tuple[tuple[float, float], float, list[tuple[tuple[float, float], float
 
 
 def fit_stablenode(
-    lyapunov: Any,
+    make_lyapunov: Callable[[Any], Any],
     demos_n: np.ndarray,
     times: np.ndarray,
     horizon: float,
@@ -71,7 +71,6 @@ def fit_stablenode(
     lr: float | None = None,
     seed: int = 0,
     progress: bool = True,
-    nominal: Any = None,
     variant: str = "paper",
 ) -> tuple[Any, list[float], float]:
     """Train a StableNODE on LASA demos with a given Lyapunov function and one of the LASA
@@ -85,31 +84,37 @@ def fit_stablenode(
     resting at their end point).
 
     Arguments:
-        lyapunov: the candidate ``V`` (any :class:`~stablenode_policy.lyapunov.Lyapunov`).
+        make_lyapunov: builds the candidate ``V`` (any
+            :class:`~stablenode_policy.lyapunov.Lyapunov`) from the recipe's
+            :class:`~stablenode_policy.lasa_model.LasaModelConfig`, typically from
+            :func:`~stablenode_policy.lasa_model.lasa_candidate`. It is called after the
+            nominal field is built under ``seed``, the order ``build_lasa_model`` builds them
+            in, so both start from the unconstrained LASA model's weights of that seed.
         demos_n: normalized demos ``(K, T, 2)``.
         times: their times ``(K, T)``, from 0.
         horizon: end of the generated time grid (1.5 times the longest mean duration).
         steps, lr: ``None`` takes the recipe's.
         points, seed, progress: as in ``lasa_train.train_lasa``.
-        nominal: the nominal field; ``None`` builds ``MLP(2, 2, (64, 64))``.
 
     Returns:
         ``(model, losses, train_seconds)``.
     """
     import dataclasses
 
-    from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
+    from stablenode_policy import ConvexLyapunov, StableDynamics, StableNODE
     from stablenode_policy.datasets.lasa import resample
     from stablenode_policy.eval.lasa_train import TRAIN_HORIZON
-    from stablenode_policy.lasa_model import LASA_RECIPES
+    from stablenode_policy.lasa_model import LASA_RECIPES, lasa_nominal
     from stablenode_policy.train import TrainConfig, fit, shooting_windows
 
     recipe = LASA_RECIPES[variant]
     if recipe.flow_layers:
         raise ValueError(f"variant {variant!r} has an output map; this model needs identity maps")
-    nominal = MLP(2, 2, (64, 64)) if nominal is None else nominal
     duration = horizon / TRAIN_HORIZON
     c = recipe.model_config(duration)
+    torch.manual_seed(seed)
+    nominal = lasa_nominal(c)
+    lyapunov = make_lyapunov(c)
     grad_V = c.grad_V if isinstance(lyapunov, ConvexLyapunov) else "autograd"
     dyn = StableDynamics(nominal, lyapunov, alpha=c.alpha, eps=c.eps, s=c.s, grad_V=grad_V)
     model = StableNODE(dyn, solver=recipe.train_solver(duration))
@@ -216,27 +221,26 @@ def train_region(
 ) -> Any:
     """Train the region-constrained StableNODE on one shape; returns a
     :class:`~stablenode_policy.eval.lasa_train.TrainedLasa` (for ``evaluate_lasa``)."""
-    from stablenode_policy import MLP, ConvexLyapunov
     from stablenode_policy.constraints import RegionLyapunov
     from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, TrainedLasa, mean_duration
+    from stablenode_policy.lasa_model import lasa_candidate
 
     demos_n = shape.normalized()
-    torch.manual_seed(seed)
-    # Built in the order lasa_train builds them, so the nominal field and V0 start from the
-    # same weights as the unconstrained LASA model of the same seed.
-    nominal = MLP(2, 2, (64, 64))
     (o, R, obstacles) = region
-    V0 = ConvexLyapunov(2, torch.zeros(2))
-    V = RegionLyapunov(V0, o, R, obstacles, level=level, width=width)
-    inside = V.contains(torch.as_tensor(demos_n.reshape(-1, 2), dtype=torch.float32))
-    if not bool(inside.all()):
-        raise ValueError(
-            f"{int((~inside).sum())} demo samples lie outside the region; move or shrink the "
-            "obstacle, or enlarge the outer disk"
-        )
+
+    def make_lyapunov(config: Any) -> Any:
+        V = RegionLyapunov(lasa_candidate(config), o, R, obstacles, level=level, width=width)
+        inside = V.contains(torch.as_tensor(demos_n.reshape(-1, 2), dtype=torch.float32))
+        if not bool(inside.all()):
+            raise ValueError(
+                f"{int((~inside).sum())} demo samples lie outside the region; move or shrink "
+                "the obstacle, or enlarge the outer disk"
+            )
+        return V
+
     times = shape.times - shape.times[:, :1]
     model, losses, train_s = fit_stablenode(
-        V,
+        make_lyapunov,
         demos_n,
         times,
         TRAIN_HORIZON * mean_duration(shape),
@@ -245,7 +249,6 @@ def train_region(
         lr,
         seed,
         progress,
-        nominal=nominal,
         variant=variant,
     )
 

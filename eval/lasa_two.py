@@ -120,19 +120,20 @@ def _train(
     progress: bool,
     variant: str,
 ) -> tuple[Any, list[float], float]:
-    from stablenode_policy import MLP, ConvexLyapunov, SigmoidBlendLyapunov
+    from stablenode_policy import SigmoidBlendLyapunov
     from stablenode_policy.eval.lasa_region import fit_stablenode
     from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, mean_duration
+    from stablenode_policy.lasa_model import lasa_candidate
 
-    torch.manual_seed(seed)
-    nominal = MLP(2, 2, (64, 64))
-    v1, v2 = (ConvexLyapunov(2, torch.tensor(c)) for c in ATTRACTORS)
-    V = SigmoidBlendLyapunov(v1, v2, gamma=gamma, form=form)
+    def make_lyapunov(config: Any) -> Any:
+        v1, v2 = (lasa_candidate(config, torch.tensor(c)) for c in ATTRACTORS)
+        return SigmoidBlendLyapunov(v1, v2, gamma=gamma, form=form)
+
     demos_n = np.concatenate([s.normalized() for s in shapes])
     times = np.concatenate([s.times - s.times[:, :1] for s in shapes])
     horizon = TRAIN_HORIZON * max(mean_duration(s) for s in shapes)
     return fit_stablenode(
-        V, demos_n, times, horizon, steps, points, lr, seed, progress, nominal, variant
+        make_lyapunov, demos_n, times, horizon, steps, points, lr, seed, progress, variant
     )
 
 

@@ -31,7 +31,14 @@ from .lyapunov import ConvexLyapunov
 from .model import SolverConfig, StableNODE
 from .nets import MLP
 
-__all__ = ["LASA_RECIPES", "LasaModelConfig", "LasaRecipe", "build_lasa_model"]
+__all__ = [
+    "LASA_RECIPES",
+    "LasaModelConfig",
+    "LasaRecipe",
+    "build_lasa_model",
+    "lasa_candidate",
+    "lasa_nominal",
+]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -104,8 +111,8 @@ def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) 
         raise TypeError(f"config must be a LasaModelConfig or a dict, got {config!r}")
     d = config.dim
     dynamics = StableDynamics(
-        MLP(d, d, config.nominal_hidden),
-        ConvexLyapunov(d, torch.zeros(d), config.icnn_hidden, q=config.q),
+        lasa_nominal(config),
+        lasa_candidate(config),
         alpha=config.alpha,
         eps=config.eps,
         s=config.s,
@@ -118,6 +125,19 @@ def build_lasa_model(config: LasaModelConfig | Mapping[str, Any] | None = None) 
     return StableNODE(
         dynamics, encoder=FlowInverse(flow), flow=flow, attractors=torch.zeros(1, d), solver=solver
     )
+
+
+def lasa_nominal(config: LasaModelConfig) -> MLP:
+    r"""The nominal field :math:`f_\theta` of a LASA StableNODE: an MLP of ``nominal_hidden``."""
+    return MLP(config.dim, config.dim, config.nominal_hidden)
+
+
+def lasa_candidate(config: LasaModelConfig, center: torch.Tensor | None = None) -> ConvexLyapunov:
+    """The Lyapunov candidate of a LASA StableNODE: a :class:`ConvexLyapunov` of
+    ``icnn_hidden`` and ``q``, zero at ``center`` (default the origin). The two-attractor and
+    region-constrained models build theirs from it, so a recipe's ``q`` reaches them too."""
+    center = torch.zeros(config.dim) if center is None else center
+    return ConvexLyapunov(config.dim, center, config.icnn_hidden, q=config.q)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

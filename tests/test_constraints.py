@@ -184,6 +184,52 @@ def test_random_starts_never_leave_the_region_and_converge():
     assert torch.all(Vs <= ceiling[:, None] * (1 + 1e-4))
 
 
+class _Zero(nn.Module):
+    def forward(self, x):
+        return torch.zeros_like(x)
+
+
+def _segment_distance(a, b, c):
+    """Distance from point ``c`` to each segment ``a[i] -> b[i]``."""
+    ab = b - a
+    u = np.clip(((c - a) * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    return np.linalg.norm(a + u[:, None] * ab - c, axis=-1)
+
+
+def test_random_starts_check_counts_the_free_paths_through_an_obstacle():
+    """With a zero nominal field and V = q|x|^2, the field without walls is radial: each start
+    runs straight to the origin, so the starts that enter an obstacle are those whose segment
+    to the origin crosses it. With the walls, none do."""
+    from stablenode_policy.eval.lasa_region import random_starts_check
+
+    torch.manual_seed(0)
+    base = ConvexLyapunov(2, torch.zeros(2), hidden=(8, 8), q=1.0)
+    with torch.no_grad():
+        for p in base.parameters():
+            p.zero_()  # g is constant: V = |x|^2 exactly
+    V = RegionLyapunov(base, *OUTER, OBSTACLES)
+    model = StableNODE(StableDynamics(_Zero(), V, alpha=1.0, eps=1e-5, s=20.0))
+    n = 400
+    out = random_starts_check(model, n=n, horizon=20.0, samples=801, seed=3)
+    x0 = out["x0"].astype(np.float64)
+    assert np.allclose(x0, sample_region(V, n, seed=3).numpy())
+    through = np.zeros(n, bool)  # deep crossings: surely seen in the samples
+    near = np.zeros(n, bool)  # any crossing, grazing ones included
+    for c, r in OBSTACLES:
+        d = _segment_distance(x0, np.zeros_like(x0), np.asarray(c))
+        through |= d < r - 0.02
+        near |= d < r + 1e-3
+    assert 20 < through.sum() < n / 2  # the check has something to find
+    free = out["record"]["without_walls"]
+    assert through.sum() <= free["entered_obstacle"] <= near.sum()
+    assert free["left_outer_disk"] == 0  # the outer disk is convex and holds the origin
+    left = n - round(free["stayed_inside_fraction"] * n)
+    assert through.sum() <= left <= near.sum()
+    walls = out["record"]["constrained"]
+    assert walls["stayed_inside_fraction"] == 1.0 and walls["entered_obstacle"] == 0
+    assert walls["within_0.05_of_attractor_fraction"] == 1.0
+
+
 @pytest.mark.usefixtures("float64")
 def test_a_critical_point_behind_the_obstacle():
     """Fig. 3b: V maximal on the walls has critical points besides the attractor."""
@@ -221,8 +267,9 @@ def test_lasa_region_smoke(region_run):
     assert c["stayed_inside_fraction"] == 1.0 and c["min_clearance_H"] > 0
     assert c["left_outer_disk"] == 0 and c["entered_obstacle"] == 0
     w = r["random_starts"]["without_walls"]
-    assert 0 <= w["stayed_inside_fraction"] <= 1
+    assert w["finite"] and set(w) == set(c) - {"min_clearance_H", "seconds"}
     o, R = np.array(r["region"]["outer_center"]), r["region"]["outer_radius"]
+    assert r["critical_points"]  # an obstacle makes at least one (Fig. 3b)
     for p in r["critical_points"]:
         assert np.linalg.norm(np.array(p["x"]) - o) < R and p["grad_norm"] < 1e-6
     png = (region_run / "Angle.png").read_bytes()

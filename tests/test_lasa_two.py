@@ -114,3 +114,39 @@ def test_needs_two_shapes(tmp_path, capsys):
     assert main(["lasa-two", "--shapes", "Angle", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "two different shapes" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("variant", ["no-flow", "paper"])
+def test_candidates_follow_the_recipe(variant):
+    """Both models in the data plane build their nominal field and candidates from the
+    recipe's model config: the recipe's q, and the weights of the one-shape model's seed."""
+    from stablenode_policy.eval.lasa_region import default_region, train_region
+    from stablenode_policy.eval.lasa_two import _train
+    from stablenode_policy.lasa_model import LASA_RECIPES, LasaModelConfig, build_lasa_model
+
+    shapes = [load_shape("Angle"), translated(load_shape("Khamesh"), ATTRACTORS[1])]
+    two, _, _ = _train(shapes, 70.0, "harmonic", 0, 20, None, 5, False, variant)
+    region = train_region(
+        shapes[0],
+        default_region(shapes[0].normalized()),
+        0,
+        20,
+        seed=5,
+        progress=False,
+        variant=variant,
+    ).model
+    q = LASA_RECIPES[variant].q
+    assert q == (1e-2 if variant == "paper" else 1.0)
+    V2 = two.dynamics.lyapunov
+    for V in (V2.v1, V2.v2, region.dynamics.lyapunov.base):
+        assert V.q == q
+    torch.manual_seed(5)
+    single = build_lasa_model(LasaModelConfig(q=q))
+    for model in (two, region):
+        for a, b in zip(
+            model.dynamics.nominal.parameters(), single.dynamics.nominal.parameters(), strict=True
+        ):
+            assert torch.equal(a, b)
+    icnn = dict(single.dynamics.lyapunov.named_parameters())
+    for name, p in region.dynamics.lyapunov.base.named_parameters():
+        assert torch.equal(p, icnn[name])
