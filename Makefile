@@ -29,11 +29,10 @@ $(STAMP): pyproject.toml Makefile
 DATA := datasets/lift_scripted.hdf5
 RUN := runs/lift120
 RESULTS := eval/results/lift120
-TRAIN_FLAGS := --steps 1000 --lr 3e-3 --batch-size 40 --k-end 15 --checkpoint-every 50
 
 run: $(STAMP)
 	@test -f $(DATA) || $(VENV)/bin/stablenode collect --demos 120 --seed 0 --workers 2 --out $(DATA)
-	$(VENV)/bin/stablenode train --dataset $(DATA) --demos 120 --out $(RUN) $(TRAIN_FLAGS) --resume
+	$(VENV)/bin/stablenode train --dataset $(DATA) --demos 120 --out $(RUN) --resume
 	$(VENV)/bin/stablenode evaluate --checkpoint $(RUN)/model.pt --trials 1000 --workers 2 \
 		--seed 0 --out $(RESULTS)
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from stablenode_policy.checks import check_int
 from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame, seed_episode_rng
+from stablenode_policy.options import OPTIONS, add_options
 
 from .robomimic import RobomimicWriter
 from .scripted import DemoStyle, ScriptedLiftExpert
@@ -303,15 +304,10 @@ def collect_demos(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``stablenode collect`` options."""
     parser.add_argument("--demos", type=int, default=120, help="successful demos to keep")
-    parser.add_argument(
-        "--out", type=Path, default=Path("datasets/lift_scripted.hdf5"), help="output .hdf5"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seeds episodes, styles and split")
-    parser.add_argument(
-        "--rect",
-        type=float,
-        nargs=2,
-        metavar=("HALF_X", "HALF_Y"),
+    OPTIONS["out"].add(parser, default=Path("datasets/lift_scripted.hdf5"), help="output .hdf5")
+    OPTIONS["seed"].add(parser, help="seeds episodes, styles and split")
+    OPTIONS["rect"].add(
+        parser,
         help="cube rectangle as half-widths: x in [-HALF_X, HALF_X], y in [-HALF_Y, HALF_Y] "
         "(default: the paper's 0.03 0.02)",
     )
@@ -328,11 +324,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="end each demo at the success step (default: record the scripted lift to its top)",
     )
-    parser.add_argument(
-        "--workers", type=int, default=1, help="processes, one simulator each (same demos)"
-    )
-    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    OPTIONS["workers"].add(parser, default=1, help="processes, one simulator each (same demos)")
+    OPTIONS["force"].add(parser, help="replace an existing --out file")
+    add_options(parser, "no_progress")
 
 
 def run(args: argparse.Namespace) -> int:

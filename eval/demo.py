@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from stablenode_policy.lasa_model import LASA_RECIPES
+from stablenode_policy.options import OPTIONS, add_options
 
 __all__ = ["add_arguments", "run"]
 
@@ -44,11 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--lr", type=float, default=None, help="Adam learning rate (default: the recipe's, 5e-3)"
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--out", default="runs/demo", help="output folder for the figure, JSON and model.pt"
+    add_options(p, "seed", "no_progress")
+    OPTIONS["out"].add(
+        p, default=Path("runs/demo"), help="output folder for the figure, JSON and model.pt"
     )
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:

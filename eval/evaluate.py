@@ -44,6 +44,7 @@ from stablenode_policy.eval.trials import (
     failed_record,
     pool_worker,
 )
+from stablenode_policy.options import OPTIONS, add_options
 
 __all__ = [
     "POLICIES",
@@ -328,6 +329,8 @@ def _run_ray(
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from stablenode_policy.lift.model import GRIPPER_MODES
+
     p.add_argument("--checkpoint", type=Path, help="a `stablenode train` checkpoint")
     p.add_argument(
         "--policy",
@@ -335,17 +338,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="comma-separated, of checkpoint, blind, expert (default: all three with "
         "--checkpoint, else blind,expert)",
     )
-    p.add_argument("--trials", type=int, default=1000)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0, help="trial i uses seed SEED + i")
-    p.add_argument(
-        "--gripper", choices=("privileged", "learned"), help="default: the model's own mode"
-    )
-    p.add_argument(
-        "--rect",
-        type=float,
-        nargs=2,
-        metavar=("HALF_X", "HALF_Y"),
+    add_options(p, "trials", "workers")
+    OPTIONS["seed"].add(p, help="trial i uses seed SEED + i")
+    p.add_argument("--gripper", choices=GRIPPER_MODES, help="default: the model's own mode")
+    OPTIONS["rect"].add(
+        p,
         help="cube rectangle half-widths (default: the checkpoint's training rectangle, else "
         "the paper's 0.03 0.02)",
     )
@@ -357,20 +354,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--horizon", type=int, default=200, help="control steps per trial")
     p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
-    p.add_argument("--out", type=Path, default=Path("eval/results/lift120"))
+    OPTIONS["out"].add(
+        p, default=Path("eval/results/lift120"), help="folder for records and tables"
+    )
     p.add_argument(
         "--backend",
         choices=BACKENDS,
         default="processes",
         help="local worker processes, or Ray tasks (pip install 'stablenode-policy[ray]')",
     )
-    p.add_argument(
-        "--address",
-        help="with --backend ray: the cluster to join (auto, HOST:PORT); default: start a "
-        "local instance with --workers CPUs",
-    )
+    add_options(p, "address")
     p.add_argument("--trials-per-task", type=int, default=8, help="with --backend ray")
-    p.add_argument("--no-progress", action="store_true")
+    add_options(p, "no_progress")
 
 
 def run(args: argparse.Namespace) -> int:

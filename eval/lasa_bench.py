@@ -45,6 +45,7 @@ from stablenode_policy.eval.lasa_train import (
     train_lasa,
 )
 from stablenode_policy.lasa_model import LASA_RECIPES
+from stablenode_policy.options import OPTIONS, add_options
 
 __all__ = ["BACKENDS", "add_arguments", "run", "run_benchmark", "run_pair"]
 
@@ -229,8 +230,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         + ")",
     )
     p.add_argument("--points", type=int, default=100, help="training samples per demo")
-    p.add_argument("--out", default="eval/results/lasa", help="folder for records and summary")
-    p.add_argument("--seed", type=int, default=0, help="first seed")
+    OPTIONS["out"].add(p, default=Path("eval/results/lasa"), help="folder for records and summary")
+    OPTIONS["seed"].add(p, help="first seed")
     p.add_argument(
         "--seeds", type=int, default=1, help="train every pair with seeds SEED .. SEED+N-1"
     )
@@ -241,12 +242,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="one pair after another here, or one Ray task per (shape, method, seed) "
         "(pip install 'stablenode-policy[ray]')",
     )
-    p.add_argument(
-        "--address",
-        help="with --backend ray: the cluster to join (auto, HOST:PORT); default: start a "
-        "local instance with --workers CPUs",
-    )
-    p.add_argument("--workers", type=int, default=2, help="CPUs of a local Ray instance")
+    add_options(p, "address")
+    OPTIONS["workers"].add(p, help="CPUs of a local Ray instance")
     p.add_argument(
         "--variant",
         choices=tuple(LASA_RECIPES),
@@ -272,7 +269,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="train and verify nothing: rewrite OUT's tables and figures from its records",
     )
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    add_options(p, "no_progress")
 
 
 def write_tables(

@@ -41,6 +41,7 @@ from torch import Tensor
 
 from stablenode_policy.datasets.lasa import LasaShape, downsample, load_shape
 from stablenode_policy.eval.figures import save_figure
+from stablenode_policy.options import OPTIONS, add_options, number
 
 __all__ = [
     "IDENTITY_MAP_VARIANTS",
@@ -54,6 +55,11 @@ __all__ = [
 ]
 
 SHADOW_MARGIN = 0.15  # radians added to the obstacle's angular half-width
+#: The wall layer's width times the base candidate's quadratic weight q. The region's V is
+#: c / (1 + H / (width V0)) with V0 >= q |x|^2, so a fixed width * q keeps its shape across
+#: recipes: on Angle (no-flow recipe, q = 1, seed 0) width 1 gave a median FD of 19.4 mm and
+#: width 0.01 gave 3.9 mm.
+WIDTH_TIMES_Q = 1e-2
 #: LASA recipes without an output map (a constrained or two-attractor V lives in the data plane).
 IDENTITY_MAP_VARIANTS: tuple[str, ...] = ("no-flow", "paper")
 
@@ -215,7 +221,7 @@ def train_region(
     lr: float | None = None,
     seed: int = 0,
     level: float = 1e3,
-    width: float = 1.0,
+    width: float | None = None,
     progress: bool = True,
     variant: str = "no-flow",
 ) -> Any:
@@ -229,7 +235,8 @@ def train_region(
     (o, R, obstacles) = region
 
     def make_lyapunov(config: Any) -> Any:
-        V = RegionLyapunov(lasa_candidate(config), o, R, obstacles, level=level, width=width)
+        kappa = WIDTH_TIMES_Q / config.q if width is None else width
+        V = RegionLyapunov(lasa_candidate(config), o, R, obstacles, level=level, width=kappa)
         inside = V.contains(torch.as_tensor(demos_n.reshape(-1, 2), dtype=torch.float32))
         if not bool(inside.all()):
             raise ValueError(
@@ -271,7 +278,7 @@ def train_region(
         "atol": solver.atol,
         "step_size": solver.step_size,
         "level": level,
-        "width": width,
+        "width": model.dynamics.lyapunov.width,
     }
     return TrainedLasa("stablenode", shape, model, reproduce, train_s, losses, settings)
 
@@ -379,7 +386,7 @@ def run_region(
     outer: tuple[tuple[float, float], float] | None = None,
     obstacles: Sequence[tuple[tuple[float, float], float]] | None = None,
     level: float = 1e3,
-    width: float = 1.0,
+    width: float | None = None,
     starts: int = 1000,
     progress: bool = True,
     variant: str = "no-flow",
@@ -422,7 +429,7 @@ def run_region(
             "outer_radius": region[1],
             "obstacles": [{"center": list(c), "radius": r} for c, r in region[2]],
             "boundary_value_of_V": V.level,
-            "width": width,
+            "width": V.width,
             "level_of_E": level_of_E(model.dynamics),
             "invariance_guaranteed": V.guarantees_invariance(level_of_E(model.dynamics)),
         },
@@ -449,7 +456,7 @@ def run_region(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape", default="Angle", help="LASA shape name (default: Angle)")
     add_recipe_arguments(p)
-    p.add_argument("--seed", type=int, default=0)
+    add_options(p, "seed")
     p.add_argument(
         "--outer", default=None, help="outer disk X,Y,R in normalized units (default: automatic)"
     )
@@ -462,11 +469,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--level", type=float, default=1e3, help="V on the walls (default: 1000)")
     p.add_argument(
-        "--width", type=float, default=1.0, help="wall layer width per unit of V0 (default: 1)"
+        "--width",
+        type=number(0, strict=True),
+        default=None,
+        help=f"wall layer width per unit of V0 (default: {WIDTH_TIMES_Q:g} / q with q the "
+        "recipe's quadratic weight of V0: 1 for paper, 0.01 for no-flow)",
     )
     p.add_argument("--starts", type=int, default=1000, help="random starts in the region")
-    p.add_argument("--out", default="eval/results/lasa_region", help="folder for JSON and PNG")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    OPTIONS["out"].add(p, default=Path("eval/results/lasa_region"), help="folder for JSON and PNG")
+    add_options(p, "no_progress")
 
 
 def add_recipe_arguments(p: argparse.ArgumentParser) -> None:

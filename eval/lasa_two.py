@@ -45,6 +45,7 @@ import torch
 from stablenode_policy.datasets.lasa import LasaShape, Normalization, load_shape
 from stablenode_policy.eval.figures import save_figure
 from stablenode_policy.eval.lasa_region import add_recipe_arguments
+from stablenode_policy.options import OPTIONS, add_options
 
 __all__ = [
     "ATTRACTORS",
@@ -293,11 +294,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--shapes", default="Angle,Khamesh", help="two LASA shapes (default: Angle,Khamesh)"
     )
     add_recipe_arguments(p)
-    p.add_argument("--seed", type=int, default=0)
+    add_options(p, "seed")
     p.add_argument("--gamma", type=float, default=70.0, help="sigmoid scale (default: 70)")
     p.add_argument("--form", choices=("harmonic", "convex"), default="harmonic", help="blend form")
-    p.add_argument("--out", default="eval/results/lasa_two", help="folder for JSON and PNGs")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    OPTIONS["out"].add(p, default=Path("eval/results/lasa_two"), help="folder for JSON and PNGs")
+    add_options(p, "no_progress")
 
 
 def run(args: argparse.Namespace) -> int:

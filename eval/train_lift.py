@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stablenode_policy.checks import check_int, check_number
+from stablenode_policy.checks import check_int
 from stablenode_policy.train import rank_and_world
 
 __all__ = ["CHECKPOINT_NAME", "add_arguments", "dataset_rectangle", "run", "train_lift"]
@@ -70,7 +70,8 @@ def train_lift(
         out: Output folder; the checkpoint is ``out/model.pt``.
         n_demos: Demos to train on (the file's first ``n_demos``).
         model_overrides: :class:`~stablenode_policy.lift.model.LiftModelConfig` fields.
-        train_config: A :class:`~stablenode_policy.train.TrainConfig`.
+        train_config: A :class:`~stablenode_policy.train.TrainConfig`; ``None``: the default
+            recipe, :data:`~stablenode_policy.lift.model.LIFT_TRAIN`.
         resume: Continue from ``out/model.pt``; its configuration must match.
         force: Start over even if ``out/model.pt`` exists.
         checkpoint_every: Steps between checkpoints.
@@ -88,20 +89,21 @@ def train_lift(
     from stablenode_policy.datasets import load_demos
     from stablenode_policy.encoders import images_to_tensor
     from stablenode_policy.lift.model import (
+        LIFT_TRAIN,
         LiftModelConfig,
         OutputNormalization,
         build_lift_model,
         fit_normalization,
         prepare_targets,
     )
-    from stablenode_policy.train import TrainConfig, fit
+    from stablenode_policy.train import fit
 
     rank = rank_and_world()[0]
     device = torch.device(device)
     n_demos = check_int("--demos", n_demos, 1)
     augment = check_int("--augment", augment, 0)
     checkpoint_every = check_int("--checkpoint-every", checkpoint_every, 1)
-    train_config = train_config or TrainConfig(steps=1000, k=15.0, batch_size=120)
+    train_config = train_config or LIFT_TRAIN
     out = Path(out)
     path = out / CHECKPOINT_NAME
     if resume and force:
@@ -286,101 +288,103 @@ def _tensorboard_writer(out: Path) -> Any:
     return SummaryWriter(str(out / "tensorboard"))
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    from stablenode_policy.lift.model import GRIPPER_MODES
+# The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
+_TRAIN_FIELDS = ("steps", "lr", "batch_size", "k", "k_end", "seed")
+_MODEL_FIELDS = (
+    "gripper",
+    "samples",
+    "eps",
+    "s",
+    "alpha",
+    "encoder_head",
+    "channels",
+    "nominal_hidden",
+    "icnn_hidden",
+    "flow_hidden",
+)
+_MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
 
-    p.add_argument("--dataset", type=Path, default=Path("datasets/lift_scripted.hdf5"))
-    p.add_argument("--demos", type=int, default=120, help="demos to train on (file order)")
-    p.add_argument("--out", type=Path, default=Path("runs/lift120"), help="output folder")
-    p.add_argument("--gripper", choices=GRIPPER_MODES, default="privileged")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--batch-size", type=int, default=120, help="demos per step (N_B)")
-    p.add_argument("--samples", type=int, default=25, help="points per trajectory (N_S)")
-    p.add_argument("--k", type=float, default=15.0, help="initial-point weight of eq. (10)")
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from stablenode_policy.encoders import ENCODER_HEADS
+    from stablenode_policy.lift.model import GRIPPER_MODES, LIFT_TRAIN, LiftModelConfig
+    from stablenode_policy.options import add_config_options, add_options, int_at_least
+
     p.add_argument(
-        "--k-end",
-        type=float,
-        default=0.0,
-        help="weight of an end-point term |z(t_N) - z_d(t_N)|^2 (not in the paper; default 0)",
+        "--dataset",
+        type=Path,
+        default=Path("datasets/lift_scripted.hdf5"),
+        help="robomimic HDF5 file of Lift demos (ours or robomimic's)",
     )
-    p.add_argument("--eps", type=float, default=1e-4)
-    p.add_argument("--s", type=float, default=10.0)
-    p.add_argument("--alpha", type=float, default=1.0)
     p.add_argument(
-        "--encoder",
-        choices=("linear", "keypoints"),
-        default="linear",
-        help="linear: the paper's plain CNN, stride 2, channels 32,32,64,64; keypoints: a "
-        "spatial soft-argmax head, strides 2,2,1,1, 16 channels",
+        "--demos", type=int_at_least(1), default=120, help="demos to train on (file order)"
     )
-    p.add_argument("--channels", type=int, nargs=4, help="the encoder's conv widths")
-    p.add_argument("--hidden", type=int, nargs="+", help="nominal MLP widths (default 128 128)")
-    p.add_argument("--icnn-hidden", type=int, nargs="+", help="ICNN widths (default 32 32)")
-    p.add_argument("--flow-hidden", type=int, nargs="+", help="coupling widths (default 64 64)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    add_options(p, "out", out=Path("runs/lift120"))
+    train_help = {
+        "steps": "Adam steps",
+        "batch_size": "demos per step (N_B)",
+        "k": "initial-point weight of eq. (10)",
+        "k_end": "weight of an end-point term |z(t_N) - z_d(t_N)|^2 (not in the paper)",
+        "seed": "seed of the weights and of the batch sampler",
+    }
+    add_config_options(p, LIFT_TRAIN, _TRAIN_FIELDS, help=train_help)
+    model_help = {
+        "encoder_head": "linear: the paper's plain CNN, stride 2, channels 32,32,64,64; "
+        "keypoints: a spatial soft-argmax head, strides 2,2,1,1, 16 channels",
+        "nominal_hidden": "hidden widths of the nominal MLP f_theta",
+        "icnn_hidden": "hidden widths of each ICNN of the Lyapunov function",
+        "flow_hidden": "hidden widths of each coupling layer's conditioner",
+        "channels": "the encoder's conv widths (default: 32 32 64 64, or 16 16 16 16 with "
+        "--encoder keypoints)",
+    }
+    add_config_options(
+        p,
+        LiftModelConfig(),
+        _MODEL_FIELDS,
+        flags=_MODEL_FLAGS,
+        help=model_help,
+        choices={"gripper": GRIPPER_MODES, "encoder_head": ENCODER_HEADS},
+        unset=("channels",),
+    )
+    add_options(p, "threads")
     p.add_argument(
         "--device",
         choices=("cpu", "cuda"),
         default="cpu",
         help="where to train; under torchrun with cuda, each process uses cuda:LOCAL_RANK",
     )
-    p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument(
+        "--checkpoint-every",
+        type=int_at_least(1),
+        default=50,
+        help="steps between checkpoints of OUT/model.pt",
+    )
     p.add_argument(
         "--augment",
-        type=int,
+        type=int_at_least(0),
         default=0,
         metavar="N",
         help="add N synthetic demos: the cube moved in real demos' first frames, their paths "
         "bent to reach it (for few-shot training)",
     )
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
-    p.add_argument("--force", action="store_true", help="start over, replacing OUT/model.pt")
+    add_options(p, "force")
     p.add_argument("--tensorboard", action="store_true", help="log the loss to OUT/tensorboard")
-    p.add_argument("--no-progress", action="store_true")
+    add_options(p, "no_progress")
 
 
 def run(args: argparse.Namespace) -> int:
-    from stablenode_policy.train import TrainConfig
+    from stablenode_policy.lift.model import LIFT_TRAIN, LiftModelConfig
+    from stablenode_policy.options import config_from_args
 
     if args.threads is not None:
-        torch.set_num_threads(check_int("--threads", args.threads, 1))
-    for name in ("eps", "s", "alpha", "lr"):
-        check_number(f"--{name}", getattr(args, name), 0, strict=True, finite=True)
-    for name in ("k", "k_end"):
-        check_number(f"--{name.replace('_', '-')}", getattr(args, name), 0, finite=True)
-    check_int("--batch-size", args.batch_size, 1)
-    check_int("--steps", args.steps, 0)
-    config = TrainConfig(
-        steps=args.steps,
-        lr=args.lr,
-        batch_size=args.batch_size,
-        k=args.k,
-        k_end=args.k_end,
-        seed=args.seed,
-    )
-    overrides = {
-        "gripper": args.gripper,
-        "samples": args.samples,
-        "eps": args.eps,
-        "s": args.s,
-        "alpha": args.alpha,
-        "encoder_head": args.encoder,
-    }
-    if args.encoder == "keypoints":
-        overrides |= {"channels": (16, 16, 16, 16), "strides": (2, 2, 1, 1)}
-    for flag, field in (
-        ("channels", "channels"),
-        ("hidden", "nominal_hidden"),
-        ("icnn_hidden", "icnn_hidden"),
-        ("flow_hidden", "flow_hidden"),
-    ):
-        widths = getattr(args, flag)
-        if widths is not None:
-            if min(widths) < 1:
-                raise ValueError(f"--{flag.replace('_', '-')} widths must be >= 1, got {widths}")
-            overrides[field] = tuple(widths)
+        torch.set_num_threads(args.threads)
+    config = config_from_args(args, LIFT_TRAIN, _TRAIN_FIELDS)
+    base = LiftModelConfig()
+    if args.encoder_head == "keypoints":
+        base = dataclasses.replace(base, channels=(16, 16, 16, 16), strides=(2, 2, 1, 1))
+    model = config_from_args(args, base, _MODEL_FIELDS, flags=_MODEL_FLAGS)
+    overrides = {name: getattr(model, name) for name in (*_MODEL_FIELDS, "strides")}
     with _process_group(args.device) as device:
         path = train_lift(
             args.dataset,

@@ -59,6 +59,7 @@ from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.eval.figures import draw_verify
 from stablenode_policy.eval.verify_subjects import load_subject
 from stablenode_policy.model import StableNODE
+from stablenode_policy.options import OPTIONS, add_options
 from stablenode_policy.theorem1 import SettleResult, check_decrease, level_of_E, settle_each
 
 __all__ = ["DECREASE_TOL", "RISE_TOL", "add_arguments", "run", "sample_box", "verify"]
@@ -96,10 +97,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--critical-tol", type=float, default=1e-3, help="|grad V| below which a state is critical"
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="output folder (default: the checkpoint's)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_options(p, "seed", "no_progress")
+    OPTIONS["out"].add(p, help="output folder (default: the checkpoint's)")
+    OPTIONS["threads"].add(p, default=1, help="torch CPU threads")
 
 
 def run(args: argparse.Namespace) -> int:

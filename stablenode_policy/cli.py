@@ -14,6 +14,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from stablenode_policy.options import HelpFormatter
+
 __all__ = ["main", "COMMANDS"]
 
 # name -> (module, one-line help)
@@ -52,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
         mod = importlib.import_module(module)  # every command ships with the package
-        p = sub.add_parser(name, help=help_, description=help_)
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser
@@ -61,7 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a bad option (2, argparse has printed why)
+        return int(e.code or 0)
     args.argv = argv  # the command line, for commands that record it
     try:
         return int(args._run(args) or 0)

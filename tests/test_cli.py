@@ -9,9 +9,7 @@ from stablenode_policy.cli import COMMANDS, build_parser, main
 
 
 def test_help_lists_every_command(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["--help"])
-    assert e.value.code == 0
+    assert main(["--help"]) == 0
     out = capsys.readouterr().out
     block = out[out.index("  COMMAND\n") :].split("\n\n")[0]  # argparse's subcommand list
     listed = {m.group(1) for m in re.finditer(r"^    (\S+)", block, re.M)}
@@ -60,6 +58,5 @@ def test_bad_input_is_a_message_and_exit_2_not_a_traceback():
 
 
 def test_unknown_option_exits_2(capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["demo", "--stepz", "3"])
-    assert e.value.code == 2
+    assert main(["demo", "--stepz", "3"]) == 2
+    assert "--stepz" in capsys.readouterr().err

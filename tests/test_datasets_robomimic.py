@@ -232,7 +232,7 @@ def test_collect_refuses_to_overwrite_and_bad_rectangles(tmp_path, capsys):
     assert cli_main(["collect", "--out", out, "--rect", "0.08", "0.08", "--x-range", "0", "1"]) == 2
     assert "either --rect or --x-range" in capsys.readouterr().err
     assert cli_main(["collect", "--out", out, "--workers", "0"]) == 2
-    assert "workers must be a positive int" in capsys.readouterr().err
+    assert "argument --workers: must be a positive int, got 0" in capsys.readouterr().err
     assert cli_main(["collect", "--out", out, "--x-range", "0.1", "-0.1"]) == 2
     assert "x_range" in capsys.readouterr().err
     assert cli_main(["collect", "--out", out, "--demos", "0"]) == 2

@@ -184,8 +184,8 @@ def test_video_of_a_trial(tmp_path):
 def test_out_of_range_options_are_refused(tmp_path, capsys):
     out = tmp_path / "eval"
     for bad, message in (
-        (("--trials", "0"), "--trials must be an int >= 1"),
-        (("--workers", "-1"), "--workers must be an int >= 1"),
+        (("--trials", "0"), "argument --trials: must be a positive int, got 0"),
+        (("--workers", "-1"), "argument --workers: must be a positive int, got -1"),
         (("--policy", "oracle"), "--policy must name some of"),
         (("--policy", "checkpoint"), "needs --checkpoint"),
         (("--address", "auto"), "--address only applies to --backend ray"),

@@ -45,11 +45,13 @@ from ..flows import CouplingFlow
 from ..lyapunov import ConvexLyapunov, ProductLyapunov
 from ..model import SolverConfig, StableNODE
 from ..nets import MLP
+from ..train import TrainConfig
 
 __all__ = [
     "DESCENT_STEP",
     "GRASP_HEIGHT",
     "GRIPPER_MODES",
+    "LIFT_TRAIN",
     "LiftModelConfig",
     "OutputNormalization",
     "approach_end",
@@ -68,6 +70,13 @@ GRASP_HEIGHT = 0.82
 GRIPPER_MODES = ("privileged", "learned")
 # The paper's attractor offsets as fractions of its rectangle's half-widths.
 _ATTRACTOR_FRACTIONS = (0.025 / 0.03, 0.015 / 0.02)
+
+
+#: How ``stablenode train`` (and ``make run``) trains a Lift StableNODE by default: 1000 Adam
+#: steps of learning rate 3e-3 on batches of 40 demos, eq. (10)'s initial-point weight
+#: k = 15 and the same weight on the end-point term (without it, ``k_end = 0``, every plan
+#: converges to one point, blind to the image).
+LIFT_TRAIN = TrainConfig(steps=1000, lr=3e-3, batch_size=40, k=15.0, k_end=15.0)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
