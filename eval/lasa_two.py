@@ -9,7 +9,7 @@ normalized units). The Lyapunov function is the sigmoid blend of two convex ICNN
 library's exact-zero ``"harmonic"`` form by default; ``--form convex`` is the paper's formula).
 Everything else is a LASA recipe with identity maps (``--variant no-flow``, the default
 recipe's rates and multiple-shooting Euler windows, or ``paper``;
-:func:`~stablenode_policy.eval.lasa_region.fit_stablenode`), trained on the 14 demos together
+:func:`~stablenode_policy.eval.lasa_plane.fit_stablenode`), trained on the 14 demos together
 (times in units of the longer mean demo duration).
 
 Reported per demo: DTWD and discrete Frechet distance in mm against its own shape's demo (over
@@ -44,7 +44,7 @@ import torch
 
 from stablenode_policy.datasets.lasa import LasaShape, Normalization, load_shape
 from stablenode_policy.eval.figures import save_figure
-from stablenode_policy.eval.lasa_region import add_recipe_arguments
+from stablenode_policy.eval.lasa_plane import add_recipe_arguments
 from stablenode_policy.options import OPTIONS, add_options
 
 __all__ = [
@@ -122,7 +122,7 @@ def _train(
     variant: str,
 ) -> tuple[Any, list[float], float]:
     from stablenode_policy import SigmoidBlendLyapunov
-    from stablenode_policy.eval.lasa_region import fit_stablenode
+    from stablenode_policy.eval.lasa_plane import fit_stablenode
     from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, mean_duration
     from stablenode_policy.lasa_model import lasa_candidate
 
@@ -308,10 +308,6 @@ def run(args: argparse.Namespace) -> int:
     names = parse_names(args.shapes, SHAPES, "shape(s)")
     if len(names) != 2:
         raise ValueError(f"--shapes needs two different shapes, got {args.shapes!r}")
-    if args.steps is not None and args.steps < 0:
-        raise ValueError(f"--steps must be >= 0, got {args.steps}")
-    if not 2 <= args.points <= 1000:
-        raise ValueError(f"--points must be in [2, 1000], got {args.points}")
     torch.set_num_threads(1)
     path, r = run_two(
         (names[0], names[1]),

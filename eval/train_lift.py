@@ -308,7 +308,7 @@ _MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.encoders import ENCODER_HEADS
     from stablenode_policy.lift.model import GRIPPER_MODES, LIFT_TRAIN, LiftModelConfig
-    from stablenode_policy.options import add_config_options, add_options, int_at_least
+    from stablenode_policy.options import add_config_options, add_options, integer
 
     p.add_argument(
         "--dataset",
@@ -316,9 +316,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=Path("datasets/lift_scripted.hdf5"),
         help="robomimic HDF5 file of Lift demos (ours or robomimic's)",
     )
-    p.add_argument(
-        "--demos", type=int_at_least(1), default=120, help="demos to train on (file order)"
-    )
+    p.add_argument("--demos", type=integer(1), default=120, help="demos to train on (file order)")
     add_options(p, "out", out=Path("runs/lift120"))
     train_help = {
         "steps": "Adam steps",
@@ -355,13 +353,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--checkpoint-every",
-        type=int_at_least(1),
+        type=integer(1),
         default=50,
         help="steps between checkpoints of OUT/model.pt",
     )
     p.add_argument(
         "--augment",
-        type=int_at_least(0),
+        type=integer(0),
         default=0,
         metavar="N",
         help="add N synthetic demos: the cube moved in real demos' first frames, their paths "

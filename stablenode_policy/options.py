@@ -38,7 +38,7 @@ __all__ = [
     "add_options",
     "attribute_help",
     "config_from_args",
-    "int_at_least",
+    "integer",
     "number",
 ]
 
@@ -63,8 +63,8 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: {str(shown).replace('%', '%%')})".strip()
 
 
-def int_at_least(low: int) -> Callable[[str], int]:
-    """An argparse ``type``: an int ``>= low``."""
+def integer(low: int | None = None, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an int in ``[low, high]`` (``None``: unbounded)."""
 
     def parse(text: str) -> int:
         try:
@@ -72,7 +72,7 @@ def int_at_least(low: int) -> Callable[[str], int]:
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an int, got {text!r}") from None
         try:
-            return check_int("value", value, low)
+            return check_int("value", value, low, high)
         except ValueError as e:
             raise argparse.ArgumentTypeError(str(e).removeprefix("value ")) from None
 
@@ -118,13 +118,13 @@ def _option(flag: str, **kwargs: Any) -> Option:
 OPTIONS: dict[str, Option] = {
     o.flag.removeprefix("--").replace("-", "_"): o
     for o in (
-        _option("--seed", type=int_at_least(0), default=0, help="random seed"),
+        _option("--seed", type=integer(0), default=0, help="random seed"),
         _option("--out", type=Path, help="output folder"),
         _option("--no-progress", action="store_true", help="no progress bars"),
-        _option("--workers", type=int_at_least(1), default=2, help="worker processes"),
-        _option("--threads", type=int_at_least(1), help="torch CPU threads (default: torch's)"),
+        _option("--workers", type=integer(1), default=2, help="worker processes"),
+        _option("--threads", type=integer(1), help="torch CPU threads (default: torch's)"),
         _option("--force", action="store_true", help="start over, replacing what OUT holds"),
-        _option("--trials", type=int_at_least(1), default=1000, help="trials to run"),
+        _option("--trials", type=integer(1), default=1000, help="trials to run"),
         _option(
             "--rect",
             type=number(0, strict=True),

@@ -12,7 +12,7 @@ from stablenode_policy.options import (
     add_options,
     attribute_help,
     config_from_args,
-    int_at_least,
+    integer,
     number,
 )
 from stablenode_policy.train import TrainConfig
@@ -134,9 +134,11 @@ def test_unknown_field_and_option():
 
 
 def test_typed_checks():
-    assert int_at_least(0)("0") == 0
+    assert integer(0)("0") == 0
     with pytest.raises(argparse.ArgumentTypeError, match="an int >= 2, got 1"):
-        int_at_least(2)("1")
+        integer(2)("1")
+    with pytest.raises(argparse.ArgumentTypeError, match=r"an int in \[2, 1000\], got 1001"):
+        integer(2, 1000)("1001")
     assert number(0, 1)("0.5") == 0.5
     for bad in ("nan", "inf", "-0.1"):
         with pytest.raises(argparse.ArgumentTypeError):
@@ -193,3 +195,18 @@ def test_shared_flags_agree_across_commands(capsys):
     for command in ("collect", "evaluate"):
         assert main([command, "--rect", "0", "0.02"]) == 2
         assert "argument --rect: must be a positive finite number" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["lasa-region", "lasa-two"])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (("--points", "1"), "argument --points: must be an int in [2, 1000], got 1"),
+        (("--steps", "-1"), "argument --steps: must be an int >= 0, got -1"),
+        (("--lr", "0"), "argument --lr: must be a positive finite number, got 0.0"),
+    ],
+)
+def test_recipe_flags_of_the_data_plane_commands(command, bad, message, tmp_path, capsys):
+    assert main([command, *bad, "--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
