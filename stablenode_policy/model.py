@@ -5,7 +5,7 @@ r"""StableNODE (Definition 2): input map, stable latent dynamics, output map, at
 
 Attractors are given in output space, :math:`Z_e`, and placed in latent space as
 :math:`X_e = \psi_\theta^{-1}(Z_e)` before every solve, so they stay where the user put them
-while :math:`\psi_\theta` trains. This module is the only caller of torchdiffeq.
+while :math:`\psi_\theta` trains. Solves go through :mod:`stablenode_policy.integrators`.
 
 References:
     Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
@@ -19,16 +19,17 @@ import dataclasses
 from collections.abc import Sequence
 
 import torch
-import torchdiffeq
 from torch import Tensor, nn
 
 from .checks import check_number
 from .dynamics import StableDynamics
 from .flows import CouplingFlow
+from .integrators import ADJOINT_SOLVERS, euler_grid, odeint
 
 __all__ = ["PLAN_CHUNK", "StableNODE", "SolverConfig", "SOLVERS"]
 
-SOLVERS = ("dopri5", "euler", "rk4")
+#: The methods a StableNODE solves by: those of the integrators with an adjoint.
+SOLVERS = ADJOINT_SOLVERS
 #: Euler steps per compiled call when planning (:meth:`StableNODE.compile_planning`).
 PLAN_CHUNK = 4
 
@@ -209,67 +210,24 @@ class StableNODE(nn.Module):
             self.sync_attractors()
             with self.dynamics.lyapunov.cached():
                 cfg = self.solver
-                if cfg.method == "euler" and not cfg.adjoint:
-                    x = self._euler(x0, t)
-                else:
-                    options = {} if cfg.step_size is None else {"step_size": cfg.step_size}
-                    kwargs = dict(rtol=cfg.rtol, atol=cfg.atol, method=cfg.method, options=options)
-                    x = self._odeint(x0, t, kwargs).transpose(0, 1)
+                x = odeint(
+                    self.dynamics,
+                    x0,
+                    t,
+                    cfg.method,
+                    rtol=cfg.rtol,
+                    atol=cfg.atol,
+                    step_size=cfg.step_size,
+                    adjoint_params=self._adjoint_params() if cfg.adjoint else None,
+                )
         self.nfe = self.dynamics.nfe
         return x
 
-    def _euler_grid(self, t: Tensor) -> tuple[Tensor, list[tuple[int, int, int]]]:
-        """torchdiffeq's Euler grid for output times ``t``, and where each output comes from.
-
-        The grid runs from ``t[0]`` in steps of ``step_size`` (or is ``t`` itself), its last
-        point moved to ``t[-1]``. Output ``j`` is read after step ``i`` (grid ``i`` to
-        ``i + 1``) as ``(j, i, 0)`` grid point ``i``, ``(j, i, 1)`` grid point ``i + 1``, or
-        ``(j, i, 2)`` linear interpolation between them; output 0 is the initial state."""
-        h = self.solver.step_size
-        if h is None:
-            grid = t
-        else:
-            n = int(torch.ceil((t[-1] - t[0]) / h + 1).item())
-            grid = torch.arange(0, n, dtype=t.dtype, device=t.device) * h + t[0]
-            grid[-1] = t[-1]
-        grid_s, t_s = grid.tolist(), t.tolist()
-        slots, j = [], 1
-        for i in range(len(grid_s) - 1):
-            t0, t1 = grid_s[i], grid_s[i + 1]
-            while j < len(t_s) and t1 >= t_s[j]:
-                slots.append((j, i, 0 if t_s[j] == t0 else 1 if t_s[j] == t1 else 2))
-                j += 1
-        return grid, slots
-
-    def _euler(self, x0: Tensor, t: Tensor) -> Tensor:
-        """Explicit Euler on torchdiffeq's grid, with its linear interpolation at the output
-        times, operation for operation (so the same numbers); ``(B, T, d)``. A Python loop
-        without the solver's per-step machinery."""
-        grid, slots = self._euler_grid(t)
-        dts = (grid[1:] - grid[:-1]).unbind()
-        # Filled in place, as torchdiffeq does, so that backward sums in the same order.
-        out = torch.empty(len(t), *x0.shape, dtype=x0.dtype, device=x0.device)
-        out[0] = x0
-        k, y0 = 0, x0
-        for i, dt in enumerate(dts):
-            y1 = y0 + dt * self.dynamics(grid[i], y0)
-            while k < len(slots) and slots[k][1] == i:
-                j, _, kind = slots[k]
-                if kind == 0:
-                    out[j] = y0
-                elif kind == 1:
-                    out[j] = y1
-                else:
-                    out[j] = y0 + (t[j] - grid[i]) / (grid[i + 1] - grid[i]) * (y1 - y0)
-                k += 1
-            y0 = y1
-        return out.transpose(0, 1)
-
     def _euler_compiled(self, x0: Tensor, t: Tensor) -> Tensor:
-        """:meth:`_euler` without autograd, :data:`PLAN_CHUNK` compiled steps per call, then
-        every output at once. The first step is eager: it fills whatever the Lyapunov
+        """The ``"euler"`` integrator without autograd, :data:`PLAN_CHUNK` compiled steps per
+        call, then every output at once. The first step is eager: it fills whatever the Lyapunov
         function's memo lacks (the compiled steps only read it)."""
-        grid, slots = self._euler_grid(t)
+        grid, slots = euler_grid(t, self.solver.step_size)
         dts = grid[1:] - grid[:-1]
         self.dynamics.nfe += len(dts)
         ys = [x0.unsqueeze(0), (x0 + dts[0] * self.dynamics.terms(x0).f_hat).unsqueeze(0)]
@@ -288,18 +246,13 @@ class StableNODE(nn.Module):
         out = torch.where(kind == 0, lo, torch.where(kind == 1, hi, lo + w * (hi - lo)))
         return out.transpose(0, 1)
 
-    def _odeint(self, x0: Tensor, t: Tensor, kwargs: dict) -> Tensor:
-        cfg = self.solver
-        if cfg.adjoint:
-            # The latent attractors depend on the flow's weights, which are not parameters of
-            # the dynamics module: hand them to the adjoint solve explicitly.
-            params = list(self.dynamics.parameters())
-            if self.flow is not None and self.z_star is not None:
-                params += list(self.flow.parameters())
-            return torchdiffeq.odeint_adjoint(
-                self.dynamics, x0, t, adjoint_params=tuple(params), **kwargs
-            )
-        return torchdiffeq.odeint(self.dynamics, x0, t, **kwargs)
+    def _adjoint_params(self) -> list[Tensor]:
+        # The latent attractors depend on the flow's weights, which are not parameters of
+        # the dynamics module: hand them to the adjoint solve explicitly.
+        params = list(self.dynamics.parameters())
+        if self.flow is not None and self.z_star is not None:
+            params += list(self.flow.parameters())
+        return params
 
     def forward(self, y: Tensor, t: Tensor) -> Tensor:
         r"""Generate :math:`z(t) = \psi_\theta(x(t))` with shape ``(B, T, d)`` from inputs ``y``."""

@@ -9,8 +9,8 @@ from stablenode_policy.baselines import (
     finite_difference_velocities,
     fit_dsd,
     fit_ef,
-    rk4,
 )
+from stablenode_policy.integrators import odeint
 from stablenode_policy.train import TrainConfig
 
 
@@ -113,7 +113,7 @@ def test_rk4_is_fourth_order_on_a_linear_system(float64):
     A = torch.tensor([[0.0, 1.0], [-1.0, -0.2]])
 
     def err(substeps: int) -> float:
-        x = rk4(lambda v: v @ A.T, x0, t, substeps=substeps)[0, -1]
+        x = odeint(lambda _, v: v @ A.T, x0, t, "rk4-classic", substeps=substeps)[0, -1]
         return (x - torch.linalg.matrix_exp(2 * A) @ x0[0]).norm().item()
 
     assert err(1) / err(2) == pytest.approx(16, rel=0.2)

@@ -30,7 +30,8 @@ Integrators (:data:`INTEGRATORS`), with their expected order:
 * :func:`~stablenode_policy.solvers.integrate_each` (per-start dopri5, 5; the stepper of
   :func:`~stablenode_policy.theorem1.settle_each` too), and with ``stiff=`` a float64 copy of
   the model (switches stiff starts to ode23s, order 2).
-* :func:`~stablenode_policy.baselines.euclideanizing_flows.rk4` (classical RK4, 4) on the
+* :func:`~stablenode_policy.integrators.odeint`'s ``"rk4-classic"`` (classical RK4, 4; the
+  Euclideanizing Flows baseline's) on the
   plain field ``x -> f_hat(x)``.
 
 Checks: adaptive solvers at tight rtol/atol meet a per-(integrator, dtype) bound on the
@@ -72,7 +73,8 @@ from torch import Tensor
 from torchdiffeq._impl.odeint import SOLVERS as TORCHDIFFEQ_METHODS
 
 from stablenode_policy import Lyapunov, StableDynamics, StableNODE
-from stablenode_policy.baselines.euclideanizing_flows import rk4 as ef_rk4
+from stablenode_policy.integrators import SOLVERS as INTEGRATOR_METHODS
+from stablenode_policy.integrators import odeint
 from stablenode_policy.model import SOLVERS, SolverConfig
 from stablenode_policy.solvers import integrate_each
 
@@ -295,8 +297,10 @@ def _each(stiff: bool) -> Callable[..., Paths]:
 def _ef_rk4(problem: Problem, dtype: torch.dtype, h: float | None) -> Paths:
     t = problem.times(dtype)
     substeps = round(problem.t_end / (problem.n_times - 1) / h)
+    field = problem.field(dtype)
     with torch.no_grad():
-        return _grid_paths(ef_rk4(problem.field(dtype), problem.start(dtype), t, substeps), t)
+        x = odeint(lambda _, x: field(x), problem.start(dtype), t, "rk4-classic", substeps=substeps)
+        return _grid_paths(x, t)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -513,6 +517,8 @@ def test_the_table_covers_every_solver_the_model_accepts():
     assert {(m, adj) for m, adj, c in node if not c} == both
     assert ("euler", False, True) in node
     assert {i.name for i in INTEGRATORS} >= {"each-dopri5", "each-ode23s", "ef-rk4"}
+    # The registry holds the model's methods and the classical RK4 of ef-rk4, nothing else.
+    assert set(INTEGRATOR_METHODS) == set(SOLVERS) | {"rk4-classic"}
     # SOLVERS is exactly what SolverConfig's validation accepts among torchdiffeq's methods.
     for method in TORCHDIFFEQ_METHODS:
         if method in SOLVERS:
@@ -523,3 +529,15 @@ def test_the_table_covers_every_solver_the_model_accepts():
     assert len({i.name for i in INTEGRATORS}) == len(INTEGRATORS)
     assert all(set(i.tol) == set(DTYPES) for i in INTEGRATORS)
     assert all(set(p.steps) == {i.order for i in FIXED} for p in PROBLEMS)
+
+
+def test_odeint_refuses_what_it_cannot_do():
+    x0, t = torch.zeros(2, 2), torch.linspace(0, 1, 5)
+    with pytest.raises(ValueError, match="method must be one of"):
+        odeint(lambda _, x: -x, x0, t, "midpoint")
+    with pytest.raises(ValueError, match="has no adjoint"):
+        odeint(lambda _, x: -x, x0, t, "rk4-classic", adjoint_params=())
+    with pytest.raises(ValueError, match="strictly increasing"):
+        odeint(lambda _, x: -x, x0, t.flip(0), "euler")
+    with pytest.raises(ValueError, match="substeps"):
+        odeint(lambda _, x: -x, x0, t, "rk4-classic", substeps=0)

@@ -7,7 +7,6 @@ from .euclideanizing_flows import (
     finite_difference_velocities,
     fit_ef,
     rff_conditioner,
-    rk4,
 )
 
 __all__ = [
@@ -18,5 +17,4 @@ __all__ = [
     "fit_dsd",
     "fit_ef",
     "rff_conditioner",
-    "rk4",
 ]

@@ -17,8 +17,8 @@ Training regresses :math:`\dot x` onto demonstrated velocities with the original
 loss. The velocities come from finite differences, which EF needs but StableNODE and DSD do not:
 :func:`finite_difference_velocities` resamples each demo, smooths it with a Gaussian kernel and
 takes central differences. Rollouts integrate :math:`\dot x` with a fixed-step classical
-Runge-Kutta method (:func:`rk4`, kept here rather than calling torchdiffeq, which only
-``model.py`` calls); the closed-form solution above is :meth:`EuclideanizingFlow.exact`.
+Runge-Kutta method (``"rk4-classic"`` of :mod:`stablenode_policy.integrators`); the
+closed-form solution above is :meth:`EuclideanizingFlow.exact`.
 
 References:
     Rana, Li, Wierzbicki, Dhaliwal, Meier, Ratliff and Boots. Euclideanizing Flows:
@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 
 from ..checks import check_int, check_number
 from ..flows import CouplingFlow
+from ..integrators import odeint
 
 __all__ = [
     "EF_LOSSES",
@@ -49,7 +50,6 @@ __all__ = [
     "finite_difference_velocities",
     "fit_ef",
     "rff_conditioner",
-    "rk4",
 ]
 
 
@@ -168,38 +168,9 @@ class EuclideanizingFlow(nn.Module):
         return self.psi.inverse(y_star.unsqueeze(1) + decay[None, :, None] * y0.unsqueeze(1))
 
     def rollout(self, x0: Tensor, t: Tensor, substeps: int = 1) -> Tensor:
-        """Integrate from ``x0`` ``(B, d)`` with :func:`rk4` at times ``t`` ``(T,)``;
-        returns ``(B, T, d)``."""
-        return rk4(self, x0, t, substeps=substeps)
-
-
-def rk4(f: Callable[[Tensor], Tensor], x0: Tensor, t: Tensor, substeps: int = 1) -> Tensor:
-    r"""Classical fixed-step Runge-Kutta for the autonomous :math:`\dot x = f(x)`.
-
-    Arguments:
-        f: the field, ``(B, d) -> (B, d)``.
-        x0: initial states at ``t[0]``, ``(B, d)``.
-        t: strictly increasing output times, ``(T,)``.
-        substeps: RK4 steps between consecutive output times (``>= 1``).
-
-    Returns:
-        The solution at ``t``, ``(B, T, d)`` (``[:, 0]`` is ``x0``).
-    """
-    t = torch.as_tensor(t, dtype=x0.dtype)
-    if t.ndim != 1 or t.numel() < 1 or not (t[1:] > t[:-1]).all():
-        raise ValueError("t must be a 1-D strictly increasing tensor")
-    check_int("substeps", substeps, 1)
-    xs, x = [x0], x0
-    for dt in (t[1:] - t[:-1]).tolist():
-        h = dt / substeps
-        for _ in range(substeps):
-            k1 = f(x)
-            k2 = f(x + 0.5 * h * k1)
-            k3 = f(x + 0.5 * h * k2)
-            k4 = f(x + h * k3)
-            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
-        xs.append(x)
-    return torch.stack(xs, dim=1)
+        """Integrate from ``x0`` ``(B, d)`` by classical RK4 with ``substeps`` steps between
+        consecutive times ``t`` ``(T,)``; returns ``(B, T, d)``."""
+        return odeint(lambda _, x: self(x), x0, t, "rk4-classic", substeps=substeps)
 
 
 def finite_difference_velocities(
