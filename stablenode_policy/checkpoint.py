@@ -16,7 +16,6 @@ renamed over it, so a run killed mid-write leaves the previous checkpoint intact
 from __future__ import annotations
 
 import copy
-import dataclasses
 import os
 import subprocess
 import tempfile
@@ -27,7 +26,6 @@ from typing import Any
 import torch
 
 __all__ = [
-    "ConfigDict",
     "CheckpointError",
     "FORMAT",
     "VERSION",
@@ -43,22 +41,6 @@ _HEADER = ("format", "version", "kind", "model_config", "state_dict")
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and what is wrong."""
-
-
-class ConfigDict:
-    """``to_dict`` and ``from_dict`` for the config dataclasses that checkpoints store: a
-    plain dict of every field, and back with a clear error for a key the class lacks."""
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> Any:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise TypeError(f"unknown {cls.__name__} option(s) {unknown}")
-        return cls(**data)
 
 
 def code_revision() -> str:

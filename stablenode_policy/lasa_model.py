@@ -23,8 +23,8 @@ from typing import Any
 
 import torch
 
-from .checkpoint import ConfigDict
 from .checks import check_int, check_number, check_widths
+from .config import ConfigDict
 from .dynamics import GRAD_V, StableDynamics
 from .flows import CouplingFlow, FlowInverse
 from .lyapunov import ConvexLyapunov

@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..checkpoint import ConfigDict
 from ..checks import check_int, check_number, check_widths
+from ..config import ConfigDict
 from ..dynamics import StableDynamics
 from ..encoders import ConvEncoder
 from ..flows import CouplingFlow
