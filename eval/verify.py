@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -240,21 +241,20 @@ def verify(
     if horizon is None:
         horizon = 3.0 * max(1.0, math.log(max(V0_max / level, 1.0))) / dyn.alpha
     critical_time = min(1.0 / dyn.alpha, horizon / 50)
+    settle = functools.partial(
+        settle_each,
+        horizon=horizon,
+        rtol=rtol,
+        atol=atol,
+        critical_tol=critical_tol,
+        critical_time=critical_time,
+        stiff=check,
+        lyapunov=check.dynamics.lyapunov,
+        climb_tol=rise_tol,
+    )
     bar = _progress_bar(horizon, n_all, progress)
     try:
-        r = settle_each(
-            work,
-            x0,
-            horizon=horizon,
-            rtol=rtol,
-            atol=atol,
-            critical_tol=critical_tol,
-            critical_time=critical_time,
-            stiff=check,
-            lyapunov=check.dynamics.lyapunov,
-            climb_tol=rise_tol,
-            progress=bar.update if bar is not None else None,
-        )
+        r = settle(work, x0, progress=bar.update if bar is not None else None)
     finally:
         if bar is not None:
             bar.close()
@@ -262,17 +262,7 @@ def verify(
     # broke down, is solved again in float64 throughout, and that outcome counts.
     again = (~r.finite | r.dropped).nonzero().squeeze(-1)
     if again.numel():
-        r64 = settle_each(
-            check,
-            x0[again].double(),
-            horizon=horizon,
-            rtol=rtol,
-            atol=atol,
-            critical_tol=critical_tol,
-            critical_time=critical_time,
-            stiff=check,
-            climb_tol=rise_tol,
-        )
+        r64 = settle(check, x0[again].double())
         r = _replace_rows(r, again, r64)
     report = build_report(
         r,
