@@ -1,6 +1,7 @@
 """The Lift task on top of the math: the paper's image-to-trajectory model and its training
 targets (:mod:`.model`), the OSC waypoint tracker that executes a plan (:mod:`.tracker`) and
-the trained model as a Gymnasium policy (:mod:`.policy`).
+the trained model as a Gymnasium policy (:mod:`.policy`) and behind robomimic's rollout
+interface (:mod:`.robomimic_policy`).
 
 Nothing here imports a simulator: :mod:`stablenode_policy.envs` (robosuite) builds on it.
 """
@@ -19,6 +20,7 @@ from .model import (
     prepare_targets,
 )
 from .policy import PLAN_HORIZON, StableNODEPolicy
+from .robomimic_policy import RobomimicPolicy
 from .tracker import (
     POSITION_SCALE,
     ROTATION_SCALE,
@@ -40,6 +42,7 @@ __all__ = [
     "TRACKER_MODES",
     "LiftModelConfig",
     "OutputNormalization",
+    "RobomimicPolicy",
     "StableNODEPolicy",
     "TrackerConfig",
     "WaypointTracker",
