@@ -49,6 +49,7 @@ __all__ = [
     "close_sim_env",
     "render_frame",
     "seed_episode_rng",
+    "LATER_FRAMES",
     "STATE_KEYS",
     "TABLE_HEIGHT",
 ]
@@ -57,6 +58,8 @@ __all__ = [
 TABLE_HEIGHT = 0.8
 
 #: Low-dimensional observation keys, all float64, with their shapes.
+#: What :class:`LiftEnv` puts in ``agentview_image`` after the reset step.
+LATER_FRAMES = ("repeat", "zeros", "live")
 STATE_KEYS: dict[str, tuple[int, ...]] = {
     "robot0_eef_pos": (3,),
     "robot0_eef_quat": (4,),
@@ -83,8 +86,9 @@ class LiftConfig:
         camera: robosuite camera that renders the frame.
         control_freq: Control steps per second, Hz.
         later_frames: What ``agentview_image`` holds after the reset step: ``"repeat"`` the
-            reset frame (a policy that plans from the first frame can read it at any step), or
-            ``"zeros"``.
+            reset frame (a policy that plans from the first frame can read it at any step),
+            ``"zeros"``, or ``"live"``: a frame rendered at every step, for closed-loop
+            policies (one render per step, ~40 ms at 84x84 against ~7 ms for the bare step).
         hard_reset: Rebuild the MuJoCo model at every reset (new cube size, 0.17-1.3 s each)
             instead of robosuite's soft reset.
         scene_seed: Seeds the scene built at construction (the cube's size); ``None`` draws
@@ -98,7 +102,7 @@ class LiftConfig:
     image_size: int = 84
     camera: str = "agentview"
     control_freq: float = 20.0
-    later_frames: Literal["repeat", "zeros"] = "repeat"
+    later_frames: Literal["repeat", "zeros", "live"] = "repeat"
     hard_reset: bool = False
     scene_seed: int | None = 0
 
@@ -120,8 +124,10 @@ class LiftConfig:
         object.__setattr__(self, "horizon", check_int("horizon", self.horizon, 1))
         object.__setattr__(self, "image_size", check_int("image_size", self.image_size, 8, 1024))
         check_number("control_freq", self.control_freq, 0, strict=True)
-        if self.later_frames not in ("repeat", "zeros"):
-            raise ValueError(f"later_frames must be 'repeat' or 'zeros', got {self.later_frames!r}")
+        if self.later_frames not in LATER_FRAMES:
+            raise ValueError(
+                f"later_frames must be one of {LATER_FRAMES}, got {self.later_frames!r}"
+            )
         if self.scene_seed is not None:
             seed = check_int("scene_seed", self.scene_seed, what="an int or None")
             object.__setattr__(self, "scene_seed", seed)
@@ -272,7 +278,7 @@ class LiftEnv(gym.Env):
 
     Observations (a ``Dict``):
         ``agentview_image``: uint8 ``(S, S, 3)``, the frame rendered at reset, upright; later
-        steps repeat it or hold zeros (``LiftConfig.later_frames``).
+        steps repeat it, hold zeros or render a live frame (``LiftConfig.later_frames``).
         ``robot0_eef_pos`` ``(3,)``, ``robot0_eef_quat`` ``(4,)`` (xyzw),
         ``robot0_gripper_qpos`` ``(2,)``, ``cube_pos`` ``(3,)``: float64, world frame, from
         the simulator at that step.
@@ -288,18 +294,31 @@ class LiftEnv(gym.Env):
         config: The scene; default ``LiftConfig()``.
         render_mode: ``None`` or ``"rgb_array"`` (:meth:`render` renders the current scene,
             at the cost of one frame).
+        render_size: Side of :meth:`render`'s frames, pixels; default ``image_size``.
         changes: :class:`LiftConfig` field overrides, e.g. ``horizon=300``.
+
+    Registered with ``max_episode_steps=200`` (the default ``horizon``), so that
+    ``gymnasium.make`` adds its ``TimeLimit``; with another ``horizon``, pass the same
+    ``max_episode_steps`` too (``gymnasium.make(..., horizon=300, max_episode_steps=300)``):
+    episodes end at the smaller of the two.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(
-        self, config: LiftConfig | None = None, render_mode: str | None = None, **changes: Any
+        self,
+        config: LiftConfig | None = None,
+        render_mode: str | None = None,
+        render_size: int | None = None,
+        **changes: Any,
     ) -> None:
         self.config = (config or LiftConfig()).replace(**changes)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
+        self.render_size = self.config.image_size
+        if render_size is not None:
+            self.render_size = check_int("render_size", render_size, 8, 4096)
         self.metadata = {**self.metadata, "render_fps": self.config.control_freq}
         size = self.config.image_size
         self.observation_space = gym.spaces.Dict(
@@ -339,8 +358,12 @@ class LiftEnv(gym.Env):
         raw, reward, _, _ = self.sim_env.step(action)
         self._steps += 1
         success = bool(self.sim_env._check_success())
-        frame = self._frame.copy() if self.config.later_frames == "repeat" else None
-        if frame is None:
+        later = self.config.later_frames
+        if later == "live":
+            frame = render_frame(self.sim_env, self.config.camera, self.config.image_size)
+        elif later == "repeat":
+            frame = self._frame.copy()
+        else:
             frame = np.zeros_like(self._frame)
         truncated = self._steps >= self.config.horizon
         return (
@@ -352,10 +375,11 @@ class LiftEnv(gym.Env):
         )
 
     def render(self) -> np.ndarray | None:
-        """The current scene as an upright uint8 ``(S, S, 3)`` frame, in ``"rgb_array"`` mode."""
+        """The current scene as an upright uint8 ``(R, R, 3)`` frame (``R = render_size``), in
+        ``"rgb_array"`` mode."""
         if self.render_mode != "rgb_array":
             return None
-        return render_frame(self.sim_env, self.config.camera, self.config.image_size)
+        return render_frame(self.sim_env, self.config.camera, self.render_size)
 
     def close(self) -> None:
         if getattr(self, "sim_env", None) is not None:

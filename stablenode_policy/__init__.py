@@ -75,7 +75,11 @@ def _register_envs() -> None:
     from gymnasium.envs.registration import register, registry
 
     if "StableNODE/Lift-v0" not in registry:
-        register(id="StableNODE/Lift-v0", entry_point="stablenode_policy.envs.lift:LiftEnv")
+        register(
+            id="StableNODE/Lift-v0",
+            entry_point="stablenode_policy.envs.lift:LiftEnv",
+            max_episode_steps=200,  # LiftConfig().horizon (tests/test_envs.py checks they agree)
+        )
 
 
 _register_envs()

@@ -16,6 +16,7 @@ import pytest
 
 from stablenode_policy.datasets.scripted import DemoStyle, ScriptedLiftExpert, plan_lift
 from stablenode_policy.envs import LiftConfig, LiftEnv
+from stablenode_policy.envs.lift import render_frame
 from stablenode_policy.lift.tracker import (
     TrackerConfig,
     WaypointTracker,
@@ -322,6 +323,41 @@ def test_zeroed_later_frames_and_truncation_at_the_horizon():
         assert flags == [(False, False)] * 3 + [(False, True)]
     finally:
         env.close()
+
+
+def test_registration_limits_episodes_to_the_default_horizon():
+    import gymnasium
+
+    spec = gymnasium.spec("StableNODE/Lift-v0")
+    assert spec.max_episode_steps == LiftConfig().horizon == 200
+
+
+@pytest.mark.sim
+def test_live_frames_render_every_step_and_render_takes_its_own_size():
+    import gymnasium
+
+    env = gymnasium.make(
+        "StableNODE/Lift-v0", later_frames="live", render_mode="rgb_array", render_size=128
+    )
+    try:
+        assert type(env).__name__ == "TimeLimit" and env.spec.max_episode_steps == 200
+        first, _ = env.reset(seed=0)
+        up = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0], np.float32)
+        frames = [first["agentview_image"]]
+        for _ in range(6):  # the hand rises into view
+            obs, *_ = env.step(up)
+            frames.append(obs["agentview_image"])
+        sim = env.unwrapped.sim_env
+        np.testing.assert_array_equal(frames[-1], render_frame(sim, "agentview", 84))
+        assert all(f.shape == (84, 84, 3) and f.dtype == np.uint8 for f in frames)
+        assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).sum() > 1000
+        np.testing.assert_array_equal(env.unwrapped.first_frame, frames[0])
+        assert env.render().shape == (128, 128, 3)
+    finally:
+        env.close()
+    env = gymnasium.make("StableNODE/Lift-v0", horizon=300, max_episode_steps=300)
+    assert env.spec.max_episode_steps == 300 and env.unwrapped.config.horizon == 300
+    env.close()
 
 
 @pytest.mark.sim
