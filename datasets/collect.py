@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from stablenode_policy.checks import check_int
+from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame, seed_episode_rng
 from stablenode_policy.options import OPTIONS, add_options
 
@@ -242,6 +243,7 @@ def collect_demos(
     Returns:
         :class:`CollectSummary`.
     """
+    require_headless_gl()
     check_int("n_demos", n_demos, 1)
     check_int("workers", workers, 1)
     if not 0 <= valid_fraction < 1:  # checked now, not after an hour of collecting

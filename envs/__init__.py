@@ -2,9 +2,21 @@
 task layer's, :mod:`stablenode_policy.lift.tracker`).
 
 robosuite itself is imported only when an env is built, so importing this package is cheap.
+Importing it chooses MuJoCo's headless OpenGL backend (:mod:`.gl`) unless ``MUJOCO_GL`` is set.
 """
 
-from .lift import STATE_KEYS, TABLE_HEIGHT, LiftConfig, LiftEnv, make_lift_env, render_frame
+from .gl import choose_headless_gl, require_headless_gl
+
+choose_headless_gl()
+
+from .lift import (  # noqa: E402
+    STATE_KEYS,
+    TABLE_HEIGHT,
+    LiftConfig,
+    LiftEnv,
+    make_lift_env,
+    render_frame,
+)
 
 __all__ = [
     "STATE_KEYS",
@@ -12,5 +24,7 @@ __all__ = [
     "LiftConfig",
     "LiftEnv",
     "make_lift_env",
+    "choose_headless_gl",
     "render_frame",
+    "require_headless_gl",
 ]

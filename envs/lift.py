@@ -200,6 +200,9 @@ def make_lift_env(config: LiftConfig | None = None, **changes: Any) -> Any:
         cube placement and the arm's start-pose noise; replace it to seed an episode.
     """
     config = (config or LiftConfig()).replace(**changes)
+    from .gl import require_headless_gl
+
+    require_headless_gl()
     import robosuite
     from robosuite.utils.placement_samplers import UniformRandomSampler
 

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from stablenode_policy.checks import check_int
+from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.eval.trials import (
     FAULTS,
     LearnedPolicy,
@@ -138,6 +139,7 @@ def evaluate(
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if address is not None and backend != "ray":
         raise ValueError("--address only applies to --backend ray")
+    require_headless_gl()  # one clear line here, not one failure per trial in the workers
     least_values = {"trials": 1, "workers": 1, "seed": 0, "video": 0, "trials-per-task": 1}
     for name, value in (
         ("trials", trials),

@@ -6,42 +6,24 @@ The library modules here hold the math and the learning and never import a simul
 
 from __future__ import annotations
 
-import os
-
-
-def _default_headless_gl() -> None:
-    # MuJoCo reads MUJOCO_GL when it first renders; choose a headless backend before any
-    # simulator import: EGL where an NVIDIA GPU is present or libOSMesa is missing, OSMesa
-    # (predictable on CPU) otherwise.
-    if "MUJOCO_GL" not in os.environ:
-        import ctypes.util
-
-        egl = os.path.exists("/dev/nvidiactl") or ctypes.util.find_library("OSMesa") is None
-        os.environ["MUJOCO_GL"] = "egl" if egl else "osmesa"
-    if "PYOPENGL_PLATFORM" not in os.environ:
-        os.environ["PYOPENGL_PLATFORM"] = os.environ["MUJOCO_GL"]
-
-
-_default_headless_gl()
-
-from .constraints import RegionLyapunov  # noqa: E402
-from .dynamics import DynamicsTerms, StableDynamics  # noqa: E402
-from .encoders import ConvEncoder, images_to_tensor  # noqa: E402
-from .flows import AffineCoupling, CouplingFlow, mlp_conditioner  # noqa: E402
-from .losses import (  # noqa: E402
+from .constraints import RegionLyapunov
+from .dynamics import DynamicsTerms, StableDynamics
+from .encoders import ConvEncoder, images_to_tensor
+from .flows import AffineCoupling, CouplingFlow, mlp_conditioner
+from .losses import (
     average_hausdorff,
     initial_point_loss,
     mse_trajectory_loss,
     trajectory_loss,
 )
-from .lyapunov import (  # noqa: E402
+from .lyapunov import (
     ConvexLyapunov,
     Lyapunov,
     ProductLyapunov,
     SigmoidBlendLyapunov,
 )
-from .model import SolverConfig, StableNODE  # noqa: E402
-from .nets import ICNN, MLP  # noqa: E402
+from .model import SolverConfig, StableNODE
+from .nets import ICNN, MLP
 
 __version__ = "0.1.0"
 

@@ -496,7 +496,8 @@ def test_without_libosmesa_the_package_picks_egl_and_lift_still_renders():
     # EGL (Mesa's, on a CPU machine) and the env's first frame renders.
     code = (
         "import ctypes.util, os\n"
-        "ctypes.util.find_library = lambda name: None\n"
+        "find = ctypes.util.find_library\n"
+        "ctypes.util.find_library = lambda name: None if name == 'OSMesa' else find(name)\n"
         "import stablenode_policy\n"
         "from stablenode_policy.envs import LiftEnv\n"
         "env = LiftEnv()\n"
@@ -511,3 +512,32 @@ def test_without_libosmesa_the_package_picks_egl_and_lift_still_renders():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "egl (84, 84, 3) uint8 1", out.stdout
+
+
+def test_without_any_headless_gl_library_commands_say_what_to_install(tmp_path):
+    """Neither libEGL nor libOSMesa (hidden from the library lookup): `evaluate` and
+    `collect` stop with one line naming the packages, before any simulator is built."""
+    code = (
+        "import ctypes.util, sys\n"
+        "ctypes.util.find_library = lambda name: None\n"
+        "from stablenode_policy.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    for argv in (
+        ["evaluate", "--policy", "blind", "--trials", "1", "--out", str(tmp_path / "e")],
+        ["collect", "--demos", "1", "--out", str(tmp_path / "d.hdf5")],
+    ):
+        out = subprocess.run(
+            [sys.executable, "-c", code, *argv],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert out.returncode == 2, out.stderr[-2000:]
+        lines = [line for line in out.stderr.splitlines() if line.strip()]
+        assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+        assert "libegl1" in lines[0] and "libosmesa6" in lines[0], lines[0]
+        assert "MUJOCO_GL" not in out.stdout
+    assert not (tmp_path / "e").exists() and not (tmp_path / "d.hdf5").exists()
