@@ -84,10 +84,11 @@ def test_torchrun_trains_as_one_process_does(tmp_path, loopback):
     # Adam's step m / sqrt(v) does not depend on the gradient's scale, so it turns float
     # round-off in the few gradients that are ~0 (first-layer ICNN biases, ~1e-6) into steps
     # of up to lr: most weights agree to round-off, all to within the lr of those steps.
+    lr = a["train_config"]["lr"]
     close = far = 0
     for name, w_a in a["state_dict"].items():
         w_b = b["state_dict"][name]
-        torch.testing.assert_close(w_b, w_a, rtol=0, atol=1e-3)  # lr
+        torch.testing.assert_close(w_b, w_a, rtol=0, atol=lr)
         close += int(torch.isclose(w_b, w_a, rtol=0, atol=1e-5).sum())
         far += w_a.numel()
     assert close >= 0.99 * far
