@@ -2,7 +2,9 @@
 
 Reads the first ``--demos`` demos of a robomimic HDF5 file (ours or robomimic's), builds the
 paper's model (:mod:`stablenode_policy.lift.model`), trains it with eq. (10) and writes
-``OUT/model.pt`` atomically every ``--checkpoint-every`` steps and at the end. A checkpoint holds
+``OUT/model.pt`` atomically every ``--checkpoint-every`` steps and at the end, with
+``OUT/metrics.jsonl`` (the loss of every step so far) beside it and, at the end,
+``OUT/loss.png`` (the loss curve). A checkpoint holds
 the weights, the optimizer state, the model and training configuration, the output
 normalization, the dataset's ``env_args``, the code revision and the command line;
 the per-dimension range of the training frames' latent initial states (``latent_range``);
@@ -36,9 +38,20 @@ import torch
 from stablenode_policy.checks import check_int
 from stablenode_policy.train import rank_and_world
 
-__all__ = ["CHECKPOINT_NAME", "add_arguments", "dataset_rectangle", "run", "train_lift"]
+__all__ = [
+    "CHECKPOINT_NAME",
+    "LOSS_FIGURE_NAME",
+    "METRICS_NAME",
+    "add_arguments",
+    "dataset_rectangle",
+    "run",
+    "train_lift",
+    "write_metrics",
+]
 
 CHECKPOINT_NAME = "model.pt"
+METRICS_NAME = "metrics.jsonl"
+LOSS_FIGURE_NAME = "loss.png"
 
 
 def dataset_rectangle(env_args: dict[str, Any]) -> dict[str, tuple[float, float]]:
@@ -204,6 +217,7 @@ def train_lift(
             writer.add_scalar("loss", loss, step)
         if rank == 0 and ((step + 1) % checkpoint_every == 0 or step + 1 == train_config.steps):
             save(step + 1)
+            write_metrics(out, losses, final=step + 1 == train_config.steps)
 
     fit(
         model,
@@ -220,9 +234,37 @@ def train_lift(
         writer.close()
     if start_step >= train_config.steps and rank == 0:  # nothing ran
         save(start_step)
+        write_metrics(out, losses, final=True)
     # The last checkpoint is written before any rank returns its path.
     _barrier()
     return path
+
+
+def write_metrics(out: Path, losses: list[float], final: bool = True) -> None:
+    """``OUT/metrics.jsonl`` (one ``{"step", "loss"}`` line per step, replaced atomically) and,
+    when ``final``, ``OUT/loss.png``, the loss curve."""
+    tmp = out / ".metrics.jsonl.tmp"
+    tmp.write_text("".join(f'{{"step": {i + 1}, "loss": {v!r}}}\n' for i, v in enumerate(losses)))
+    os.replace(tmp, out / METRICS_NAME)
+    if not final or not losses:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stablenode_policy.eval.figures import save_figure
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    steps = np.arange(1, len(losses) + 1)
+    ax.plot(steps, losses, lw=0.8, color="0.6", label="per step")
+    window = min(20, len(losses))
+    smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+    ax.plot(steps[window - 1 :], smooth, lw=1.5, color="C0", label=f"mean of {window}")
+    ax.set(xlabel="step", ylabel="loss (eq. 10)", yscale="log", title=f"{out.name}: training loss")
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, out / LOSS_FIGURE_NAME)
 
 
 def _barrier() -> None:

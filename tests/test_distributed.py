@@ -69,7 +69,7 @@ def test_torchrun_trains_as_one_process_does(tmp_path, loopback):
     two_more = _torchrun(*train_argv(data, tmp_path / "two", 3, "--resume"))
     for stdout in (two, two_more):  # only rank 0 prints
         assert stdout.count("wrote") == 1, stdout
-    assert sorted(os.listdir(tmp_path / "two")) == ["model.pt"]
+    assert sorted(os.listdir(tmp_path / "two")) == ["loss.png", "metrics.jsonl", "model.pt"]
 
     a = load_checkpoint(tmp_path / "one" / "model.pt", kind="lift")
     b = load_checkpoint(tmp_path / "two" / "model.pt", kind="lift")

@@ -3,6 +3,7 @@ and `stablenode train` with resume, on synthetic demonstrations (no simulator)."
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -339,6 +340,14 @@ def test_train_resumes_exactly(tmp_path):
     assert a["dataset"]["names"] == [f"demo_{i}" for i in range(4)]
     assert len(a["latent_range"]["low"]) == 6
     assert "train" in a["command"] and a["revision"]
+    # beside each checkpoint: every step's loss so far, and the loss curve of the finished run
+    for folder, ckpt in ((tmp_path / "a", a), (tmp_path / "b", b)):
+        lines = (folder / "metrics.jsonl").read_text().splitlines()
+        rows = [json.loads(line) for line in lines]
+        assert [r["step"] for r in rows] == [1, 2, 3, 4]
+        assert [r["loss"] for r in rows] == ckpt["losses"]
+        png = (folder / "loss.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5_000
     # another configuration cannot resume this run
     assert cli_main(train_argv(data, tmp_path / "b", 6, "--resume", "--alpha", "0.5")) == 2
     policy = StableNODEPolicy.load(tmp_path / "a" / "model.pt")
@@ -388,9 +397,18 @@ def test_a_killed_training_resumes_from_its_last_checkpoint(tmp_path):
     proc.wait()
     stopped = load_checkpoint(out / "model.pt", kind="lift")  # whole, never torn
     assert 3 <= stopped["step"] < 400
-    assert not [p for p in os.listdir(out) if p != "model.pt" and not p.startswith(".")]
+    assert not [
+        p
+        for p in os.listdir(out)
+        if p not in ("model.pt", "metrics.jsonl") and not p.startswith(".")
+    ]
+    # metrics.jsonl is replaced whole after each checkpoint: never torn, at most one behind
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) in (stopped["step"] - 1, stopped["step"])
+    assert [r["loss"] for r in rows] == stopped["losses"][: len(rows)]
     target = stopped["step"] + 2
     assert cli_main(train_argv(data, out, target, "--resume")) == 0
     resumed = load_checkpoint(out / "model.pt", kind="lift")
     assert resumed["step"] == target and len(resumed["losses"]) == target
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == target
     np.testing.assert_allclose(resumed["losses"][: stopped["step"]], stopped["losses"])
