@@ -1,5 +1,6 @@
 # Two entry points, both idempotent: `make run` (set-up, then the main job) and `make test`
-# (set-up, then lint and the test suite). Set-up is redone only when pyproject.toml changes.
+# (set-up, then lint and the test suite). Set-up is redone only when pyproject.toml,
+# constraints.txt or this file changes; constraints.txt pins the tested versions.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -10,15 +11,15 @@ export MPLBACKEND := Agg
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml constraints.txt Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	@# torch first: the pinned CPU wheel, so nothing pulls a CUDA build
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	@# robomimic is a test-only peer reader; its torchvision pin does not import beside CPU torch
 	$(PY) -m pip install --quiet --no-deps robomimic==0.3.0
-	$(PY) -m pip install --quiet psutil termcolor tensorboardX imageio
+	$(PY) -m pip install --quiet -c constraints.txt psutil termcolor tensorboardX imageio
 	@if [ "$$(id -u)" = 0 ] && ! ldconfig -p | grep -q libOSMesa.so; then \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
 	@touch $(STAMP)
