@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml constraints.txt Makefile
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	@# robomimic is a test-only peer reader; its torchvision pin does not import beside CPU torch
 	$(PY) -m pip install --quiet --no-deps robomimic==0.3.0
-	$(PY) -m pip install --quiet -c constraints.txt psutil termcolor tensorboardX imageio
+	$(PY) -m pip install --quiet -c constraints.txt psutil termcolor tensorboardX
 	@if [ "$$(id -u)" = 0 ] && ! ldconfig -p | grep -q libOSMesa.so; then \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
 	@touch $(STAMP)

@@ -150,15 +150,15 @@ def _video_frame(env: Any) -> Any:
 
 
 def _write_video(path: Path, frames: list[Any], fps: float) -> None:
-    import cv2
+    """An H.264 mp4 (yuv420p, which browsers play) through imageio's ffmpeg."""
+    import imageio.v2 as imageio
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(
-        str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (VIDEO_SIZE, VIDEO_SIZE)
-    )
-    for frame in frames:
-        writer.write(frame[..., ::-1])  # RGB -> BGR
-    writer.release()
+    with imageio.get_writer(
+        path, fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=16
+    ) as writer:
+        for frame in frames:
+            writer.append_data(frame)
 
 
 class TrialRunner:

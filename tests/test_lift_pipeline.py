@@ -174,11 +174,16 @@ def test_video_of_a_trial(tmp_path):
     argv = [*evaluate_argv(out, trials=1), "--policy", "expert", "--video", "1"]
     assert cli_main(argv) == 0
     record = load_records(out / "expert" / "trials.jsonl")[0]
-    video = cv2.VideoCapture(str(out / "expert" / "videos" / record["video"]))
+    path = out / "expert" / "videos" / record["video"]
+    video = cv2.VideoCapture(str(path))
     frames = 0
     while video.read()[0]:
         frames += 1
     assert frames == record["steps"] + 1
+    # H.264 in yuv420p, the form browsers play (not MPEG-4 Part 2)
+    fourcc = int(video.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").decode()
+    assert fourcc in ("avc1", "h264"), fourcc
+    assert b"avc1" in path.read_bytes()[:4096]
 
 
 def test_out_of_range_options_are_refused(tmp_path, capsys):
