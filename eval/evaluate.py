@@ -345,8 +345,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gripper", choices=GRIPPER_MODES, help="default: the model's own mode")
     OPTIONS["rect"].add(
         p,
-        help="cube rectangle half-widths (default: the checkpoint's training rectangle, else "
-        "the paper's 0.03 0.02)",
+        help="cube rectangle half-widths (default: the rectangle the checkpoint was trained "
+        "for, else the paper's 0.03 0.02)",
     )
     p.add_argument(
         "--compile",
@@ -384,15 +384,11 @@ def run(args: argparse.Namespace) -> int:
     lift_config: dict[str, Any] = {"horizon": args.horizon}
     if args.rect is not None:
         hx, hy = args.rect
-        if not (hx > 0 and hy > 0):
-            raise ValueError(f"--rect half-widths must be > 0, got {args.rect}")
         lift_config |= {"x_range": [-hx, hx], "y_range": [-hy, hy]}
     elif args.checkpoint is not None:
-        from stablenode_policy.eval.train_lift import dataset_rectangle
-
-        ckpt = load_checkpoint(args.checkpoint, kind="lift")
-        rect = dataset_rectangle(ckpt.get("env_args", {}))
-        lift_config |= {key: list(value) for key, value in rect.items()}
+        # the rectangle the model was trained for (its dataset's, or what train chose)
+        model_config = load_checkpoint(args.checkpoint, kind="lift")["model_config"]
+        lift_config |= {key: list(model_config[key]) for key in ("x_range", "y_range")}
     if "checkpoint" in policies and args.checkpoint is None:
         raise ValueError("--policy checkpoint needs --checkpoint PATH")
     for policy in policies:

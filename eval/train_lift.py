@@ -1,6 +1,7 @@
 """``stablenode train``: fit the image-to-trajectory StableNODE to Lift demonstrations.
 
-Reads the first ``--demos`` demos of a robomimic HDF5 file (ours or robomimic's), builds the
+Reads the first ``--demos`` demos of a robomimic HDF5 file (ours or robomimic's; of its
+``mask/<--filter-key>`` if given), builds the
 paper's model (:mod:`stablenode_policy.lift.model`), trains it with eq. (10) and writes
 ``OUT/model.pt`` atomically every ``--checkpoint-every`` steps and at the end, with
 ``OUT/metrics.jsonl`` (the loss of every step so far) beside it and, at the end,
@@ -10,7 +11,8 @@ normalization, the dataset's ``env_args``, the code revision and the command lin
 the per-dimension range of the training frames' latent initial states (``latent_range``);
 ``--resume`` continues a stopped run from its last checkpoint exactly as if it had not stopped
 (batches are drawn per step from the seed). The cube rectangle the attractors are placed in is
-read from the dataset (``env_args["stablenode"]``), the paper's when the file does not say.
+read from the dataset (``env_args["stablenode"]``), else taken from ``--rect``, else
+robosuite's default placement with a warning (:func:`training_rectangle`).
 
 ``--device cuda`` trains on the GPU; checkpoints always hold CPU tensors, so a run resumes on
 either device. Launched by ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1), the command
@@ -43,7 +45,9 @@ __all__ = [
     "LOSS_FIGURE_NAME",
     "METRICS_NAME",
     "add_arguments",
+    "ROBOSUITE_RECTANGLE",
     "dataset_rectangle",
+    "training_rectangle",
     "run",
     "train_lift",
     "write_metrics",
@@ -54,10 +58,47 @@ METRICS_NAME = "metrics.jsonl"
 LOSS_FIGURE_NAME = "loss.png"
 
 
+#: robosuite's own Lift placement: the cube's centre uniform in +-3 cm on both axes.
+ROBOSUITE_RECTANGLE = {"x_range": (-0.03, 0.03), "y_range": (-0.03, 0.03)}
+
+
 def dataset_rectangle(env_args: dict[str, Any]) -> dict[str, tuple[float, float]]:
     """The cube rectangle recorded by ``stablenode collect`` (empty for other files)."""
     config = env_args.get("stablenode", {}).get("lift_config", {})
     return {key: tuple(config[key]) for key in ("x_range", "y_range") if key in config}
+
+
+def training_rectangle(
+    env_args: dict[str, Any], rect: tuple[float, float] | None = None
+) -> tuple[dict[str, tuple[float, float]], str | None]:
+    """The cube rectangle a model trains for, and a warning when it is a guess.
+
+    The dataset's own (``stablenode collect`` records it), else ``rect`` (half-widths, as
+    ``--rect``), else robosuite's default placement (:data:`ROBOSUITE_RECTANGLE`) with a
+    warning: robomimic's released files do not say where their cubes were placed. A ``rect``
+    that contradicts the dataset's is an error."""
+    recorded = dataset_rectangle(env_args)
+    given = None
+    if rect is not None:
+        hx, hy = (float(v) for v in rect)
+        given = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
+    if recorded:
+        if given is not None and any(
+            key in recorded and not np.allclose(recorded[key], given[key]) for key in given
+        ):
+            raise ValueError(
+                f"--rect {rect[0]:g} {rect[1]:g}, but the dataset records its cube rectangle "
+                f"as {recorded}; leave --rect out"
+            )
+        return recorded, None
+    if given is not None:
+        return given, None
+    lo, hi = ROBOSUITE_RECTANGLE["x_range"]
+    return dict(ROBOSUITE_RECTANGLE), (
+        f"the dataset does not record its cube rectangle (not written by stablenode collect) "
+        f"and no --rect was given: training for robosuite's default placement, x and y in "
+        f"[{lo:g}, {hi:g}] m"
+    )
 
 
 def train_lift(
@@ -75,13 +116,15 @@ def train_lift(
     progress: bool = True,
     command: str = "",
     device: str | torch.device = "cpu",
+    filter_key: str | None = None,
+    rect: tuple[float, float] | None = None,
 ) -> Path:
     """Trains (or resumes) a Lift StableNODE; returns the checkpoint path.
 
     Args:
         dataset: robomimic HDF5 file.
         out: Output folder; the checkpoint is ``out/model.pt``.
-        n_demos: Demos to train on (the file's first ``n_demos``).
+        n_demos: Demos to train on (the first ``n_demos`` of the file or of its mask).
         model_overrides: :class:`~stablenode_policy.lift.model.LiftModelConfig` fields.
         train_config: A :class:`~stablenode_policy.train.TrainConfig`; ``None``: the default
             recipe, :data:`~stablenode_policy.lift.model.LIFT_TRAIN`.
@@ -94,6 +137,10 @@ def train_lift(
         progress: Show a progress bar.
         command: The command line, recorded in the checkpoint.
         device: Where to train; the checkpoint holds CPU tensors whatever it is.
+        filter_key: Train on the demos of robomimic's ``mask/<filter_key>`` (e.g.
+            ``"train"``); ``None``: every demo in ``data/``.
+        rect: Cube rectangle half-widths for a dataset that does not record its own
+            (:func:`training_rectangle`).
 
     In an initialized ``torch.distributed`` group, call it on every rank with the same
     arguments: all ranks train (and read the checkpoint to resume), rank 0 alone writes.
@@ -126,10 +173,14 @@ def train_lift(
             f"{path} exists; pass --resume to continue that run or --force to start over"
         )
 
-    demos = load_demos(dataset, max_demos=n_demos)
+    demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
     if len(demos) < n_demos:
-        raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos")
-    real_names, rect = list(demos.names), dataset_rectangle(demos.env_args)
+        which = "" if filter_key is None else f" in mask/{filter_key}"
+        raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos{which}")
+    real_names = list(demos.names)
+    rect, warning = training_rectangle(demos.env_args, rect)
+    if warning is not None and rank == 0:
+        print(f"stablenode train: warning: {warning}", file=sys.stderr)
     if augment:
         from stablenode_policy.datasets.augment import augment_demos
 
@@ -154,6 +205,7 @@ def train_lift(
         "path": str(dataset),
         "names": real_names,
         "demos": n_demos,
+        "filter_key": filter_key,
         "augment": augment,
     }
     if resume and path.exists():
@@ -350,7 +402,7 @@ _MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.encoders import ENCODER_HEADS
     from stablenode_policy.lift.model import GRIPPER_MODES, LIFT_TRAIN, LiftModelConfig
-    from stablenode_policy.options import add_config_options, add_options, integer
+    from stablenode_policy.options import OPTIONS, add_config_options, add_options, integer
 
     p.add_argument(
         "--dataset",
@@ -359,6 +411,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="robomimic HDF5 file of Lift demos (ours or robomimic's)",
     )
     p.add_argument("--demos", type=integer(1), default=120, help="demos to train on (file order)")
+    p.add_argument(
+        "--filter-key",
+        help="train on the demos of robomimic's mask/<KEY> (e.g. train); default: all of data/",
+    )
+    OPTIONS["rect"].add(
+        p,
+        help="cube rectangle half-widths for a dataset that does not record its own (robomimic's "
+        "do not; default then: robosuite's +-0.03 +-0.03, with a warning)",
+    )
     add_options(p, "out", out=Path("runs/lift120"))
     train_help = {
         "steps": "Adam steps",
@@ -440,6 +501,8 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             command=shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
             device=device,
+            filter_key=args.filter_key,
+            rect=args.rect,
         )
         if rank_and_world()[0] != 0:
             return 0
