@@ -63,21 +63,29 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: {str(shown).replace('%', '%%')})".strip()
 
 
-def integer(low: int | None = None, high: int | None = None) -> Callable[[str], int]:
-    """An argparse ``type``: an int in ``[low, high]`` (``None``: unbounded)."""
+def _typed(
+    convert: Callable[[str], Any], noun: str, check: Callable[[Any], Any], name: str
+) -> Callable[[str], Any]:
+    """An argparse ``type``: ``convert`` the text, then ``check`` the value; both failures are
+    ``ArgumentTypeError`` (argparse names the flag)."""
 
-    def parse(text: str) -> int:
+    def parse(text: str) -> Any:
         try:
-            value = int(text)
+            value = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an int, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected {noun}, got {text!r}") from None
         try:
-            return check_int("value", value, low, high)
+            return check(value)
         except ValueError as e:
             raise argparse.ArgumentTypeError(str(e).removeprefix("value ")) from None
 
-    parse.__name__ = "int"
+    parse.__name__ = name
     return parse
+
+
+def integer(low: int | None = None, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an int in ``[low, high]`` (``None``: unbounded)."""
+    return _typed(int, "an int", lambda v: check_int("value", v, low, high), "int")
 
 
 def number(
@@ -85,18 +93,10 @@ def number(
 ) -> Callable[[str], float]:
     """An argparse ``type``: a finite float in ``[low, high]`` (``(low, high]`` if ``strict``)."""
 
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        try:
-            return check_number("value", value, low, high, strict=strict, finite=True)
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(str(e).removeprefix("value ")) from None
+    def check(v: float) -> float:
+        return check_number("value", v, low, high, strict=strict, finite=True)
 
-    parse.__name__ = "float"
-    return parse
+    return _typed(float, "a number", check, "float")
 
 
 @dataclasses.dataclass(frozen=True)
