@@ -24,13 +24,10 @@ and only rank 0 writes the checkpoint and the TensorBoard log and prints.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
-import os
 import shlex
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +35,18 @@ import numpy as np
 import torch
 
 from stablenode_policy.checks import check_int
+from stablenode_policy.eval.train_support import (
+    LOSS_FIGURE_NAME,
+    METRICS_NAME,
+    ROBOSUITE_RECTANGLE,
+    barrier,
+    dataset_rectangle,
+    jsonable,
+    process_group,
+    tensorboard_writer,
+    training_rectangle,
+    write_metrics,
+)
 from stablenode_policy.train import rank_and_world
 
 __all__ = [
@@ -54,51 +63,6 @@ __all__ = [
 ]
 
 CHECKPOINT_NAME = "model.pt"
-METRICS_NAME = "metrics.jsonl"
-LOSS_FIGURE_NAME = "loss.png"
-
-
-#: robosuite's own Lift placement: the cube's centre uniform in +-3 cm on both axes.
-ROBOSUITE_RECTANGLE = {"x_range": (-0.03, 0.03), "y_range": (-0.03, 0.03)}
-
-
-def dataset_rectangle(env_args: dict[str, Any]) -> dict[str, tuple[float, float]]:
-    """The cube rectangle recorded by ``stablenode collect`` (empty for other files)."""
-    config = env_args.get("stablenode", {}).get("lift_config", {})
-    return {key: tuple(config[key]) for key in ("x_range", "y_range") if key in config}
-
-
-def training_rectangle(
-    env_args: dict[str, Any], rect: tuple[float, float] | None = None
-) -> tuple[dict[str, tuple[float, float]], str | None]:
-    """The cube rectangle a model trains for, and a warning when it is a guess.
-
-    The dataset's own (``stablenode collect`` records it), else ``rect`` (half-widths, as
-    ``--rect``), else robosuite's default placement (:data:`ROBOSUITE_RECTANGLE`) with a
-    warning: robomimic's released files do not say where their cubes were placed. A ``rect``
-    that contradicts the dataset's is an error."""
-    recorded = dataset_rectangle(env_args)
-    given = None
-    if rect is not None:
-        hx, hy = (float(v) for v in rect)
-        given = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
-    if recorded:
-        if given is not None and any(
-            key in recorded and not np.allclose(recorded[key], given[key]) for key in given
-        ):
-            raise ValueError(
-                f"--rect {rect[0]:g} {rect[1]:g}, but the dataset records its cube rectangle "
-                f"as {recorded}; leave --rect out"
-            )
-        return recorded, None
-    if given is not None:
-        return given, None
-    lo, hi = ROBOSUITE_RECTANGLE["x_range"]
-    return dict(ROBOSUITE_RECTANGLE), (
-        f"the dataset does not record its cube rectangle (not written by stablenode collect) "
-        f"and no --rect was given: training for robosuite's default placement, x and y in "
-        f"[{lo:g}, {hi:g}] m"
-    )
 
 
 def train_lift(
@@ -223,7 +187,7 @@ def train_lift(
             "demos": real_names,
             "augment": augment,
         }
-        changed = sorted(key for key in now if _jsonable(saved[key]) != _jsonable(now[key]))
+        changed = sorted(key for key in now if jsonable(saved[key]) != jsonable(now[key]))
         if changed:
             raise ValueError(f"{path} was trained with other {changed}; --force starts over")
         model.load_state_dict(ckpt["state_dict"])
@@ -232,13 +196,13 @@ def train_lift(
         start_step, losses = int(ckpt["step"]), list(ckpt["losses"])
         elapsed = float(ckpt.get("train_seconds", 0.0))
     # Every rank has read the checkpoint before rank 0 may replace it.
-    _barrier()
+    barrier()
     if start_step >= train_config.steps:
         if rank == 0:
             print(f"{path}: already trained for {start_step} steps")
         return path
 
-    writer = _tensorboard_writer(out) if tensorboard and rank == 0 else None
+    writer = tensorboard_writer(out) if tensorboard and rank == 0 else None
     t_start = time.perf_counter()
 
     def save(step: int) -> None:
@@ -288,98 +252,8 @@ def train_lift(
         save(start_step)
         write_metrics(out, losses, final=True)
     # The last checkpoint is written before any rank returns its path.
-    _barrier()
+    barrier()
     return path
-
-
-def write_metrics(out: Path, losses: list[float], final: bool = True) -> None:
-    """``OUT/metrics.jsonl`` (one ``{"step", "loss"}`` line per step, replaced atomically) and,
-    when ``final``, ``OUT/loss.png``, the loss curve."""
-    tmp = out / ".metrics.jsonl.tmp"
-    tmp.write_text("".join(f'{{"step": {i + 1}, "loss": {v!r}}}\n' for i, v in enumerate(losses)))
-    os.replace(tmp, out / METRICS_NAME)
-    if not final or not losses:
-        return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from stablenode_policy.eval.figures import save_figure
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    steps = np.arange(1, len(losses) + 1)
-    ax.plot(steps, losses, lw=0.8, color="0.6", label="per step")
-    window = min(20, len(losses))
-    smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
-    ax.plot(steps[window - 1 :], smooth, lw=1.5, color="C0", label=f"mean of {window}")
-    ax.set(xlabel="step", ylabel="loss (eq. 10)", yscale="log", title=f"{out.name}: training loss")
-    ax.legend()
-    fig.tight_layout()
-    save_figure(fig, out / LOSS_FIGURE_NAME)
-
-
-def _barrier() -> None:
-    if rank_and_world()[1] > 1:
-        torch.distributed.barrier()
-
-
-@contextlib.contextmanager
-def _process_group(device: str) -> Iterator[torch.device]:
-    """Joins the ``torchrun`` job that launched this process, if any (``WORLD_SIZE`` > 1),
-    for the duration; yields the device this process trains on."""
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
-            "--device cuda, but torch.cuda.is_available() is False: no usable GPU, or a "
-            f"CPU-only torch build ({torch.__version__}); use --device cpu"
-        )
-    try:
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    except ValueError:
-        raise ValueError(
-            f"WORLD_SIZE and LOCAL_RANK must be ints (torchrun sets them), got "
-            f"{os.environ.get('WORLD_SIZE')!r} and {os.environ.get('LOCAL_RANK')!r}"
-        ) from None
-    dist = torch.distributed
-    if world <= 1 or (dist.is_available() and dist.is_initialized()):  # one process, or joined
-        yield torch.device(device)
-        return
-    if not dist.is_available():
-        raise ValueError(f"WORLD_SIZE {world}, but this torch build has no torch.distributed")
-    if device == "cuda":
-        if local_rank >= torch.cuda.device_count():
-            raise ValueError(
-                f"LOCAL_RANK {local_rank}, but this machine has {torch.cuda.device_count()} "
-                "GPUs: run at most one process per GPU (--nproc-per-node)"
-            )
-        torch.cuda.set_device(local_rank)
-    torch.distributed.init_process_group("nccl" if device == "cuda" else "gloo")
-    try:
-        yield torch.device("cuda", local_rank) if device == "cuda" else torch.device("cpu")
-    finally:
-        torch.distributed.destroy_process_group()
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
-
-
-def _tensorboard_writer(out: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
-            raise ValueError(
-                "--tensorboard needs the tensorboard (or tensorboardX) package installed"
-            ) from None
-    return SummaryWriter(str(out / "tensorboard"))
 
 
 # The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
@@ -486,7 +360,7 @@ def run(args: argparse.Namespace) -> int:
         base = dataclasses.replace(base, channels=(16, 16, 16, 16), strides=(2, 2, 1, 1))
     model = config_from_args(args, base, _MODEL_FIELDS, flags=_MODEL_FLAGS)
     overrides = {name: getattr(model, name) for name in (*_MODEL_FIELDS, "strides")}
-    with _process_group(args.device) as device:
+    with process_group(args.device) as device:
         path = train_lift(
             args.dataset,
             args.out,
