@@ -29,7 +29,7 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
-    from stablenode_policy.eval.train_lift import dataset_rectangle
+    from stablenode_policy.eval.train_support import dataset_rectangle
     from stablenode_policy.eval.trials import LearnedPolicy, run_trial
 
     torch.set_num_threads(1)

@@ -12,7 +12,8 @@ the per-dimension range of the training frames' latent initial states (``latent_
 ``--resume`` continues a stopped run from its last checkpoint exactly as if it had not stopped
 (batches are drawn per step from the seed). The cube rectangle the attractors are placed in is
 read from the dataset (``env_args["stablenode"]``), else taken from ``--rect``, else
-robosuite's default placement with a warning (:func:`training_rectangle`).
+robosuite's default placement with a warning
+(:func:`~stablenode_policy.eval.train_support.training_rectangle`).
 
 ``--device cuda`` trains on the GPU; checkpoints always hold CPU tensors, so a run resumes on
 either device. Launched by ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1), the command
@@ -38,9 +39,7 @@ from stablenode_policy.checks import check_int
 from stablenode_policy.eval.train_support import (
     LOSS_FIGURE_NAME,
     METRICS_NAME,
-    ROBOSUITE_RECTANGLE,
     barrier,
-    dataset_rectangle,
     jsonable,
     process_group,
     tensorboard_writer,
@@ -54,9 +53,6 @@ __all__ = [
     "LOSS_FIGURE_NAME",
     "METRICS_NAME",
     "add_arguments",
-    "ROBOSUITE_RECTANGLE",
-    "dataset_rectangle",
-    "training_rectangle",
     "run",
     "train_lift",
     "write_metrics",
@@ -104,7 +100,7 @@ def train_lift(
         filter_key: Train on the demos of robomimic's ``mask/<filter_key>`` (e.g.
             ``"train"``); ``None``: every demo in ``data/``.
         rect: Cube rectangle half-widths for a dataset that does not record its own
-            (:func:`training_rectangle`).
+            (:func:`~stablenode_policy.eval.train_support.training_rectangle`).
 
     In an initialized ``torch.distributed`` group, call it on every rank with the same
     arguments: all ranks train (and read the checkpoint to resume), rank 0 alone writes.
