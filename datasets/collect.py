@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import multiprocessing as mp
 import os
 from collections.abc import Iterator
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from stablenode_policy.checks import check_int
+from stablenode_policy.envs.env_args import env_args
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame, seed_episode_rng
 from stablenode_policy.options import OPTIONS, add_options
@@ -39,7 +39,7 @@ from stablenode_policy.options import OPTIONS, add_options
 from .robomimic import RobomimicWriter
 from .scripted import DemoStyle, ScriptedLiftExpert
 
-__all__ = ["CollectSummary", "add_arguments", "collect_demos", "env_args", "run"]
+__all__ = ["CollectSummary", "add_arguments", "collect_demos", "run"]
 
 #: Low-dimensional observation keys stored per step, as robomimic names them.
 LOW_DIM_KEYS = (
@@ -75,27 +75,6 @@ class CollectSummary:
     def success_rate(self) -> float:
         """Share of attempts that lifted the cube."""
         return self.demos / self.attempts
-
-
-def env_args(config: LiftConfig, **extra: Any) -> dict[str, Any]:
-    """robomimic's ``env_args`` for scenes built from ``config``.
-
-    ``env_kwargs`` rebuild the scene with ``robosuite.make("Lift", **env_kwargs)``, as
-    robomimic does for rollouts, with camera observations on; robosuite takes the cube
-    rectangle only as a sampler object, so it travels in ``env_args["stablenode"]`` with the
-    full :class:`LiftConfig` and ``extra``.
-    """
-    import robosuite
-
-    kwargs = config.env_kwargs()
-    kwargs["use_camera_obs"] = True
-    return {
-        "env_name": "Lift",
-        "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
-        "env_version": robosuite.__version__,
-        "env_kwargs": kwargs,
-        "stablenode": {"lift_config": dataclasses.asdict(config), **extra},
-    }
 
 
 def _low_dim(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -57,6 +57,16 @@ __all__ = [
 
 POLICIES = ("checkpoint", "blind", "expert")
 BACKENDS = ("processes", "ray")
+#: Where the trials' scenes come from (``--distribution``).
+DISTRIBUTIONS = ("checkpoint", "robosuite")
+#: robosuite's own Lift episodes: its default placement (uniform in +-3 cm on both axes, any
+#: yaw) and a hard reset, with a new cube size, every episode.
+ROBOSUITE_EPISODES = {
+    "x_range": [-0.03, 0.03],
+    "y_range": [-0.03, 0.03],
+    "yaw_range": None,
+    "hard_reset": True,
+}
 
 
 # ---------------------------------------------------------------- the run (main side)
@@ -346,7 +356,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     OPTIONS["rect"].add(
         p,
         help="cube rectangle half-widths (default: the rectangle the checkpoint was trained "
-        "for, else the paper's 0.03 0.02)",
+        "for, else the paper's 0.03 0.02; robosuite's 0.03 0.03 with --distribution robosuite)",
     )
     p.add_argument(
         "--compile",
@@ -354,7 +364,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="plan through a torch.compile'd Euler step (needs a C++ compiler; each worker "
         "compiles once, seconds)",
     )
-    p.add_argument("--horizon", type=int, default=200, help="control steps per trial")
+    p.add_argument(
+        "--distribution",
+        choices=DISTRIBUTIONS,
+        default="checkpoint",
+        help="checkpoint: the scene the checkpoint's env_args describe, the cube in the "
+        "rectangle the model was trained for; robosuite: robosuite's own Lift episodes, a hard "
+        "reset (a new cube size) every episode and the cube uniform in +-3 cm on both axes",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="control steps per trial (default: the checkpoint's env_args horizon, else 200)",
+    )
     p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
     OPTIONS["out"].add(
         p, default=Path("eval/results/lift120"), help="folder for records and tables"
@@ -370,8 +393,61 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, "no_progress")
 
 
-def run(args: argparse.Namespace) -> int:
+def scene_of(
+    checkpoint: Path | None,
+    distribution: str = "checkpoint",
+    rect: tuple[float, float] | None = None,
+    horizon: int | None = None,
+) -> dict[str, Any]:
+    """The :class:`~stablenode_policy.envs.LiftConfig` fields that the trials run in.
+
+    In order, later ones winning: the scene the checkpoint's ``env_args`` describe (its
+    controller rate, horizon, frame size and reset kind; a key that this env cannot honour is
+    printed, one line), the rectangle the model was trained for, :data:`ROBOSUITE_EPISODES`
+    for ``distribution="robosuite"``, then ``rect`` (half-widths) and ``horizon``. Fields equal
+    to the default ``LiftConfig`` are left out, except the rectangle and the horizon, so
+    that records of the default scene keep their settings.
+    """
+    import sys
+
     from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.envs.env_args import lift_config_from_env_args
+    from stablenode_policy.envs.lift import LiftConfig
+
+    if distribution not in DISTRIBUTIONS:
+        raise ValueError(f"--distribution must be one of {DISTRIBUTIONS}, got {distribution!r}")
+    fields: dict[str, Any] = {}
+    if checkpoint is not None:
+        saved = load_checkpoint(checkpoint, kind="lift")
+        if saved.get("env_args"):
+            fields, unhonoured = lift_config_from_env_args(saved["env_args"])
+            if unhonoured:
+                print(
+                    f"evaluate: {checkpoint}'s env_args ask for what this Lift env cannot "
+                    f"honour; it runs its own instead of: {'; '.join(unhonoured)}",
+                    file=sys.stderr,
+                )
+        model_config = saved["model_config"]
+        fields |= {key: list(model_config[key]) for key in ("x_range", "y_range")}
+    if distribution == "robosuite":
+        fields |= ROBOSUITE_EPISODES
+    if rect is not None:
+        hx, hy = rect
+        fields |= {"x_range": [-hx, hx], "y_range": [-hy, hy]}
+    if horizon is not None:
+        check_int("--horizon", horizon, 1)
+        fields["horizon"] = horizon
+    default = LiftConfig()
+    config = default.replace(**fields)  # validates
+    kept = {"x_range", "y_range", "horizon"}
+    return {
+        key: value
+        for key, value in fields.items()
+        if key in kept or getattr(config, key) != getattr(default, key)
+    } | {"horizon": config.horizon}
+
+
+def run(args: argparse.Namespace) -> int:
     from stablenode_policy.eval.lift_report import summarize
 
     names = args.policy or ("checkpoint,blind,expert" if args.checkpoint else "blind,expert")
@@ -379,16 +455,7 @@ def run(args: argparse.Namespace) -> int:
     bad = [name for name in policies if name not in POLICIES]
     if bad or not policies:
         raise ValueError(f"--policy must name some of {', '.join(POLICIES)}; got {names!r}")
-    if args.horizon < 1:
-        raise ValueError(f"--horizon must be >= 1, got {args.horizon}")
-    lift_config: dict[str, Any] = {"horizon": args.horizon}
-    if args.rect is not None:
-        hx, hy = args.rect
-        lift_config |= {"x_range": [-hx, hx], "y_range": [-hy, hy]}
-    elif args.checkpoint is not None:
-        # the rectangle the model was trained for (its dataset's, or what train chose)
-        model_config = load_checkpoint(args.checkpoint, kind="lift")["model_config"]
-        lift_config |= {key: list(model_config[key]) for key in ("x_range", "y_range")}
+    lift_config = scene_of(args.checkpoint, args.distribution, args.rect, args.horizon)
     if "checkpoint" in policies and args.checkpoint is None:
         raise ValueError("--policy checkpoint needs --checkpoint PATH")
     for policy in policies:

@@ -116,6 +116,10 @@ def run_trial(
         "success": False,
         "steps": 0,
     }
+    if env.config.hard_reset:  # each episode draws its own cube (half-sizes, metres)
+        model = env.sim_env.sim.model
+        size = model.geom_size[model.geom_name2id("cube_g0")]
+        record["cube_size"] = [round(float(v), 6) for v in size]
     policy.reset(obs)
     path = [obs["robot0_eef_pos"].copy()]
     success, steps = False, 0
