@@ -1,11 +1,12 @@
 """A short animated rollout: a demonstration, the plan a checkpoint makes, and its execution.
 
 ``python -m stablenode_policy.eval.animate --checkpoint checkpoints/lift120.pt --dataset
-datasets/lift_scripted.hdf5 --seed 3 --out docs/lift120_rollout.gif`` writes one GIF in three
-parts, all seen through the ``agentview`` camera the model plans from:
+datasets/lift_scripted.hdf5 --seed 3 --out docs/lift120_rollout.webp`` writes one animation
+(WebP, or GIF by the extension) in three parts, each seen through the ``agentview`` camera the
+model plans from (left) and robosuite's ``sideview`` closer in (right):
 
 1. **demonstration**: the dataset's demo whose cube lay nearest this trial's, replayed from its
-   recorded MuJoCo states, its end-effector path drawn as it goes (grey);
+   recorded MuJoCo states, its end-effector path drawn as it goes (green);
 2. **plan**: this trial's first frame, with the path the model plans from that one frame drawn
    waypoint by waypoint (blue);
 3. **execution**: the policy tracking that plan in the simulator, the executed path in red.
@@ -25,25 +26,46 @@ import numpy as np
 
 from stablenode_policy.options import OPTIONS, HelpFormatter, integer
 
-__all__ = ["animate_rollout", "main"]
+__all__ = ["SIDE_CAMERA", "animate_rollout", "main"]
 
-DEMO_COLOUR = (150, 150, 150)
+DEMO_COLOUR = (30, 160, 60)
 PLAN_COLOUR = (40, 90, 230)
 EXECUTED_COLOUR = (230, 40, 40)
+#: The second view's camera: robosuite's side view shows the approach's shape.
+SIDE_CAMERA = "sideview"
 
 
-def _projector(sim: Any, camera: str, size: int) -> Any:
-    """World points ``(N, 3)`` to upright pixel ``(x, y)`` positions ``(N, 2)``."""
-    from robosuite.utils.camera_utils import get_camera_transform_matrix
+class _View:
+    """One camera's frames, rendered ``zoom`` times larger and cropped to ``size`` around a
+    world point, and world points projected into those crops."""
 
-    matrix = get_camera_transform_matrix(sim, camera, size, size)
+    def __init__(self, sim: Any, camera: str, size: int, zoom: int = 1, centre=None) -> None:
+        from robosuite.utils.camera_utils import get_camera_transform_matrix
 
-    def project(points: np.ndarray) -> np.ndarray:
-        homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ matrix.T
-        col_row = homogeneous[:, :2] / homogeneous[:, 2:3]  # robosuite's (x, y), bottom-up rows
-        return np.stack([col_row[:, 0], size - 1 - col_row[:, 1]], axis=1)
+        self.camera, self.size, self.full = camera, size, size * zoom
+        self.matrix = get_camera_transform_matrix(sim, camera, self.full, self.full)
+        self.offset = np.zeros(2, dtype=int)
+        if centre is not None:
+            corner = self.project(np.asarray(centre, float)[None])[0] - size / 2
+            self.offset = np.clip(np.round(corner), 0, self.full - size).astype(int)
 
-    return project
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points ``(N, 3)`` to ``(column, row)`` pixels of the crop, ``(N, 2)``."""
+        homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ self.matrix.T
+        # robosuite's matrix maps to (column, row) of the upright frame render_frame returns
+        return homogeneous[:, :2] / homogeneous[:, 2:3] - self.offset
+
+    def render(self, sim_env: Any, paths=()) -> np.ndarray:
+        """The crop of the current scene with ``(points, colour, dashed)`` paths drawn on it."""
+        from stablenode_policy.envs.lift import render_frame
+
+        x, y = self.offset
+        frame = render_frame(sim_env, self.camera, self.full)[y : y + self.size, x : x + self.size]
+        frame = frame.copy()
+        for points, colour, dashed in paths:
+            if len(points) > 1:
+                _draw(frame, self.project(np.asarray(points)), colour, dashed)
+        return frame
 
 
 def _draw(frame: np.ndarray, pixels: np.ndarray, colour: tuple[int, ...], dashed=False) -> None:
@@ -55,13 +77,14 @@ def _draw(frame: np.ndarray, pixels: np.ndarray, colour: tuple[int, ...], dashed
             cv2.line(frame, tuple(a), tuple(b), colour, 2, cv2.LINE_AA)
 
 
-def _caption(frame: np.ndarray, text: str) -> np.ndarray:
+def _frame(views: list[_View], sim_env: Any, paths: list, text: str) -> np.ndarray:
+    """The views side by side, under a caption bar."""
     import cv2
 
-    out = frame.copy()
-    cv2.rectangle(out, (0, 0), (out.shape[1], 22), (255, 255, 255), -1)
-    cv2.putText(out, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    return out
+    frame = np.concatenate([view.render(sim_env, paths) for view in views], axis=1)
+    bar = np.full((22, frame.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([bar, frame], axis=0)
 
 
 def _nearest_demo(dataset: Path, cube: np.ndarray) -> tuple[str, np.ndarray, np.ndarray]:
@@ -81,22 +104,23 @@ def animate_rollout(
     dataset: str | Path,
     out: str | Path,
     seed: int = 0,
-    size: int = 256,
+    size: int = 192,
     fps: float = 10.0,
 ) -> dict[str, Any]:
-    """Writes the GIF; returns what it shows (demo name, trial seed, success, frame counts).
+    """Writes the animation; returns what it shows: the demo's name, the trial's seed, success, the
+    steps executed and the frames of each part.
 
     Args:
         checkpoint: A Lift checkpoint of ``stablenode train``.
         dataset: The robomimic file it was trained on (the demonstration comes from it).
-        out: The GIF's path.
+        out: The file, ``.webp`` or ``.gif``.
         seed: The trial's reset seed (as ``stablenode evaluate``'s trial ``seed``).
-        size: Side of the frames, pixels.
-        fps: Frames per second of the GIF (one frame per control step in the execution).
+        size: Side of each view, pixels.
+        fps: Frames per second (one frame per control step in the execution).
     """
     import imageio.v2 as imageio
 
-    from stablenode_policy.envs.lift import LiftConfig, LiftEnv, render_frame
+    from stablenode_policy.envs.lift import LiftConfig, LiftEnv
     from stablenode_policy.eval.evaluate import scene_of
     from stablenode_policy.lift.policy import StableNODEPolicy
 
@@ -105,53 +129,57 @@ def animate_rollout(
     frames: list[np.ndarray] = []
     try:
         sim_env, sim = env.sim_env, env.sim_env.sim
-        camera = env.config.camera
         obs, _ = env.reset(seed=seed)
         cube, first_state = obs["cube_pos"].copy(), sim.get_state().flatten()
-        project = _projector(sim, camera, size)
+        # what the model sees, and a side view closer in, centred above the cube
+        views = [
+            _View(sim, env.config.camera, size),
+            _View(sim, SIDE_CAMERA, size, zoom=2, centre=cube + [0.0, 0.0, 0.12]),
+        ]
 
         name, states, demo_path = _nearest_demo(Path(dataset), cube)
-        demo_pixels = project(demo_path)
         for t in range(0, len(states), 2):
             sim.set_state_from_flattened(states[t])
             sim.forward()
-            frame = render_frame(sim_env, camera, size)
-            _draw(frame, demo_pixels[: t + 1], DEMO_COLOUR)
-            frames.append(_caption(frame, f"demonstration ({name})"))
+            paths = [(demo_path[: t + 1], DEMO_COLOUR, False)]
+            frames.append(_frame(views, sim_env, paths, f"demonstration ({name})"))
+        demo_frames = len(frames)
 
         sim.set_state_from_flattened(first_state)
         sim.forward()
-        first = render_frame(sim_env, camera, size)
         policy.reset()
-        action = policy(obs)  # plans from obs["agentview_image"], the 84x84 first frame
-        plan_pixels = project(policy.last_plan[:, :3])
-        for k in np.linspace(2, len(plan_pixels), 12).astype(int):
-            frame = first.copy()
-            _draw(frame, plan_pixels[:k], PLAN_COLOUR)
-            frames.append(_caption(frame, "plan from the first frame"))
+        action = policy(obs)  # plans from obs["agentview_image"], the first frame
+        plan = policy.last_plan[:, :3]
+        for k in np.linspace(2, len(plan), 12).astype(int):
+            paths = [(plan[:k], PLAN_COLOUR, False)]
+            frames.append(_frame(views, sim_env, paths, "plan from the first frame"))
         frames += frames[-1:] * 5
+        plan_frames = len(frames) - demo_frames
 
         executed = [obs["robot0_eef_pos"].copy()]
-        success = False
+        success, text = False, "execution"
         for _ in range(env.config.horizon):
             obs, _, terminated, truncated, info = env.step(action)
             executed.append(obs["robot0_eef_pos"].copy())
-            frame = render_frame(sim_env, camera, size)
-            _draw(frame, plan_pixels, PLAN_COLOUR, dashed=True)
-            _draw(frame, project(np.array(executed)), EXECUTED_COLOUR)
-            frames.append(_caption(frame, "execution" + (": lifted" if success else "")))
             if terminated or truncated:
                 success = bool(info["is_success"])
+                text = "execution: lifted" if success else "execution: not lifted"
+            paths = [(plan, PLAN_COLOUR, True), (executed, EXECUTED_COLOUR, False)]
+            frames.append(_frame(views, sim_env, paths, text))
+            if terminated or truncated:
                 break
             action = policy(obs)
-        frames[-1] = _caption(frames[-1], "execution: lifted" if success else "execution")
         frames += frames[-1:] * 10
+        parts = {"demonstration": demo_frames, "plan": plan_frames}
+        parts["execution"] = len(frames) - demo_frames - plan_frames
     finally:
         env.close()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(out, frames, duration=1000 / fps, loop=0)
-    return {"demo": name, "seed": seed, "success": success, "frames": len(frames)}
+    # animated WebP is about a seventh of the GIF's size; both play in a browser
+    extra = {"quality": 80} if out.suffix.lower() == ".webp" else {}
+    imageio.mimsave(out, frames, duration=1000 / fps, loop=0, **extra)
+    return {"demo": name, "seed": seed, "success": success, "steps": len(executed) - 1, **parts}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,9 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", type=Path, required=True, help="a Lift checkpoint")
     p.add_argument("--dataset", type=Path, required=True, help="the demos it was trained on")
     OPTIONS["seed"].add(p, help="the trial's reset seed")
-    p.add_argument("--size", type=integer(32, 1024), default=256, help="frame side, pixels")
-    p.add_argument("--fps", type=float, default=10.0, help="GIF frames per second")
-    OPTIONS["out"].add(p, default=Path("docs/lift120_rollout.gif"), help="the GIF to write")
+    p.add_argument("--size", type=integer(32, 1024), default=192, help="each view's side, pixels")
+    p.add_argument("--fps", type=float, default=10.0, help="frames per second")
+    OPTIONS["out"].add(
+        p, default=Path("docs/lift120_rollout.webp"), help="the animation (.webp or .gif)"
+    )
     args = p.parse_args(argv)
     shown = animate_rollout(args.checkpoint, args.dataset, args.out, args.seed, args.size, args.fps)
     print(f"{args.out}: {shown}")
