@@ -114,66 +114,124 @@ def load_demos(
         f = h5py.File(path, "r")
     except OSError as e:
         raise DemoFileError(f"{path}: cannot be read as HDF5 (truncated or damaged): {e}") from None
-    with f:
-        if "data" not in f or not isinstance(f["data"], h5py.Group):
-            raise DemoFileError(f"{path}: no 'data' group; not a robomimic dataset")
-        data = f["data"]
-        if filter_key is None:
-            names = sorted(data.keys(), key=_demo_sort_key)
-        else:
-            mask = f"mask/{filter_key}"
-            if mask not in f:
-                available = sorted(f["mask"].keys()) if "mask" in f else []
-                raise DemoFileError(
-                    f"{path}: filter key {mask!r} is missing; available: {available}"
-                )
-            names = [n.decode() if isinstance(n, bytes) else str(n) for n in f[mask][()]]
-            missing = [n for n in names if n not in data]
-            if missing:
-                raise DemoFileError(f"{path}: {mask} names demos not in data/: {missing[:5]}")
-            names = sorted(names, key=_demo_sort_key)
-        if max_demos is not None:
-            names = names[:max_demos]
-        if not names:
-            raise DemoFileError(f"{path}: no demos (filter_key={filter_key!r})")
+    reading = [""]  # the demo being read, for the message of an error h5py raises
+    try:
+        with f:
+            return _read(f, path, image_key, filter_key, eef_key, image_size, max_demos, reading)
+    except DemoFileError:
+        raise
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, MemoryError) as e:
+        # h5py's and numpy's own errors on a damaged file: one line, naming where
+        where = f"{path}: data/{reading[0]}" if reading[0] else path
+        detail = str(e).splitlines()[0] if str(e) else ""
+        raise DemoFileError(f"{where}: cannot be read ({type(e).__name__}: {detail})") from None
 
-        frames, eef_pos, gripper = [], [], []
-        for name in names:
-            demo = data[name]
-            image = _dataset(path, demo, name, f"obs/{image_key}")
-            eef = _dataset(path, demo, name, f"obs/{eef_key}")
-            actions = _dataset(path, demo, name, "actions")
-            where = f"{path}: data/{name}"
-            if image.shape[0] == 0 or eef.shape[0] == 0 or actions.shape[0] == 0:
-                raise DemoFileError(f"{where} is empty (obs/{eef_key} has {eef.shape[0]} steps)")
-            size = image.shape[1] if image_size is None else image_size
-            if image.shape[1:] != (size, size, 3) or image.dtype != np.uint8:
-                raise DemoFileError(
-                    f"{where}/obs/{image_key} has shape {image.shape} and dtype {image.dtype}; "
-                    f"expected (T, {size}, {size}, 3) uint8"
-                )
-            if eef.ndim != 2 or eef.shape[1] != 3:
-                raise DemoFileError(f"{where}/obs/{eef_key} has shape {eef.shape}; expected (T, 3)")
-            if actions.ndim != 2 or actions.shape[0] != eef.shape[0]:
-                raise DemoFileError(
-                    f"{where}/actions has shape {actions.shape}; expected ({eef.shape[0]}, A) "
-                    f"to match obs/{eef_key}"
-                )
-            eef = np.asarray(eef[()], dtype=np.float64)
-            grip = np.asarray(actions[:, -1], dtype=np.float64)
-            for key, value in ((f"obs/{eef_key}", eef), ("actions", grip)):
-                if not np.isfinite(value).all():
-                    raise DemoFileError(f"{where}/{key} holds NaN or inf")
-            if frames and image.shape[1:] != frames[0].shape:
-                raise DemoFileError(
-                    f"{where}/obs/{image_key} frames are {image.shape[1:]}, "
-                    f"unlike {names[0]}'s {frames[0].shape}"
-                )
-            frames.append(np.asarray(image[0]))
-            eef_pos.append(eef)
-            gripper.append(grip)
-        env_args = _parse_env_args(path, data.attrs.get("env_args"))
 
+def _read(
+    f: Any,
+    path: str,
+    image_key: str,
+    filter_key: str | None,
+    eef_key: str,
+    image_size: int | None,
+    max_demos: int | None,
+    reading: list[str],
+) -> Demos:
+    import h5py
+
+    if "data" not in f or not isinstance(f["data"], h5py.Group):
+        raise DemoFileError(f"{path}: no 'data' group; not a robomimic dataset")
+    data = f["data"]
+    if filter_key is None:
+        names = sorted(data.keys(), key=_demo_sort_key)
+    else:
+        mask = f"mask/{filter_key}"
+        if mask not in f:
+            available = sorted(f["mask"].keys()) if isinstance(f.get("mask"), h5py.Group) else []
+            raise DemoFileError(f"{path}: filter key {mask!r} is missing; available: {available}")
+        entries = f[mask]
+        if (
+            not isinstance(entries, h5py.Dataset)
+            or entries.ndim != 1
+            or entries.dtype.kind not in "SUO"
+        ):
+            raise DemoFileError(f"{path}: {mask} is not a list of demo names")
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in entries[()]]
+        missing = [n for n in names if n not in data]
+        if missing:
+            raise DemoFileError(f"{path}: {mask} names demos not in data/: {missing[:5]}")
+        names = sorted(names, key=_demo_sort_key)
+    if max_demos is not None:
+        names = names[:max_demos]
+    if not names:
+        raise DemoFileError(f"{path}: no demos (filter_key={filter_key!r})")
+
+    file_size = os.path.getsize(path)
+    frames, eef_pos, gripper = [], [], []
+    for name in names:
+        reading[0] = name
+        where = f"{path}: data/{name}"
+        demo = data[name]
+        if not isinstance(demo, h5py.Group):
+            raise DemoFileError(f"{where} is not a group")
+        image = _dataset(path, demo, name, f"obs/{image_key}")
+        eef = _dataset(path, demo, name, f"obs/{eef_key}")
+        actions = _dataset(path, demo, name, "actions")
+        for key, array in (
+            (f"obs/{eef_key}", eef),
+            ("actions", actions),
+            (f"obs/{image_key}", image),
+        ):
+            if array.ndim < 1:
+                raise DemoFileError(f"{where}/{key} is a scalar; expected one entry per step")
+        if image.shape[0] == 0 or eef.shape[0] == 0 or actions.shape[0] == 0:
+            raise DemoFileError(f"{where} is empty (obs/{eef_key} has {eef.shape[0]} steps)")
+        for key, array, kinds in (
+            (f"obs/{eef_key}", eef, "fiu"),
+            ("actions", actions, "fiu"),
+            (f"obs/{image_key}", image, "u"),
+        ):
+            if array.dtype.kind not in kinds:
+                raise DemoFileError(
+                    f"{where}/{key} is {array.dtype} with shape {array.shape}; expected "
+                    f"{'uint8 frames' if kinds == 'u' else 'numbers'}"
+                )
+        size = image.shape[1] if image_size is None or image.ndim < 2 else image_size
+        if image.shape[1:] != (size, size, 3) or image.dtype != np.uint8:
+            raise DemoFileError(
+                f"{where}/obs/{image_key} has shape {image.shape} and dtype {image.dtype}; "
+                f"expected (T, {size}, {size}, 3) uint8"
+            )
+        if eef.ndim != 2 or eef.shape[1] != 3:
+            raise DemoFileError(f"{where}/obs/{eef_key} has shape {eef.shape}; expected (T, 3)")
+        if actions.ndim != 2 or actions.shape[0] != eef.shape[0] or actions.shape[1] == 0:
+            raise DemoFileError(
+                f"{where}/actions has shape {actions.shape}; expected ({eef.shape[0]}, A) "
+                f"to match obs/{eef_key}"
+            )
+        for key, array in ((f"obs/{eef_key}", eef), ("actions", actions)):
+            # read whole below: a damaged header must not make us allocate what is not there
+            if array.size * 8 > file_size:
+                raise DemoFileError(
+                    f"{where}/{key} declares {array.shape}, more than the file's "
+                    f"{file_size} bytes hold"
+                )
+        eef = np.asarray(eef[()], dtype=np.float64)
+        every_action = np.asarray(actions[()], dtype=np.float64)
+        grip = every_action[:, -1].copy()
+        for key, value in ((f"obs/{eef_key}", eef), ("actions", every_action)):
+            if not np.isfinite(value).all():
+                raise DemoFileError(f"{where}/{key} holds NaN or inf")
+        if frames and image.shape[1:] != frames[0].shape:
+            raise DemoFileError(
+                f"{where}/obs/{image_key} frames are {image.shape[1:]}, "
+                f"unlike {names[0]}'s {frames[0].shape}"
+            )
+        frames.append(np.asarray(image[0]))
+        eef_pos.append(eef)
+        gripper.append(grip)
+    reading[0] = ""
+    env_args = _parse_env_args(path, data.attrs.get("env_args"))
     return Demos(
         path=path,
         names=tuple(names),
@@ -196,9 +254,14 @@ def _parse_env_args(path: str, raw: Any) -> dict[str, Any]:
     if raw is None:
         return {}
     try:
-        return json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+        env_args = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
     except (TypeError, ValueError) as e:
         raise DemoFileError(f"{path}: data.attrs['env_args'] is not JSON ({e})") from None
+    if not isinstance(env_args, dict):
+        raise DemoFileError(
+            f"{path}: data.attrs['env_args'] is not a JSON object (got {type(env_args).__name__})"
+        )
+    return env_args
 
 
 class RobomimicWriter:
