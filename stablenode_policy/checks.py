@@ -99,15 +99,19 @@ def check_number(
     return x
 
 
-def check_widths(name: str, widths: object, *, allow_empty: bool = False) -> tuple[int, ...]:
-    """``widths`` as a tuple if it is a sequence (not a string) of positive ints, non-empty
-    unless ``allow_empty``: the hidden layer widths of a network."""
+def check_widths(
+    name: str, widths: object, *, allow_empty: bool = False, high: int | None = None
+) -> tuple[int, ...]:
+    """``widths`` as a tuple if it is a sequence (not a string) of positive ints (at most
+    ``high``), non-empty unless ``allow_empty``: the hidden layer widths of a network."""
     what = "a sequence of positive ints" if allow_empty else "a non-empty sequence of positive ints"
+    if high is not None:
+        what += f" <= {high}"
     if (
         not isinstance(widths, Sequence)
         or isinstance(widths, (str, bytes))
         or (not widths and not allow_empty)
-        or not all(_is_int(w) and w >= 1 for w in widths)
+        or not all(_is_int(w) and 1 <= w <= (high or w) for w in widths)
     ):
         _fail(name, widths, what)
     return tuple(int(w) for w in widths)

@@ -79,6 +79,10 @@ _ATTRACTOR_FRACTIONS = (0.025 / 0.03, 0.015 / 0.02)
 LIFT_TRAIN = TrainConfig(steps=1000, lr=3e-3, batch_size=40, k=15.0, k_end=15.0)
 
 
+#: The widest layer (hidden units, CNN channels) a Lift model config may ask for.
+MAX_WIDTH = 4096
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class LiftModelConfig(ConfigDict):
     """Everything that defines a Lift StableNODE (saved in its checkpoints).
@@ -143,12 +147,15 @@ class LiftModelConfig(ConfigDict):
             if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
                 raise ValueError(f"{name} must be a finite (low, high) with low < high")
             object.__setattr__(self, name, (lo, hi))
+        # Bounded, so that a damaged checkpoint cannot make the model take all memory.
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden", "channels", "strides"):
-            object.__setattr__(self, name, check_widths(name, getattr(self, name)))
-        object.__setattr__(self, "samples", check_int("samples", self.samples, 2))
+            high = 8 if name == "strides" else MAX_WIDTH
+            object.__setattr__(self, name, check_widths(name, getattr(self, name), high=high))
+        object.__setattr__(self, "samples", check_int("samples", self.samples, 2, 10_000))
+        object.__setattr__(self, "flow_layers", check_int("flow_layers", self.flow_layers, 1, 64))
         positive = ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms", "input_scale")
         for name in positive:
-            check_number(name, getattr(self, name), 0, strict=True)
+            check_number(name, getattr(self, name), 0, strict=True, finite=True)
         # Fail here, not at the first solve.
         SolverConfig(method=self.method, rtol=self.rtol, atol=self.atol, step_size=self.step_size)
 
@@ -173,6 +180,13 @@ class OutputNormalization:
     pos_scale: float
     vel_scale: float
     steps_per_time: float
+
+    def __post_init__(self) -> None:
+        offset = tuple(self.offset)
+        if len(offset) != 3 or not np.isfinite(np.asarray(offset, dtype=float)).all():
+            raise ValueError(f"offset must be three finite numbers, got {self.offset!r}")
+        for name in ("pos_scale", "vel_scale", "steps_per_time"):
+            check_number(name, getattr(self, name), 0, strict=True, finite=True)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -104,17 +104,20 @@ class StableNODEPolicy:
         from ..checkpoint import CheckpointError
 
         ckpt = load_checkpoint(path, kind="lift", require=("normalization",))
+        what = "bad model_config or normalization"
         try:
             config = LiftModelConfig.from_dict(ckpt["model_config"])
             norm = OutputNormalization.from_dict(ckpt["normalization"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise CheckpointError(f"{path}: bad model_config or normalization: {e}") from None
-        model = build_lift_model(config, norm)
-        try:
+            what = "weights do not fit the model"
+            model = build_lift_model(config, norm)
             model.load_state_dict(ckpt["state_dict"])
-        except RuntimeError as e:
-            raise CheckpointError(f"{path}: weights do not fit the model: {e}") from None
-        return cls(model, config, norm, plan_steps, tracker_config, gripper, compile)
+            policy = cls(model, config, norm, plan_steps, tracker_config, gripper, compile)
+            what = "its plan of a grey frame is not finite"
+            policy.plan(np.full((policy.image_size, policy.image_size, 3), 128, np.uint8))
+        except (KeyError, TypeError, ValueError, RuntimeError, ArithmeticError) as e:
+            detail = "; ".join(line.strip() for line in str(e).splitlines() if line.strip())
+            raise CheckpointError(f"{path}: {what}: {type(e).__name__}: {detail}") from None
+        return policy
 
     @property
     def times(self) -> torch.Tensor:
@@ -144,10 +147,20 @@ class StableNODEPolicy:
             float64 ``(B, plan_steps + 1, 3)`` world-frame positions in metres; with ``full``,
             ``(B, plan_steps + 1, d)``: positions, velocities in metres per control step, and
             (``"learned"``) the gripper channel.
+
+        Raises:
+            ValueError: a frame of the wrong shape or dtype.
+            FloatingPointError: the model's output is not finite (never a NaN plan).
         """
         y = images_to_tensor(self._check_images(images), dtype=torch.float32)
         with torch.no_grad():
             z = self.model(y, self.times).double().numpy()
+        if not np.isfinite(z).all():
+            bad = int((~np.isfinite(z)).any(axis=(1, 2)).sum())
+            raise FloatingPointError(
+                f"the plan of {bad} of {len(z)} frame(s) holds NaN or inf: the latent state left "
+                "the float range (a damaged checkpoint or a frame far from the training frames)"
+            )
         pos = self.norm.positions(z)
         if not full:
             return pos
