@@ -1,0 +1,68 @@
+"""Fuzzed command lines: hypothesis draws argument lists for every ``stablenode`` command from
+its own option strings and hostile values; each parses, or ends in argparse's usage error
+(exit 2, an ``error:`` line naming the option), never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from stablenode_policy.cli import COMMANDS, build_parser
+
+#: Examples per command (the closing note reports the total the suite tries).
+EXAMPLES = 300
+PARSER = build_parser()
+SUBPARSERS = next(a for a in PARSER._actions if isinstance(a, argparse._SubParsersAction)).choices
+VALUES = [
+    "-1", "0", "1", "2", "0.5", "-0.5", "1e309", "-1e309", "nan", "inf", "-inf", "1e-320",
+    "1000000000000", "abc", "", " ", "--", "-", "a,b", ",", "Angle", "all", "single", "1,2,3",
+    "uniform:20", "irregular:0", "uniform:-5", "x:1", "/nonexistent/file.pt", "0x10", "True",
+    "\x00", "é", "1 2", "-0", "+3", "3.0", "1_000",
+]  # fmt: skip
+
+
+def options(command: str) -> list[str]:
+    parser = SUBPARSERS[command]
+    return sorted(s for a in parser._actions for s in a.option_strings if s not in ("-h", "--help"))
+
+
+def argv_for(command: str):
+    token = st.one_of(
+        st.sampled_from(options(command)),
+        st.sampled_from(VALUES),
+        st.text(max_size=6),
+    )
+    return st.lists(token, max_size=8)
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_command_line_parses_or_is_a_usage_error(command):
+    @settings(
+        max_examples=EXAMPLES,
+        deadline=None,
+        suppress_health_check=[HealthCheck.too_slow],
+        derandomize=True,
+    )
+    @given(argv=argv_for(command))
+    def check(argv):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            try:
+                PARSER.parse_args([command, *argv])
+            except SystemExit as e:
+                assert e.code == 2, (argv, e.code)
+                lines = err.getvalue().strip().split("\n")
+                # unknown arguments are the top-level parser's to report
+                prefixes = (f"stablenode {command}: error: ", "stablenode: error: ")
+                assert lines[-1].startswith(prefixes), lines
+                assert "Traceback" not in err.getvalue()
+                event("usage error")
+            else:
+                event("parsed")
+
+    check()
