@@ -306,6 +306,13 @@ def test_frame_is_repeated_on_later_steps_and_stepping_rejects_bad_actions(env):
         env.step(np.zeros(6))
     with pytest.raises(ValueError, match="finite"):
         env.step(np.array([np.nan] * 7))
+    # the refused action never reached the simulator: the episode goes on from where it was
+    before = env.sim_env.sim.get_state().flatten()
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0, 0, np.inf, 0, 0, 0, 0]))
+    np.testing.assert_array_equal(env.sim_env.sim.get_state().flatten(), before)
+    obs, *_ = env.step(np.zeros(7, np.float32))
+    assert np.isfinite(obs["robot0_eef_pos"]).all()
 
 
 @pytest.mark.sim

@@ -281,6 +281,15 @@ def test_policy_rejects_bad_input(tmp_path):
     policy(obs)
     with pytest.raises(ValueError, match="robot0_eef_pos"):
         policy({**obs, "robot0_eef_pos": np.zeros(2)})
+    for key, bad in (("robot0_eef_pos", np.nan), ("robot0_eef_pos", np.inf)):
+        with pytest.raises(ValueError, match=f"obs\\['{key}'\\] must be finite"):
+            policy({**obs, key: np.full_like(obs[key], bad)})
+    # a latent state that leaves the float range is an error, never a NaN plan
+    with torch.no_grad():
+        for p in policy.model.encoder.parameters():
+            p.mul_(1e30)
+    with pytest.raises(FloatingPointError, match="NaN or inf"):
+        policy.plan(np.full((84, 84, 3), 200, np.uint8))
     save_checkpoint(tmp_path / "lasa.pt", "lasa", model_config={}, state_dict={})
     with pytest.raises(CheckpointError, match="'lift' model was expected"):
         StableNODEPolicy.load(tmp_path / "lasa.pt")
