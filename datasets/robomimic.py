@@ -380,6 +380,8 @@ class RobomimicWriter:
         self._data.attrs["total"] = self.total
         self._data.attrs["env_args"] = self._env_args
         self._file.close()
+        with open(self._tmp, "rb") as f:  # on disk (a full disk says so here) before the rename
+            os.fsync(f.fileno())
         os.replace(self._tmp, self.path)
         return self.path
 
