@@ -18,22 +18,15 @@ from stablenode_policy.eval.evaluate import ROBOSUITE_EPISODES, scene_of
 
 SHIPPED = "checkpoints/lift120.pt"
 
-# robosuite 1.4's arm controller, as robomimic's older released files write it.
-ROBOSUITE_14_CONTROLLER = {
-    "type": "OSC_POSE",
-    "input_max": 1,
-    "input_min": -1,
-    "output_max": [0.05, 0.05, 0.05, 0.5, 0.5, 0.5],
-    "output_min": [-0.05, -0.05, -0.05, -0.5, -0.5, -0.5],
-    "kp": 150,
-    "damping_ratio": 1,
-    "impedance_mode": "fixed",
+# robosuite 1.4's arm controller, as robomimic's older released files write it: the arm's own
+# config at the top level (1.5 nests it under a BASIC composite's body_parts), no gripper entry.
+_ARM = released_env_args()["env_kwargs"]["controller_configs"]["body_parts"]["right"]
+ROBOSUITE_14_CONTROLLER = {key: value for key, value in _ARM.items() if key != "gripper"} | {
     "kp_limits": [0, 300],
     "damping_ratio_limits": [0, 10],
     "position_limits": None,
     "orientation_limits": None,
     "uncouple_pos_ori": True,
-    "control_delta": True,
     "interpolation": None,
     "ramp_ratio": 0.2,
 }
