@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import json
 import multiprocessing as mp
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +39,7 @@ from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame,
 from stablenode_policy.options import OPTIONS, add_options
 
 from .robomimic import RobomimicWriter
-from .scripted import DemoStyle, ScriptedLiftExpert
+from .scripted import OPERATORS, DemoStyle, ScriptedLiftExpert, sample_operator
 
 __all__ = ["CollectSummary", "add_arguments", "collect_demos", "run"]
 
@@ -201,6 +203,7 @@ def collect_demos(
     progress: bool = True,
     through_lift: bool = True,
     workers: int = 1,
+    operators: Sequence[str] = (),
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos into ``out`` (robomimic schema).
 
@@ -218,6 +221,12 @@ def collect_demos(
             the same seed and style whatever the number, and demos are kept in attempt order,
             so the file's demos are the same for any ``workers`` (with the default fixed
             ``scene_seed``).
+        operators: Operator proficiencies (names of
+            :data:`~stablenode_policy.datasets.scripted.OPERATORS`), taken in turn by the
+            attempts: attempt ``i`` is made by ``operators[i % len(operators)]``, with that
+            operator's mess (slow moves, hesitations, side approaches, re-approaches,
+            regrasps). Empty: the plain scripted styles. Each demo's ``attrs`` record its
+            style (``stablenode_style``, JSON) and operator (``stablenode_operator``).
 
     Returns:
         :class:`CollectSummary`.
@@ -233,12 +242,23 @@ def collect_demos(
         raise ValueError(f"max_attempts must be >= n_demos = {n_demos}, got {max_attempts!r}")
     from tqdm import tqdm
 
+    for operator in operators:
+        if operator not in OPERATORS:
+            raise ValueError(f"operators must be some of {', '.join(OPERATORS)}, got {operator!r}")
     rng = np.random.default_rng(seed)
     # Drawn in the order a one-by-one loop draws them: attempt i's seed, then its style.
-    plan = [(int(rng.integers(2**31)), DemoStyle.sample(rng)) for _ in range(max_attempts)]
+    plan = []
+    for i in range(max_attempts):
+        episode_seed = int(rng.integers(2**31))
+        if operators:
+            plan.append((episode_seed, sample_operator(rng, operators[i % len(operators)])))
+        else:
+            plan.append((episode_seed, DemoStyle.sample(rng)))
     attempts = 0
     bar = tqdm(total=n_demos, desc="collect", unit="demo", disable=not progress)
     args = env_args(config, demonstrator="ScriptedLiftExpert", seed=seed, through_lift=through_lift)
+    if operators:
+        args["stablenode"]["operators"] = list(operators)
     try:
         with (
             RobomimicWriter(out, args) as w,
@@ -249,6 +269,10 @@ def collect_demos(
                 bar.set_postfix(attempts=attempts)
                 if record is None:
                     continue
+                style = plan[attempts - 1][1]
+                attrs = {"stablenode_style": json.dumps(dataclasses.asdict(style))}
+                if operators:
+                    attrs["stablenode_operator"] = operators[(attempts - 1) % len(operators)]
                 T = len(record["actions"])
                 frames = record["frames"]
                 steps = record["obs"]
@@ -265,6 +289,7 @@ def collect_demos(
                     obs=obs,
                     next_obs=next_obs,
                     model_file=record["model_file"],
+                    attrs=attrs,
                 )
                 bar.update(1)
                 if len(w.names) == n_demos:
@@ -298,7 +323,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--y-range", type=float, nargs=2, metavar=("LOW", "HIGH"), help="cube y range, metres"
     )
-    parser.add_argument("--horizon", type=int, default=200, help="steps before an attempt fails")
+    parser.add_argument(
+        "--operators",
+        default="",
+        metavar="LIST",
+        help="comma-separated operator proficiencies, of better, okay, worse, taken in turn by "
+        "the attempts: demos as robomimic's multi-human operators give them (slow moves, "
+        "hesitations, side approaches, re-approaches, regrasps); default: the plain styles",
+    )
+    parser.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="steps before an attempt fails (default: 200, or 500 with --operators, whose "
+        "slowest demos take up to about 350 steps)",
+    )
     parser.add_argument("--valid-fraction", type=float, default=0.1, help="share in mask/valid")
     parser.add_argument(
         "--stop-at-success",
@@ -312,7 +351,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs ``stablenode collect``; bad options raise ``ValueError``."""
-    changes: dict[str, Any] = {"horizon": args.horizon}
+    operators = tuple(name.strip() for name in args.operators.split(",") if name.strip())
+    horizon = args.horizon if args.horizon is not None else 500 if operators else 200
+    changes: dict[str, Any] = {"horizon": horizon}
     if args.rect is not None:
         if args.x_range is not None or args.y_range is not None:
             raise ValueError("give either --rect or --x-range/--y-range, not both")
@@ -338,6 +379,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         through_lift=not args.stop_at_success,
         workers=args.workers,
+        operators=operators,
     )
     print(
         f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "

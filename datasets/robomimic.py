@@ -318,8 +318,10 @@ class RobomimicWriter:
         obs: Mapping[str, np.ndarray],
         next_obs: Mapping[str, np.ndarray],
         model_file: str,
+        attrs: Mapping[str, Any] | None = None,
     ) -> str:
-        """Appends one demo of ``T`` steps; every array's first axis is ``T``.
+        """Appends one demo of ``T`` steps; every array's first axis is ``T``. ``attrs`` go
+        into the demo group's attributes beside robomimic's ``num_samples`` and ``model_file``.
 
         Returns:
             Its group name, ``demo_<i>``.
@@ -351,6 +353,7 @@ class RobomimicWriter:
                 group.create_dataset(key, data=value)
         group.attrs["num_samples"] = T
         group.attrs["model_file"] = model_file
+        group.attrs.update(dict(attrs or {}))
         self.names.append(name)
         self.total += T
         return name
