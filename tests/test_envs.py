@@ -132,6 +132,8 @@ def test_tracking_action_is_proportional_then_saturates_along_the_error():
         ({"max_action": 1.5}, "max_action"),
         ({"close_steps": -1}, "close_steps"),
         ({"grasp_distance": float("nan")}, "grasp_distance"),
+        ({"stall_steps": -1}, "stall_steps"),
+        ({"stall_distance": 0.0}, "stall_distance"),
     ],
 )
 def test_tracker_config_rejects_bad_values(kwargs, match):
@@ -495,6 +497,38 @@ def test_learned_tracker_waits_for_the_hand_at_the_plans_closing_point_then_lift
     assert first_closed > 6
     assert np.linalg.norm(hand[first_closed] - waypoints[6]) < tracker.config.grasp_distance
     assert np.linalg.norm(hand[first_closed - 1] - waypoints[6]) >= tracker.config.grasp_distance
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("stall_steps", [0, 10])
+def test_a_closing_point_inside_the_table_waits_forever_unless_the_stall_rule_closes(
+    env, stall_steps
+):
+    # The failure seen in replays: a learned plan that closes 5 cm below the cube's centre,
+    # inside the table. The hand stops on the cube, more than grasp_distance from that point.
+    obs, _ = env.reset(seed=6)
+    start, cube = obs["robot0_eef_pos"].copy(), obs["cube_pos"] - np.array([0.0, 0.0, 0.01])
+    low = cube - np.array([0.0, 0.0, 0.05])
+    down = start + np.linspace(0, 1, 13)[:, None] * (low - start)
+    up = low + np.linspace(0, 1, 16)[1:, None] * np.array([0.0, 0.0, 0.15])
+    waypoints = np.vstack([down, up])
+    gripper = np.where(np.arange(len(waypoints)) < 12, -1.0, 1.0)
+    tracker = WaypointTracker("learned", TrackerConfig(stall_steps=stall_steps))
+    tracker.reset(waypoints, gripper)
+    closed_at = None
+    for t in range(150):
+        action = tracker({k: obs[k] for k in ("robot0_eef_pos", "robot0_eef_quat")})
+        if action[6] == 1 and closed_at is None:
+            closed_at = t
+        obs, _, terminated, _, info = env.step(action)
+        if terminated:
+            break
+    if stall_steps == 0:
+        assert closed_at is None and tracker.phase == "track"  # still waiting at step 150
+    else:
+        # closed once the hand stopped coming closer, and then lifted the cube
+        assert closed_at is not None and closed_at < 80, closed_at
+        assert terminated and info["is_success"]
 
 
 @pytest.mark.sim

@@ -58,6 +58,13 @@ class TrackerConfig:
         close_steps: Steps the gripper is given to close, still following the plan, before
             lifting.
         lift_height: How far (metres) ``"privileged"`` mode lifts after closing.
+        stall_steps: ``"learned"`` mode's rule for a closing point out of reach: once the hand
+            is at the closing point's step of the plan, if it has come no closer to that point
+            by ``stall_distance`` over the last ``stall_steps`` steps, it closes where it is.
+            The wait is then bounded (by ``stall_steps`` per ``stall_distance`` of the distance
+            it started from). 0 turns the rule off: the tracker waits until the hand is
+            within ``grasp_distance``, however long that takes.
+        stall_distance: Metres of progress that count as coming closer.
     """
 
     gain: float = 3.0
@@ -67,12 +74,14 @@ class TrackerConfig:
     grasp_distance: float = 0.02
     close_steps: int = 8
     lift_height: float = 0.1
+    stall_steps: int = 0
+    stall_distance: float = 0.001
 
     def __post_init__(self) -> None:
-        for name in ("gain", "orientation_gain", "grasp_distance", "lift_height"):
+        for name in ("gain", "orientation_gain", "grasp_distance", "lift_height", "stall_distance"):
             check_number(name, getattr(self, name), 0, strict=True, finite=True)
         check_number("max_action", self.max_action, 0, 1, strict=True)
-        for name in ("lookahead", "close_steps"):
+        for name in ("lookahead", "close_steps", "stall_steps"):
             object.__setattr__(self, name, check_int(name, getattr(self, name), 0))
 
 
@@ -172,8 +181,9 @@ class WaypointTracker:
         waypoint whose gripper channel is positive, in place of the cube. The path is followed
         up to that point, and the tracker waits there until the end-effector is within
         ``grasp_distance`` of it (a plan learned with a time-free loss may run ahead of the
-        arm); the gripper closes and holds that point for ``close_steps`` steps, then the
-        rest of the plan is followed from there with its gripper channel. A plan that never
+        arm), or, with ``stall_steps``, until it stops coming closer; the gripper closes and
+        holds that point for ``close_steps`` steps, then the rest of the plan is followed
+        from there with its gripper channel. A plan that never
         closes is followed in time. Only the end-effector pose is read.
         ``"timed"``: the gripper follows the plan's channel in time, ``gripper[t]`` at step
         ``t`` (a scripted plan whose timing is exact); only the end-effector pose is read.
@@ -202,6 +212,7 @@ class WaypointTracker:
         self._hold: np.ndarray | None = None
         self._closing = 0
         self._resume = 0
+        self._distances: list[float] = []
 
     def reset(
         self,
@@ -234,6 +245,7 @@ class WaypointTracker:
         self._hold = None
         self._closing = 0
         self._resume = 0
+        self._distances = []
 
     def set_plan(self, waypoints: np.ndarray, gripper: np.ndarray | None = None) -> None:
         """Replaces the plan mid-episode, keeping the step count and the grasp phase.
@@ -313,7 +325,10 @@ class WaypointTracker:
         k, last, ahead = self._close_index, len(self._waypoints) - 1, self.config.lookahead
         point = self._waypoints[k]
         if self._phase == "track":
-            if self._t < k or np.linalg.norm(eef_pos - point) >= self.config.grasp_distance:
+            distance = float(np.linalg.norm(eef_pos - point))
+            if self._t < k or (
+                distance >= self.config.grasp_distance and not self._stalled(distance)
+            ):
                 return self._waypoints[min(self._t + ahead, k)], -1.0
             self._phase = "close"
         if self._phase == "close":
@@ -324,6 +339,16 @@ class WaypointTracker:
             self._phase, self._resume = "lift", self._t - k
         i = self._t - self._resume
         return self._waypoints[min(i + ahead, last)], float(self._gripper[min(i, last)])
+
+    def _stalled(self, distance: float) -> bool:
+        """Whether the hand, waiting for the closing point, has stopped coming closer."""
+        n = self.config.stall_steps
+        if n == 0:
+            return False
+        self._distances.append(distance)
+        if len(self._distances) <= n:
+            return False
+        return self._distances[-1 - n] - distance < self.config.stall_distance
 
     def _grasp_rule(
         self, eef_pos: np.ndarray, target: np.ndarray, cube_pos: np.ndarray
