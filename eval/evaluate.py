@@ -45,7 +45,7 @@ from stablenode_policy.eval.trials import (
     failed_record,
     pool_worker,
 )
-from stablenode_policy.options import OPTIONS, add_options
+from stablenode_policy.options import OPTIONS, add_options, integer
 
 __all__ = [
     "POLICIES",
@@ -107,6 +107,7 @@ def evaluate(
     lift_config: dict[str, Any] | None = None,
     checkpoint: str | None = None,
     gripper: str | None = None,
+    stall_steps: int = 0,
     compile: bool = False,
     video: int = 0,
     progress: bool = True,
@@ -126,6 +127,8 @@ def evaluate(
         lift_config: :class:`~stablenode_policy.envs.LiftConfig` fields of the scene.
         checkpoint: The model, for ``policy="checkpoint"``.
         gripper: Override the model's gripper mode (``"privileged"``) or ``None``.
+        stall_steps: The learned gripper's stall rule
+            (:class:`~stablenode_policy.lift.tracker.TrackerConfig`); 0, off.
         compile: Plan through a compiled Euler step (each worker compiles once, seconds).
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
@@ -176,6 +179,7 @@ def evaluate(
         "policy": policy,
         "checkpoint": str(checkpoint) if learned else None,
         "gripper": gripper if learned else None,
+        **({"stall_steps": stall_steps} if learned and stall_steps else {}),
         "lift_config": {
             **lift_config,
             "x_range": list(scene.x_range),
@@ -200,7 +204,7 @@ def evaluate(
     else:
         settings_path.write_text(json.dumps(spec, indent=1) + "\n")
     if policy == "checkpoint":  # fail here, not in every worker
-        LearnedPolicy(spec["checkpoint"], gripper)
+        LearnedPolicy(spec["checkpoint"], gripper, stall_steps=stall_steps)
 
     log_path = folder / "trials.jsonl"
     done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
@@ -353,6 +357,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, "trials", "workers")
     OPTIONS["seed"].add(p, help="trial i uses seed SEED + i")
     p.add_argument("--gripper", choices=GRIPPER_MODES, help="default: the model's own mode")
+    p.add_argument(
+        "--stall-steps",
+        type=integer(0),
+        default=0,
+        help="learned gripper: close where the hand has come no closer (1 mm) to the plan's "
+        "closing point in this many steps; 0: wait until within 2 cm",
+    )
     OPTIONS["rect"].add(
         p,
         help="cube rectangle half-widths (default: the rectangle the checkpoint was trained "
@@ -468,6 +479,7 @@ def run(args: argparse.Namespace) -> int:
             lift_config=lift_config,
             checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             gripper=args.gripper,
+            stall_steps=args.stall_steps,
             compile=args.compile,
             video=args.video,
             progress=not args.no_progress,

@@ -66,10 +66,16 @@ class ScriptedPolicy:
 class LearnedPolicy:
     """A trained :class:`~stablenode_policy.lift.policy.StableNODEPolicy`, as a trial runs it."""
 
-    def __init__(self, checkpoint: str, gripper: str | None, compile: bool = False) -> None:
+    def __init__(
+        self, checkpoint: str, gripper: str | None, compile: bool = False, stall_steps: int = 0
+    ) -> None:
         from stablenode_policy.lift.policy import StableNODEPolicy
+        from stablenode_policy.lift.tracker import TrackerConfig
 
-        self.policy = StableNODEPolicy.load(checkpoint, gripper=gripper, compile=compile)
+        tracker = TrackerConfig(stall_steps=stall_steps)
+        self.policy = StableNODEPolicy.load(
+            checkpoint, gripper=gripper, compile=compile, tracker_config=tracker
+        )
 
     @property
     def last_plan(self) -> np.ndarray | None:
@@ -85,7 +91,12 @@ class LearnedPolicy:
 
 def _make_policy(spec: dict[str, Any]) -> Any:
     if spec["policy"] == "checkpoint":
-        return LearnedPolicy(spec["checkpoint"], spec["gripper"], spec.get("compile", False))
+        return LearnedPolicy(
+            spec["checkpoint"],
+            spec["gripper"],
+            spec.get("compile", False),
+            spec.get("stall_steps", 0),
+        )
     return ScriptedPolicy(spec["policy"] == "blind", spec["centre"])
 
 

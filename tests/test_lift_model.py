@@ -421,3 +421,16 @@ def test_a_killed_training_resumes_from_its_last_checkpoint(tmp_path):
     assert resumed["step"] == target and len(resumed["losses"]) == target
     assert len((out / "metrics.jsonl").read_text().splitlines()) == target
     np.testing.assert_allclose(resumed["losses"][: stopped["step"]], stopped["losses"])
+
+
+def test_evaluate_hands_the_stall_rule_to_the_learned_tracker(capsys):
+    from stablenode_policy.eval.trials import _make_policy
+
+    spec = {"policy": "checkpoint", "checkpoint": "checkpoints/lift120_learned.pt"}
+    spec |= {"gripper": None, "stall_steps": 10}
+    tracker = _make_policy(spec).policy.tracker
+    assert tracker.mode == "learned" and tracker.config.stall_steps == 10
+    del spec["stall_steps"]  # records made before the rule existed: off
+    assert _make_policy(spec).policy.tracker.config.stall_steps == 0
+    assert cli_main(["evaluate", "--policy", "blind", "--stall-steps", "-1"]) == 2
+    assert "--stall-steps" in capsys.readouterr().err
