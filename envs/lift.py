@@ -377,6 +377,26 @@ class LiftEnv(gym.Env):
             {"is_success": success},
         )
 
+    def push_cube(self, dx: float, dy: float) -> np.ndarray:
+        """Moves the cube by ``(dx, dy)`` metres on the table, at rest, between two steps (a
+        perturbation for reactive policies); returns its new centre, shape ``(3,)``.
+
+        The cube keeps its height and yaw; a push that would leave it off the table is a
+        ``ValueError``. The frame in later observations is not changed (``later_frames``
+        decides that); ``cube_pos`` shows the new position from the next step on.
+        """
+        for name, value in (("dx", dx), ("dy", dy)):
+            check_number(name, value, finite=True)
+        sim, joint = self.sim_env.sim, self.sim_env.cube.joints[0]
+        qpos = np.array(sim.data.get_joint_qpos(joint), dtype=np.float64)
+        qpos[:2] += (dx, dy)
+        if np.any(np.abs(qpos[:2]) > _TABLE_HALF_EXTENT):
+            raise ValueError(f"a push by ({dx}, {dy}) m would put the cube off the table")
+        sim.data.set_joint_qpos(joint, qpos)
+        sim.data.set_joint_qvel(joint, np.zeros(6))
+        sim.forward()
+        return qpos[:3].copy()
+
     def render(self) -> np.ndarray | None:
         """The current scene as an upright uint8 ``(R, R, 3)`` frame (``R = render_size``), in
         ``"rgb_array"`` mode."""

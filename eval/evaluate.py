@@ -108,6 +108,7 @@ def evaluate(
     checkpoint: str | None = None,
     gripper: str | None = None,
     stall_steps: int = 0,
+    push: dict[str, Any] | None = None,
     compile: bool = False,
     video: int = 0,
     progress: bool = True,
@@ -129,6 +130,8 @@ def evaluate(
         gripper: Override the model's gripper mode (``"privileged"``) or ``None``.
         stall_steps: The learned gripper's stall rule
             (:class:`~stablenode_policy.lift.tracker.TrackerConfig`); 0, off.
+        push: Push the cube mid-episode, ``{"step": k, "distance": [lo, hi]}`` (metres;
+            :func:`~stablenode_policy.eval.trials.run_trial`); ``None``, never.
         compile: Plan through a compiled Euler step (each worker compiles once, seconds).
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
@@ -188,6 +191,7 @@ def evaluate(
         },
         "centre": centre,
         "seed": seed,
+        **({"push": {"step": push["step"], "distance": list(push["distance"])}} if push else {}),
     }
     folder = Path(out) / policy
     folder.mkdir(parents=True, exist_ok=True)
@@ -358,6 +362,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     OPTIONS["seed"].add(p, help="trial i uses seed SEED + i")
     p.add_argument("--gripper", choices=GRIPPER_MODES, help="default: the model's own mode")
     p.add_argument(
+        "--push",
+        type=float,
+        nargs=3,
+        metavar=("STEP", "LOW", "HIGH"),
+        help="push the cube before control step STEP by a distance uniform in [LOW, HIGH] "
+        "metres, in a direction uniform in angle, both seeded by the trial (e.g. 10 0.02 0.04)",
+    )
+    p.add_argument(
         "--stall-steps",
         type=integer(0),
         default=0,
@@ -467,6 +479,12 @@ def run(args: argparse.Namespace) -> int:
     if bad or not policies:
         raise ValueError(f"--policy must name some of {', '.join(POLICIES)}; got {names!r}")
     lift_config = scene_of(args.checkpoint, args.distribution, args.rect, args.horizon)
+    push = None
+    if args.push is not None:
+        step, low, high = args.push
+        if step != int(step) or step < 0 or not 0 <= low <= high <= 0.2:
+            raise ValueError(f"--push needs STEP >= 0 and 0 <= LOW <= HIGH <= 0.2, got {args.push}")
+        push = {"step": int(step), "distance": [low, high]}
     if "checkpoint" in policies and args.checkpoint is None:
         raise ValueError("--policy checkpoint needs --checkpoint PATH")
     for policy in policies:
@@ -480,6 +498,7 @@ def run(args: argparse.Namespace) -> int:
             checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             gripper=args.gripper,
             stall_steps=args.stall_steps,
+            push=push,
             compile=args.compile,
             video=args.video,
             progress=not args.no_progress,

@@ -113,9 +113,18 @@ def _cube_yaw(env: Any) -> float:
 
 
 def run_trial(
-    env: Any, policy: Any, trial: int, seed: int, keep_path: bool, video: Path | None = None
+    env: Any,
+    policy: Any,
+    trial: int,
+    seed: int,
+    keep_path: bool,
+    video: Path | None = None,
+    push: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """One episode; its record. With ``video``, every step is also rendered into that mp4."""
+    """One episode; its record. With ``video``, every step is also rendered into that mp4.
+    With ``push`` (``{"step": k, "distance": [lo, hi]}``), the cube is pushed before step
+    ``k`` by a distance uniform in ``[lo, hi]`` metres in a direction uniform in angle, both
+    drawn from the trial's seed; the record's ``push`` holds ``[dx, dy]``."""
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed)
     frames = [] if video is None else [_video_frame(env)]
@@ -135,6 +144,8 @@ def run_trial(
     path = [obs["robot0_eef_pos"].copy()]
     success, steps = False, 0
     while True:
+        if push is not None and steps == push["step"]:
+            record["push"] = _push(env, push, seed)
         obs, _, terminated, truncated, info = env.step(policy(obs))
         steps += 1
         path.append(obs["robot0_eef_pos"].copy())
@@ -153,6 +164,14 @@ def run_trial(
         record["video"] = video.name
     record["error"] = None
     return record
+
+
+def _push(env: Any, push: dict[str, Any], seed: int) -> list[float]:
+    rng = np.random.default_rng([seed, 1])  # its own stream: the episode's draws are unchanged
+    angle, distance = rng.uniform(0, 2 * math.pi), rng.uniform(*push["distance"])
+    dx, dy = distance * math.cos(angle), distance * math.sin(angle)
+    env.push_cube(dx, dy)
+    return [round(dx, 6), round(dy, 6)]
 
 
 VIDEO_SIZE = 256
@@ -207,7 +226,8 @@ class TrialRunner:
             video = None
             if trial < spec["video"]:
                 video = Path(spec["out"]) / "videos" / f"trial_{trial:04d}.mp4"
-            return run_trial(self.env, self.policy, trial, seed, trial < PATH_TRIALS, video)
+            keep = trial < PATH_TRIALS
+            return run_trial(self.env, self.policy, trial, seed, keep, video, spec.get("push"))
         except Exception as e:  # recorded, and the run goes on with a fresh env
             record = failed_record(trial, seed, f"{type(e).__name__}: {e}")
             record["traceback"] = traceback.format_exc(limit=5)

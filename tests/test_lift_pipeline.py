@@ -228,3 +228,31 @@ def test_the_same_seed_collects_the_same_demos(tmp_path):
     with h5py.File(paths[0], "r") as a, h5py.File(paths[1], "r") as b:
         for key in ("actions", "states", "obs/agentview_image", "obs/robot0_eef_pos"):
             np.testing.assert_array_equal(a[f"data/demo_0/{key}"][()], b[f"data/demo_0/{key}"][()])
+
+
+def test_pushed_cubes_are_recorded_and_a_replanning_expert_still_lifts_them(tmp_path):
+    from stablenode_policy.envs import LiftEnv
+
+    env = LiftEnv()
+    try:
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            obs, *_ = env.step(np.zeros(7))
+        before = obs["cube_pos"].copy()
+        env.push_cube(0.02, -0.01)
+        obs, *_ = env.step(np.zeros(7))
+        np.testing.assert_allclose(obs["cube_pos"][:2] - before[:2], [0.02, -0.01], atol=1e-3)
+        with pytest.raises(ValueError, match="off the table"):
+            env.push_cube(1.0, 0.0)
+    finally:
+        env.close()
+    out = tmp_path / "eval"
+    argv = [*evaluate_argv(out, trials=2), "--policy", "expert", "--push", "10", "0.03", "0.03"]
+    assert cli_main(argv) == 0
+    records = load_records(out / "expert" / "trials.jsonl")
+    pushes = np.array([r["push"] for r in records])
+    np.testing.assert_allclose(np.linalg.norm(pushes, axis=1), 0.03, atol=1e-6)
+    assert not np.allclose(pushes[0], pushes[1])  # each trial's own direction
+    assert all(r["success"] for r in records)  # the expert follows the cube it reads
+    assert json.loads((out / "expert" / "run.json").read_text())["push"]["step"] == 10
+    assert cli_main([*evaluate_argv(out), "--policy", "blind", "--push", "1.5", "0", "1"]) == 2
