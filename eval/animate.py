@@ -121,7 +121,7 @@ def animate_rollout(
     import imageio.v2 as imageio
 
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
-    from stablenode_policy.eval.evaluate import scene_of
+    from stablenode_policy.eval.scene import scene_of
     from stablenode_policy.lift.policy import StableNODEPolicy
 
     policy = StableNODEPolicy.load(checkpoint)

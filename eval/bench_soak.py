@@ -52,7 +52,7 @@ def soak(
     import torch
     from tqdm.auto import tqdm
 
-    from stablenode_policy.eval.evaluate import scene_of
+    from stablenode_policy.eval.scene import scene_of
     from stablenode_policy.eval.trials import TrialRunner
 
     torch.set_num_threads(1)

@@ -38,6 +38,7 @@ from typing import Any
 
 from stablenode_policy.checks import check_int
 from stablenode_policy.envs.gl import require_headless_gl
+from stablenode_policy.eval.scene import DISTRIBUTIONS, scene_of
 from stablenode_policy.eval.trials import (
     FAULTS,
     LearnedPolicy,
@@ -57,16 +58,6 @@ __all__ = [
 
 POLICIES = ("checkpoint", "blind", "expert")
 BACKENDS = ("processes", "ray")
-#: Where the trials' scenes come from (``--distribution``).
-DISTRIBUTIONS = ("checkpoint", "robosuite")
-#: robosuite's own Lift episodes: its default placement (uniform in +-3 cm on both axes, any
-#: yaw) and a hard reset, with a new cube size, every episode.
-ROBOSUITE_EPISODES = {
-    "x_range": [-0.03, 0.03],
-    "y_range": [-0.03, 0.03],
-    "yaw_range": None,
-    "hard_reset": True,
-}
 
 
 # ---------------------------------------------------------------- the run (main side)
@@ -414,60 +405,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, "address")
     p.add_argument("--trials-per-task", type=int, default=8, help="with --backend ray")
     add_options(p, "no_progress")
-
-
-def scene_of(
-    checkpoint: Path | None,
-    distribution: str = "checkpoint",
-    rect: tuple[float, float] | None = None,
-    horizon: int | None = None,
-) -> dict[str, Any]:
-    """The :class:`~stablenode_policy.envs.LiftConfig` fields that the trials run in.
-
-    In order, later ones winning: the scene the checkpoint's ``env_args`` describe (its
-    controller rate, horizon, frame size and reset kind; a key that this env cannot honour is
-    printed, one line), the rectangle the model was trained for, :data:`ROBOSUITE_EPISODES`
-    for ``distribution="robosuite"``, then ``rect`` (half-widths) and ``horizon``. Fields equal
-    to the default ``LiftConfig`` are left out, except the rectangle and the horizon, so
-    that records of the default scene keep their settings.
-    """
-    import sys
-
-    from stablenode_policy.checkpoint import load_checkpoint
-    from stablenode_policy.envs.env_args import lift_config_from_env_args
-    from stablenode_policy.envs.lift import LiftConfig
-
-    if distribution not in DISTRIBUTIONS:
-        raise ValueError(f"--distribution must be one of {DISTRIBUTIONS}, got {distribution!r}")
-    fields: dict[str, Any] = {}
-    if checkpoint is not None:
-        saved = load_checkpoint(checkpoint, kind="lift")
-        if saved.get("env_args"):
-            fields, unhonoured = lift_config_from_env_args(saved["env_args"])
-            if unhonoured:
-                print(
-                    f"evaluate: {checkpoint}'s env_args ask for what this Lift env cannot "
-                    f"honour; it runs its own instead of: {'; '.join(unhonoured)}",
-                    file=sys.stderr,
-                )
-        model_config = saved["model_config"]
-        fields |= {key: list(model_config[key]) for key in ("x_range", "y_range")}
-    if distribution == "robosuite":
-        fields |= ROBOSUITE_EPISODES
-    if rect is not None:
-        hx, hy = rect
-        fields |= {"x_range": [-hx, hx], "y_range": [-hy, hy]}
-    if horizon is not None:
-        check_int("--horizon", horizon, 1)
-        fields["horizon"] = horizon
-    default = LiftConfig()
-    config = default.replace(**fields)  # validates
-    kept = {"x_range", "y_range", "horizon"}
-    return {
-        key: value
-        for key, value in fields.items()
-        if key in kept or getattr(config, key) != getattr(default, key)
-    } | {"horizon": config.horizon}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -14,7 +14,7 @@ from test_robomimic_layout import _env_args as released_env_args
 from stablenode_policy.cli import main as cli_main
 from stablenode_policy.envs.env_args import env_args, lift_config_from_env_args
 from stablenode_policy.envs.lift import LiftConfig
-from stablenode_policy.eval.evaluate import ROBOSUITE_EPISODES, scene_of
+from stablenode_policy.eval.scene import ROBOSUITE_EPISODES, scene_of
 
 SHIPPED = "checkpoints/lift120.pt"
 
