@@ -9,7 +9,7 @@ import contextlib
 import io
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 from stablenode_policy.cli import COMMANDS, build_parser
@@ -49,6 +49,7 @@ def test_every_command_line_parses_or_is_a_usage_error(command):
         derandomize=True,
     )
     @given(argv=argv_for(command))
+    @example(argv=["\n0"])  # a value with a newline: its error message spans two lines
     def check(argv):
         err = io.StringIO()
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
@@ -56,10 +57,13 @@ def test_every_command_line_parses_or_is_a_usage_error(command):
                 PARSER.parse_args([command, *argv])
             except SystemExit as e:
                 assert e.code == 2, (argv, e.code)
-                lines = err.getvalue().strip().split("\n")
-                # unknown arguments are the top-level parser's to report
+                # after the usage lines, the error line (a value with a newline in it may
+                # continue it); unknown arguments are the top-level parser's to report
+                lines = err.getvalue().split("\n")
                 prefixes = (f"stablenode {command}: error: ", "stablenode: error: ")
-                assert lines[-1].startswith(prefixes), lines
+                errors = [i for i, line in enumerate(lines) if line.startswith(prefixes)]
+                assert len(errors) == 1 and lines[0].startswith("usage: "), lines
+                assert all(line.startswith((" ", "usage: ")) for line in lines[1 : errors[0]])
                 assert "Traceback" not in err.getvalue()
                 event("usage error")
             else:
