@@ -3,6 +3,8 @@ demonstration, the plan and the execution."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import h5py
 import imageio.v2 as imageio
 import numpy as np
@@ -15,6 +17,8 @@ from stablenode_policy.envs.lift import LiftEnv, render_frame
 from stablenode_policy.eval.animate import _nearest_demo, _View, animate_rollout
 
 pytestmark = pytest.mark.sim
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("seed", [0, 5])
@@ -45,7 +49,9 @@ def test_the_cube_projects_onto_its_red_pixels(seed):
 def test_the_gif_shows_a_demonstration_a_plan_and_its_execution(trained, tmp_path):  # noqa: F811
     root, _ = trained  # its two scripted demos; the plan is the shipped model's
     out = tmp_path / "rollout.gif"
-    shown = animate_rollout("checkpoints/lift120.pt", root / "demos.hdf5", out, seed=1, size=64)
+    shown = animate_rollout(
+        ROOT / "checkpoints" / "lift120.pt", root / "demos.hdf5", out, seed=1, size=64
+    )
     frames = imageio.mimread(out)
     with h5py.File(root / "demos.hdf5", "r") as f:
         cube, T = (

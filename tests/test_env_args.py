@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from stablenode_policy.envs.env_args import env_args, lift_config_from_env_args
 from stablenode_policy.envs.lift import LiftConfig
 from stablenode_policy.eval.scene import ROBOSUITE_EPISODES, scene_of
 
-SHIPPED = "checkpoints/lift120.pt"
+SHIPPED = str(Path(__file__).resolve().parents[1] / "checkpoints" / "lift120.pt")
 
 # robosuite 1.4's arm controller, as robomimic's older released files write it: the arm's own
 # config at the top level (1.5 nests it under a BASIC composite's body_parts), no gripper entry.

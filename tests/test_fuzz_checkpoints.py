@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from stablenode_policy.lift.policy import StableNODEPolicy
 
 #: Examples per run (the closing note reports the total the suite tries).
 EXAMPLES = 150
-SHIPPED = "checkpoints/lift120.pt"
+SHIPPED = str(Path(__file__).resolve().parents[1] / "checkpoints" / "lift120.pt")
 
 
 @pytest.fixture(scope="module")

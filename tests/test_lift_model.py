@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,6 +30,8 @@ from stablenode_policy.lift.policy import StableNODEPolicy
 
 TINY = dict(nominal_hidden=(16,), icnn_hidden=(8,), flow_hidden=(8,), channels=(4, 4, 4, 4))
 NORM = OutputNormalization((0.0, 0.0, 0.82), 0.1, 1.5, 40.0)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def synthetic_demos(n: int, seed: int = 0):
@@ -426,7 +429,7 @@ def test_a_killed_training_resumes_from_its_last_checkpoint(tmp_path):
 def test_evaluate_hands_the_stall_rule_to_the_learned_tracker(capsys):
     from stablenode_policy.eval.trials import _make_policy
 
-    spec = {"policy": "checkpoint", "checkpoint": "checkpoints/lift120_learned.pt"}
+    spec = {"policy": "checkpoint", "checkpoint": str(ROOT / "checkpoints" / "lift120_learned.pt")}
     spec |= {"gripper": None, "stall_steps": 10}
     tracker = _make_policy(spec).policy.tracker
     assert tracker.mode == "learned" and tracker.config.stall_steps == 10
