@@ -119,7 +119,8 @@ def test_a_mutated_checkpoint_loads_or_is_refused_with_one_clear_error(
     for mutation in mutations:
         event(f"mutation: {mutation[0]}")
         mutate(checkpoint, mutation)
-    path = tmp_path_factory.mktemp("case") / "model.pt"
+    path = tmp_path_factory.getbasetemp() / "fuzz_case" / "model.pt"  # one file, rewritten
+    path.parent.mkdir(exist_ok=True)
     torch.save(checkpoint, path)
     try:
         policy = StableNODEPolicy.load(path)

@@ -150,7 +150,8 @@ def check_loaded(demos: Demos) -> None:
 def test_a_mutated_file_loads_or_is_refused_with_one_clear_error(
     valid, tmp_path_factory, mutations, filter_key
 ):
-    path = tmp_path_factory.mktemp("case") / "mutated.hdf5"
+    path = tmp_path_factory.getbasetemp() / "fuzz_case" / "mutated.hdf5"  # one file, rewritten
+    path.parent.mkdir(exist_ok=True)
     shutil.copy(valid, path)
     for mutation in mutations:
         event(f"mutation: {mutation[0]}")
