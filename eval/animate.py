@@ -126,7 +126,6 @@ def animate_rollout(
 
     policy = StableNODEPolicy.load(checkpoint)
     env = LiftEnv(LiftConfig(**scene_of(Path(checkpoint))))
-    frames: list[np.ndarray] = []
     try:
         sim_env, sim = env.sim_env, env.sim_env.sim
         obs, _ = env.reset(seed=seed)
@@ -138,26 +137,26 @@ def animate_rollout(
         ]
 
         name, states, demo_path = _nearest_demo(Path(dataset), cube)
+        demonstration = []
         for t in range(0, len(states), 2):
             sim.set_state_from_flattened(states[t])
             sim.forward()
             paths = [(demo_path[: t + 1], DEMO_COLOUR, False)]
-            frames.append(_frame(views, sim_env, paths, f"demonstration ({name})"))
-        demo_frames = len(frames)
+            demonstration.append(_frame(views, sim_env, paths, f"demonstration ({name})"))
 
         sim.set_state_from_flattened(first_state)
         sim.forward()
         policy.reset()
         action = policy(obs)  # plans from obs["agentview_image"], the first frame
         plan = policy.last_plan[:, :3]
-        for k in np.linspace(2, len(plan), 12).astype(int):
-            paths = [(plan[:k], PLAN_COLOUR, False)]
-            frames.append(_frame(views, sim_env, paths, "plan from the first frame"))
-        frames += frames[-1:] * 5
-        plan_frames = len(frames) - demo_frames
+        planning = [
+            _frame(views, sim_env, [(plan[:k], PLAN_COLOUR, False)], "plan from the first frame")
+            for k in np.linspace(2, len(plan), 12).astype(int)
+        ]
+        planning += planning[-1:] * 5
 
         executed = [obs["robot0_eef_pos"].copy()]
-        success, text = False, "execution"
+        success, text, execution = False, "execution", []
         for _ in range(env.config.horizon):
             obs, _, terminated, truncated, info = env.step(action)
             executed.append(obs["robot0_eef_pos"].copy())
@@ -165,21 +164,21 @@ def animate_rollout(
                 success = bool(info["is_success"])
                 text = "execution: lifted" if success else "execution: not lifted"
             paths = [(plan, PLAN_COLOUR, True), (executed, EXECUTED_COLOUR, False)]
-            frames.append(_frame(views, sim_env, paths, text))
+            execution.append(_frame(views, sim_env, paths, text))
             if terminated or truncated:
                 break
             action = policy(obs)
-        frames += frames[-1:] * 10
-        parts = {"demonstration": demo_frames, "plan": plan_frames}
-        parts["execution"] = len(frames) - demo_frames - plan_frames
+        execution += execution[-1:] * 10
     finally:
         env.close()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     # animated WebP is about a seventh of the GIF's size; both play in a browser
     extra = {"quality": 80} if out.suffix.lower() == ".webp" else {}
-    imageio.mimsave(out, frames, duration=1000 / fps, loop=0, **extra)
-    return {"demo": name, "seed": seed, "success": success, "steps": len(executed) - 1, **parts}
+    imageio.mimsave(out, demonstration + planning + execution, duration=1000 / fps, loop=0, **extra)
+    parts = {"demonstration": demonstration, "plan": planning, "execution": execution}
+    shown = {"demo": name, "seed": seed, "success": success, "steps": len(executed) - 1}
+    return shown | {part: len(frames) for part, frames in parts.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
