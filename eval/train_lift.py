@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stablenode_policy.checks import check_int
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.eval.train_support import (
     LOSS_FIGURE_NAME,
     METRICS_NAME,
@@ -78,6 +78,7 @@ def train_lift(
     device: str | torch.device = "cpu",
     filter_key: str | None = None,
     rect: tuple[float, float] | None = None,
+    augment_rect: tuple[float, float] | None = None,
 ) -> Path:
     """Trains (or resumes) a Lift StableNODE; returns the checkpoint path.
 
@@ -101,6 +102,9 @@ def train_lift(
             ``"train"``); ``None``: every demo in ``data/``.
         rect: Cube rectangle half-widths for a dataset that does not record its own
             (:func:`~stablenode_policy.eval.train_support.training_rectangle`).
+        augment_rect: Half-widths of the rectangle the synthetic demos' cubes are drawn from;
+            ``None``: the training rectangle. The model's rectangle (its attractors, and the
+            evaluation's default scene) stays the training rectangle.
 
     In an initialized ``torch.distributed`` group, call it on every rank with the same
     arguments: all ranks train (and read the checkpoint to resume), rank 0 alone writes.
@@ -141,10 +145,18 @@ def train_lift(
     rect, warning = training_rectangle(demos.env_args, rect)
     if warning is not None and rank == 0:
         print(f"stablenode train: warning: {warning}", file=sys.stderr)
+    if augment_rect is not None:
+        if not augment:
+            raise ValueError("--augment-rect needs --augment N")
+        hx, hy = (check_number("--augment-rect", v, 0, 0.2, strict=True) for v in augment_rect)
+        augment_rect = (hx, hy)
     if augment:
         from stablenode_policy.datasets.augment import augment_demos
 
-        demos = augment_demos(demos, augment, rect, train_config.seed)
+        where = rect
+        if augment_rect is not None:
+            where = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
+        demos = augment_demos(demos, augment, where, train_config.seed)
     config = LiftModelConfig(**{**rect, **(model_overrides or {})})
     norm = fit_normalization(config, demos.eef_pos, demos.gripper)
     targets = torch.as_tensor(
@@ -168,6 +180,8 @@ def train_lift(
         "filter_key": filter_key,
         "augment": augment,
     }
+    if augment_rect is not None:  # recorded only when set, so earlier runs resume unchanged
+        dataset_info["augment_rect"] = list(augment_rect)
     if resume and path.exists():
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.
@@ -176,12 +190,14 @@ def train_lift(
             "train_config": {**ckpt["train_config"], "steps": None},
             "demos": ckpt["dataset"]["names"],
             "augment": ckpt["dataset"].get("augment", 0),
+            "augment_rect": ckpt["dataset"].get("augment_rect"),
         }
         now = {
             "model_config": config.to_dict(),
             "train_config": {**dataclasses.asdict(train_config), "steps": None},
             "demos": real_names,
             "augment": augment,
+            "augment_rect": dataset_info.get("augment_rect"),
         }
         changed = sorted(key for key in now if jsonable(saved[key]) != jsonable(now[key]))
         if changed:
@@ -272,7 +288,7 @@ _MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.encoders import ENCODER_HEADS
     from stablenode_policy.lift.model import GRIPPER_MODES, LIFT_TRAIN, LiftModelConfig
-    from stablenode_policy.options import OPTIONS, add_config_options, add_options, integer
+    from stablenode_policy.options import OPTIONS, add_config_options, add_options, integer, number
 
     p.add_argument(
         "--dataset",
@@ -338,6 +354,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="add N synthetic demos: the cube moved in real demos' first frames, their paths "
         "bent to reach it (for few-shot training)",
     )
+    p.add_argument(
+        "--augment-rect",
+        type=number(0, strict=True),
+        nargs=2,
+        metavar=("HALF_X", "HALF_Y"),
+        help="half-widths (m) of the rectangle the synthetic demos' cubes are drawn from "
+        "(default: the training rectangle, which the model keeps either way)",
+    )
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     add_options(p, "force")
     p.add_argument("--tensorboard", action="store_true", help="log the loss to OUT/tensorboard")
@@ -373,6 +397,7 @@ def run(args: argparse.Namespace) -> int:
             device=device,
             filter_key=args.filter_key,
             rect=args.rect,
+            augment_rect=args.augment_rect,
         )
         if rank_and_world()[0] != 0:
             return 0

@@ -1,0 +1,160 @@
+"""Where an image-only plan closes the gripper, against where the cube is: a fast proxy for the
+success rate of ``--gripper learned`` checkpoints.
+
+Run ``python -m stablenode_policy.eval.plan_errors --checkpoint checkpoints/NAME.pt``. It
+resets the evaluation's scenes (trial ``i`` with seed ``--seed + i``, the scene from
+:func:`~stablenode_policy.eval.scene.scene_of`, so the same cubes as ``stablenode evaluate``
+with the same options), plans from each first frame and takes the plan's closing point (its
+first waypoint whose gripper channel is positive, the tracker's ``learned`` rule). It prints
+the closing point's distance from the cube's centre in the table plane (lateral) and its
+height against the cube's centre, and the share of plans that close within 10 and 15 mm
+laterally. No step is simulated: 1000 trials cost about a minute of one core with soft resets,
+against half an hour to run them. With ``--trials-file`` (an evaluation's ``trials.jsonl`` on
+the same seeds) it also prints the success rate per band of lateral error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["closing_points", "main", "plan_errors"]
+
+#: Lateral error bands (mm) reported with their success rates.
+BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, np.inf)
+
+
+def closing_points(plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each plan's closing point and its index: the first waypoint whose gripper channel
+    (``plans[..., 6]``) is positive, else the last waypoint.
+
+    Args:
+        plans: ``(B, T, 7)`` full plans (``StableNODEPolicy.plan(..., full=True)``).
+
+    Returns:
+        ``(B, 3)`` positions and ``(B,)`` indices.
+    """
+    plans = np.asarray(plans)
+    if plans.ndim != 3 or plans.shape[-1] < 7:
+        raise ValueError(f"plans must be (B, T, >=7) with a gripper channel, got {plans.shape}")
+    closes = plans[..., 6] > 0
+    index = np.where(closes.any(axis=1), closes.argmax(axis=1), plans.shape[1] - 1)
+    return plans[np.arange(len(plans)), index, :3], index
+
+
+def plan_errors(
+    checkpoint: str | Path,
+    trials: int = 1000,
+    seed: int = 0,
+    distribution: str = "checkpoint",
+    rect: tuple[float, float] | None = None,
+    batch: int = 100,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """One record per trial: ``trial``, ``seed``, ``cube`` (its centre), ``closing`` (the
+    plan's closing point), ``lateral_mm`` and ``height_mm`` (closing point minus cube centre)."""
+    import torch
+    from tqdm.auto import tqdm
+
+    from stablenode_policy.envs.lift import LiftEnv
+    from stablenode_policy.eval.scene import scene_of
+    from stablenode_policy.lift.policy import StableNODEPolicy
+
+    torch.set_num_threads(1)
+    policy = StableNODEPolicy.load(checkpoint)
+    if policy.config.gripper != "learned":
+        raise ValueError(
+            f"{checkpoint}: a --gripper learned checkpoint has a closing point; "
+            f"this one is {policy.config.gripper!r}"
+        )
+    env = LiftEnv(**scene_of(Path(checkpoint), distribution, rect))
+    frames, cubes = [], []
+    try:
+        for i in tqdm(range(trials), desc="scenes", disable=not progress):
+            obs, _ = env.reset(seed=seed + i)
+            frames.append(obs["agentview_image"])
+            cubes.append(obs["cube_pos"].copy())
+    finally:
+        env.close()
+    closing = np.concatenate(
+        [
+            closing_points(policy.plan(np.stack(frames[i : i + batch]), full=True))[0]
+            for i in range(0, trials, batch)
+        ]
+    )
+    cubes_a = np.array(cubes)
+    lateral = np.linalg.norm(closing[:, :2] - cubes_a[:, :2], axis=1) * 1000
+    height = (closing[:, 2] - cubes_a[:, 2]) * 1000
+    return [
+        {
+            "trial": i,
+            "seed": seed + i,
+            "cube": np.round(cubes_a[i], 5).tolist(),
+            "closing": np.round(closing[i], 5).tolist(),
+            "lateral_mm": round(float(lateral[i]), 2),
+            "height_mm": round(float(height[i]), 2),
+        }
+        for i in range(trials)
+    ]
+
+
+def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) -> str:
+    lateral = np.array([r["lateral_mm"] for r in records])
+    height = np.array([r["height_mm"] for r in records])
+    q = np.percentile(lateral, [50, 95, 99])
+    lines = [
+        f"{len(records)} plans: lateral error of the closing point median {q[0]:.1f} mm, "
+        f"95th percentile {q[1]:.1f} mm, 99th {q[2]:.1f} mm, max {lateral.max():.1f} mm",
+        f"within 10 mm: {np.mean(lateral <= 10):.1%}; within 15 mm: {np.mean(lateral <= 15):.1%}",
+        f"height against the cube's centre: median {np.median(height):+.1f} mm, "
+        f"below -20 mm: {np.mean(height < -20):.1%}, above +20 mm: {np.mean(height > 20):.1%}",
+    ]
+    if outcomes:
+        lines.append("lateral band (mm)   trials   success")
+        for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True):
+            rows = [r for r in records if lo <= r["lateral_mm"] < hi and r["trial"] in outcomes]
+            if rows:
+                rate = np.mean([outcomes[r["trial"]] for r in rows])
+                lines.append(f"{lo:5.0f} - {hi:<5.0f}        {len(rows):6d}   {rate:7.1%}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--trials", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--distribution", choices=("checkpoint", "robosuite"), default="checkpoint")
+    p.add_argument("--rect", type=float, nargs=2, metavar=("HX", "HY"), default=None)
+    p.add_argument(
+        "--trials-file",
+        type=Path,
+        default=None,
+        help="an evaluation's trials.jsonl on the same seeds: success per error band",
+    )
+    p.add_argument("--out", type=Path, default=None, help="write the records here (JSONL)")
+    args = p.parse_args(argv)
+    if args.trials < 1:
+        p.error(f"--trials must be >= 1, got {args.trials}")
+    records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
+    outcomes = None
+    if args.trials_file is not None:
+        with open(args.trials_file) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+        outcomes = {
+            r["trial"]: bool(r["success"]) for r in rows if r["seed"] == args.seed + r["trial"]
+        }
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text("".join(json.dumps(r) + "\n" for r in records))
+    print(_summary(records, outcomes))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
