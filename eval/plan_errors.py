@@ -114,6 +114,16 @@ def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) ->
         f"height against the cube's centre: median {np.median(height):+.1f} mm, "
         f"below -20 mm: {np.mean(height < -20):.1%}, above +20 mm: {np.mean(height > 20):.1%}",
     ]
+    cube = np.array([r["cube"] for r in records])
+    closing = np.array([r["closing"] for r in records])
+    for axis, name in ((0, "x"), (1, "y")):
+        if np.ptp(cube[:, axis]) > 0:
+            fit = np.polyfit(cube[:, axis], closing[:, axis], 1)
+            spread = np.std(closing[:, axis] - np.polyval(fit, cube[:, axis])) * 1000
+            lines.append(
+                f"{name}: closing {name} = {fit[0]:.2f} cube {name} {fit[1] * 1000:+.1f} mm, "
+                f"scatter about it {spread:.1f} mm (a slope of 1: the plan follows the cube)"
+            )
     if outcomes:
         lines.append("lateral band (mm)   trials   success")
         for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True):

@@ -376,6 +376,18 @@ def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_
     assert cli_main(train_argv(data, out, 3, "--augment", "3", "--resume")) == 2
     assert cli_main(train_argv(data, out, 3, "--augment", "6", "--resume")) == 0
     assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment", "-1")) == 2
+    # synthetic cubes from a rectangle of their own: recorded, and the model keeps its own
+    wide = tmp_path / "aug_wide"
+    rect_argv = ("--augment", "6", "--augment-rect", "0.05", "0.04")
+    assert cli_main(train_argv(data, wide, 2, *rect_argv)) == 0
+    wide_ckpt = load_checkpoint(wide / "model.pt", kind="lift")
+    assert wide_ckpt["dataset"]["augment_rect"] == [0.05, 0.04]
+    for key in ("x_range", "y_range"):
+        assert wide_ckpt["model_config"][key] == ckpt["model_config"][key]
+    assert "augment_rect" not in ckpt["dataset"]
+    assert cli_main(train_argv(data, wide, 3, "--augment", "6", "--resume")) == 2
+    assert cli_main(train_argv(data, wide, 3, *rect_argv, "--resume")) == 0
+    assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment-rect", "0.05", "0.04")) == 2
 
 
 def test_train_rejects_bad_options(tmp_path, capsys):
