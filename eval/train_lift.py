@@ -46,7 +46,7 @@ from stablenode_policy.eval.train_support import (
     training_rectangle,
     write_metrics,
 )
-from stablenode_policy.train import rank_and_world
+from stablenode_policy.train import TrainConfig, rank_and_world
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -187,7 +187,8 @@ def train_lift(
         # --steps may grow (train a finished run further); nothing else may change.
         saved = {
             "model_config": ckpt["model_config"],
-            "train_config": {**ckpt["train_config"], "steps": None},
+            # fields added since a checkpoint was written take their (old behaviour) defaults
+            "train_config": {**_TRAIN_DEFAULTS, **ckpt["train_config"], "steps": None},
             "demos": ckpt["dataset"]["names"],
             "augment": ckpt["dataset"].get("augment", 0),
             "augment_rect": ckpt["dataset"].get("augment_rect"),
@@ -269,7 +270,8 @@ def train_lift(
 
 
 # The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
-_TRAIN_FIELDS = ("steps", "lr", "batch_size", "k", "k_end", "seed")
+_TRAIN_FIELDS = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
+_TRAIN_DEFAULTS = dataclasses.asdict(TrainConfig())
 _MODEL_FIELDS = (
     "gripper",
     "samples",
@@ -281,6 +283,7 @@ _MODEL_FIELDS = (
     "nominal_hidden",
     "icnn_hidden",
     "flow_hidden",
+    "context_dims",
 )
 _MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
 
@@ -309,6 +312,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, "out", out=Path("runs/lift120"))
     train_help = {
         "steps": "Adam steps",
+        "lr_end": "the learning rate falls to this along a half cosine (default: --lr throughout)",
         "batch_size": "demos per step (N_B)",
         "k": "initial-point weight of eq. (10)",
         "k_end": "weight of an end-point term |z(t_N) - z_d(t_N)|^2 (not in the paper)",
@@ -321,6 +325,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "nominal_hidden": "hidden widths of the nominal MLP f_theta",
         "icnn_hidden": "hidden widths of each ICNN of the Lyapunov function",
         "flow_hidden": "hidden widths of each coupling layer's conditioner",
+        "context_dims": "latent coordinates beyond the outputs, for what the image shows "
+        "(0: the paper's model, whose latent start the flow ties to the path's start)",
         "channels": "the encoder's conv widths (default: 32 32 64 64, or 16 16 16 16 with "
         "--encoder keypoints)",
     }

@@ -184,7 +184,8 @@ def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
     def outputs(pos: np.ndarray, vel: np.ndarray, grip: np.ndarray) -> np.ndarray:
         z = norm.encode(pos, np.zeros_like(pos))
         z[:, 3:6] = vel
-        return np.concatenate([z, grip[:, None]], 1) if d == 7 else z
+        z = np.concatenate([z, grip[:, None]], 1) if d == 7 else z
+        return np.pad(z, ((0, 0), (0, config.context_dims)))  # context coordinates 0
 
     n = 10 if grid is None else grid
     if n:
@@ -192,8 +193,8 @@ def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
         pos = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         grid_z = outputs(pos, np.zeros_like(pos), -np.ones(len(pos)))
     else:
-        grid_z = np.zeros((0, d))
-    rng = _latent_range(ckpt, d)
+        grid_z = np.zeros((0, config.latent_dim))
+    rng = _latent_range(ckpt, config.latent_dim)
     source = "checkpoint latent_range"
     if rng is None:
         # psi^{-1} of the output box: random points and every corner.

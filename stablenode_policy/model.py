@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .checks import check_number
+from .checks import check_int, check_number
 from .dynamics import StableDynamics
 from .flows import CouplingFlow
 from .integrators import ADJOINT_SOLVERS, euler_grid, odeint
@@ -64,7 +64,7 @@ class SolverConfig:
 
 
 class StableNODE(nn.Module):
-    r"""A StableNODE: ``model(y, t) -> z`` with ``z`` of shape ``(B, T, d)``.
+    r"""A StableNODE: ``model(y, t) -> z`` with ``z`` of shape ``(B, T, outputs)``.
 
     Arguments:
         dynamics: the stable latent field :math:`\hat f` (:class:`StableDynamics`).
@@ -73,6 +73,12 @@ class StableNODE(nn.Module):
         attractors: :math:`Z_e` in OUTPUT space, shape ``(K, d)`` with ``K`` the number of
             attractors of the Lyapunov function; ``None`` keeps the Lyapunov's own (latent)
             attractors unchanged.
+        outputs: how many of :math:`\psi_\theta(x)`'s ``d`` coordinates the model outputs
+            (the first ones; default: all). The others are context: the encoder can write what
+            the image shows into them (an augmented latent state, Dupont et al. 2019), and the
+            path depends on it, while the trajectory loss sees only the outputs. Without
+            them a bijective :math:`\psi` ties :math:`x_0` to the output's start
+            :math:`z(t_0)`, so an image changes the path only by moving its start.
         solver: a :class:`SolverConfig`, or its fields as keyword arguments.
     """
 
@@ -83,6 +89,7 @@ class StableNODE(nn.Module):
         flow: CouplingFlow | None = None,
         attractors: Tensor | Sequence[Sequence[float]] | None = None,
         solver: SolverConfig | None = None,
+        outputs: int | None = None,
         **solver_fields: object,
     ) -> None:
         super().__init__()
@@ -98,6 +105,7 @@ class StableNODE(nn.Module):
         if flow is not None and getattr(flow, "dim", d) != d:
             raise ValueError(f"flow dim {flow.dim} does not match the dynamics' dim {d}")
         self.dynamics, self.encoder, self.flow = dynamics, encoder, flow
+        self.outputs = d if outputs is None else check_int("outputs", outputs, 1, d)
         if attractors is not None:
             z_star = torch.as_tensor(attractors, dtype=torch.get_default_dtype())
             k = dynamics.lyapunov.attractors.shape[0]
@@ -255,8 +263,10 @@ class StableNODE(nn.Module):
         return params
 
     def forward(self, y: Tensor, t: Tensor) -> Tensor:
-        r"""Generate :math:`z(t) = \psi_\theta(x(t))` with shape ``(B, T, d)`` from inputs ``y``."""
-        return self.decode(self.integrate(self.encode(y), t))
+        r"""Generate :math:`z(t) = \psi_\theta(x(t))` with shape ``(B, T, outputs)`` from inputs
+        ``y``."""
+        z = self.decode(self.integrate(self.encode(y), t))
+        return z if self.outputs == self.dim else z[..., : self.outputs]
 
     def _check_times(self, t: Tensor, x0: Tensor) -> Tensor:
         t = torch.as_tensor(t, dtype=x0.dtype, device=x0.device)

@@ -25,18 +25,22 @@ from .checks import check_int, check_number
 from .losses import initial_point_loss, mse_trajectory_loss, trajectory_loss
 from .model import StableNODE
 
-__all__ = ["TrainConfig", "fit", "LOSSES", "rank_and_world", "shooting_windows"]
+__all__ = ["TrainConfig", "fit", "learning_rate", "LOSSES", "rank_and_world", "shooting_windows"]
 
 LOSSES = ("ahd", "mse")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainConfig:
-    """Optimization settings (saved beside the weights by the commands that train).
+    r"""Optimization settings (saved beside the weights by the commands that train).
 
     Attributes:
         steps: optimizer steps.
         lr: Adam learning rate.
+        lr_end: ``None``: ``lr`` throughout. A number: the rate falls from ``lr`` at the first
+            step to ``lr_end`` at the last along a half cosine,
+            :math:`\eta_k = \eta_{end} + (\eta - \eta_{end})(1 + \cos(\pi k / (K - 1))) / 2`
+            for step ``k`` of ``K`` (:func:`learning_rate`).
         batch_size: demos per step (``N_B``); ``None`` uses all of them every step.
         k: weight of the initial-point term of eq. (10).
         k_end: weight of an end-point term of the ``"ahd"`` loss (not in the paper; see
@@ -49,6 +53,7 @@ class TrainConfig:
 
     steps: int = 1000
     lr: float = 1e-3
+    lr_end: float | None = None
     batch_size: int | None = None
     k: float = 0.0
     k_end: float = 0.0
@@ -59,6 +64,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "steps", check_int("steps", self.steps, 0))
         check_number("lr", self.lr, 0, strict=True)
+        if self.lr_end is not None:
+            check_number("lr_end", self.lr_end, 0, strict=True, what="None or a positive number")
         if self.batch_size is not None:
             batch = check_int("batch_size", self.batch_size, 1, what="None or an int >= 1")
             object.__setattr__(self, "batch_size", batch)
@@ -74,6 +81,14 @@ class TrainConfig:
                 f"k_end weights an end-point term of the 'ahd' loss; the time-aligned 'mse' loss "
                 f"already matches the end point, got k_end={self.k_end!r} with loss='mse'"
             )
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """The learning rate of step ``step`` (0-based) of ``config.steps`` (``TrainConfig.lr_end``)."""
+    if config.lr_end is None or config.steps < 2:
+        return config.lr
+    phase = min(step, config.steps - 1) / (config.steps - 1)
+    return config.lr_end + (config.lr - config.lr_end) * (1 + math.cos(math.pi * phase)) / 2
 
 
 def fit(
@@ -179,6 +194,9 @@ def fit(
             raise FloatingPointError(f"loss became {value} at step {step}")
         opt.zero_grad(set_to_none=True)
         objective.backward()
+        if config.lr_end is not None:  # a function of the step alone: resumes exactly
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(config, step)
         if config.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         opt.step()

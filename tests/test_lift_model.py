@@ -117,6 +117,29 @@ def test_model_puts_its_attractors_where_the_config_says():
     assert torch.all(V.abs() < 1e-4)  # float32 round-off; V is O(1) between attractors
 
 
+def test_context_coordinates_widen_the_latent_state_not_the_outputs():
+    config = LiftModelConfig(gripper="learned", context_dims=3, **TINY)
+    assert (config.dim, config.latent_dim) == (7, 10)
+    torch.manual_seed(0)
+    model = build_lift_model(config, NORM)
+    with torch.no_grad():
+        for p in model.flow.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+        model.sync_attractors()
+        x_star = model.latent_attractors()
+        z = model.decode(x_star).double().numpy()
+        V = model.dynamics.lyapunov(x_star)
+        plan = model(torch.rand(2, 3, 84, 84), torch.linspace(0, 1, 5))
+    assert x_star.shape == (5, 10) and plan.shape == (2, 5, 7)
+    np.testing.assert_allclose(NORM.positions(z), attractor_positions(config), atol=1e-5)
+    np.testing.assert_allclose(z[:, 3:6], 0.0, atol=1e-5)  # at rest
+    np.testing.assert_allclose(z[:, 6], 1.0, atol=1e-5)  # gripper closed
+    np.testing.assert_allclose(z[:, 7:], 0.0, atol=1e-5)  # context 0 at the attractors
+    assert torch.all(V.abs() < 1e-4)  # the Lyapunov function's zeros
+    with pytest.raises(ValueError, match="context_dims"):
+        LiftModelConfig(context_dims=-1)
+
+
 def test_targets_cover_the_approach_segment():
     paths, grippers, _ = synthetic_demos(3)
     config = LiftModelConfig(samples=25)

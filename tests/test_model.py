@@ -102,6 +102,28 @@ def test_attractors_are_set_in_output_space():
     assert torch.allclose(model.flow(model.dynamics.lyapunov.attractors), model.z_star, atol=1e-10)
 
 
+def test_context_coordinates_shape_the_path_but_are_not_output():
+    torch.manual_seed(4)
+    d, out = 5, 3
+    dyn = StableDynamics(MLP(d, d, (16,)), ConvexLyapunov(d, hidden=(8,)), 1.0, 1e-4, 10.0)
+    flow = _perturb(CouplingFlow(d, 2, hidden=(8,)), seed=6)
+    model = StableNODE(dyn, flow=flow, attractors=torch.zeros(1, d), outputs=out)
+    x0, t = torch.randn(4, d), torch.linspace(0, 1, 6)
+    with torch.no_grad():
+        z = model(x0, t)
+        full = model.decode(model.integrate(x0, t))
+        # Two starts with the same output start but different context: different paths.
+        other = model.flow.inverse(torch.cat([full[:1, 0, :out], full[:1, 0, out:] + 1], -1))
+        z_other = model(other, t)
+    assert z.shape == (4, 6, out)
+    torch.testing.assert_close(z, full[..., :out])
+    torch.testing.assert_close(z_other[0, 0], z[0, 0])
+    assert (z_other[0, -1] - z[0, -1]).abs().max() > 1e-3
+    for bad in (0, d + 1):
+        with pytest.raises(ValueError, match="outputs"):
+            StableNODE(dyn, flow=flow, outputs=bad)
+
+
 @pytest.mark.parametrize("s", [100.0, 1e4])
 def test_output_trajectories_converge_into_E_around_the_output_attractor(s):
     torch.manual_seed(3)

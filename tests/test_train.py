@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from stablenode_policy import MLP, ConvexLyapunov, StableDynamics, StableNODE
-from stablenode_policy.train import TrainConfig, fit, shooting_windows
+from stablenode_policy.train import TrainConfig, fit, learning_rate, shooting_windows
 
 
 def _model() -> StableNODE:
@@ -21,6 +21,41 @@ def test_loss_option_is_checked():
     with pytest.raises(ValueError, match="k_end=2.0 with loss='mse'"):
         TrainConfig(loss="mse", k_end=2.0)
     assert TrainConfig(loss="ahd", k_end=2.0).k_end == 2.0
+
+
+def test_cosine_learning_rate_falls_from_lr_to_lr_end_and_resumes_exactly():
+    config = TrainConfig(steps=11, lr=1e-2, lr_end=1e-4)
+    rates = [learning_rate(config, k) for k in range(11)]
+    assert rates[0] == pytest.approx(1e-2) and rates[-1] == pytest.approx(1e-4)
+    assert rates[5] == pytest.approx((1e-2 + 1e-4) / 2)  # half way down the half cosine
+    assert all(a > b for a, b in zip(rates, rates[1:], strict=False))
+    assert learning_rate(dataclasses.replace(config, lr_end=None), 7) == 1e-2
+    with pytest.raises(ValueError, match="lr_end"):
+        TrainConfig(lr_end=0.0)
+    # The rate is a function of the step alone: stopped after 4 steps and resumed, a run ends
+    # where the uninterrupted one does.
+    t = torch.linspace(0, 1, 6)
+    x0 = torch.tensor([[0.8, -0.5], [-0.6, 0.7]])
+    demos = x0[:, None, :] * torch.exp(-2 * t)[None, :, None]
+    whole = _model()
+    opt = torch.optim.Adam(whole.parameters(), lr=config.lr)
+    fit(whole, x0, demos, t, config, progress=False, optimizer=opt)
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-4)
+
+    class Stop(Exception):
+        pass
+
+    def stop(step, loss):
+        if step == 3:
+            raise Stop
+
+    parts = _model()
+    opt = torch.optim.Adam(parts.parameters(), lr=config.lr)
+    with pytest.raises(Stop):
+        fit(parts, x0, demos, t, config, progress=False, optimizer=opt, on_step=stop)
+    fit(parts, x0, demos, t, config, progress=False, optimizer=opt, start_step=4)
+    for a, b in zip(whole.parameters(), parts.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
 def test_mse_loss_needs_demos_at_the_output_times():

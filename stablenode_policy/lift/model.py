@@ -97,6 +97,12 @@ class LiftModelConfig(ConfigDict):
         nominal_hidden, icnn_hidden, flow_hidden: hidden widths of the nominal MLP, of each
             ICNN and of each coupling layer's conditioner.
         flow_layers: coupling layers in :math:`\\psi`.
+        context_dims: latent coordinates beyond the outputs (``StableNODE(outputs=...)``):
+            the latent state, the nominal MLP, the Lyapunov function and the flow have
+            ``dim + context_dims`` coordinates, the attractors 0 in the extra ones. ``0`` is the
+            paper's model, whose :math:`x_0` the bijective flow ties to the path's start: an
+            image can move the path only through where it starts, and trained models there
+            barely followed the cube's y.
         encoder_head, channels, strides, input_scale: the :class:`ConvEncoder`'s head,
             convolution widths, strides and input scale. Default: the paper's plain 4-layer CNN
             (stride 2, linear head) on frames minus the training frames' mean image, times 4.
@@ -128,6 +134,7 @@ class LiftModelConfig(ConfigDict):
     icnn_hidden: tuple[int, ...] = (32, 32)
     flow_hidden: tuple[int, ...] = (64, 64)
     flow_layers: int = 3
+    context_dims: int = 0
     encoder_head: str = "linear"
     channels: tuple[int, ...] = (32, 32, 64, 64)
     strides: tuple[int, ...] = (2, 2, 2, 2)
@@ -153,6 +160,8 @@ class LiftModelConfig(ConfigDict):
             object.__setattr__(self, name, check_widths(name, getattr(self, name), high=high))
         object.__setattr__(self, "samples", check_int("samples", self.samples, 2, 10_000))
         object.__setattr__(self, "flow_layers", check_int("flow_layers", self.flow_layers, 1, 64))
+        context = check_int("context_dims", self.context_dims, 0, 64)
+        object.__setattr__(self, "context_dims", context)
         positive = ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms", "input_scale")
         for name in positive:
             check_number(name, getattr(self, name), 0, strict=True, finite=True)
@@ -161,8 +170,13 @@ class LiftModelConfig(ConfigDict):
 
     @property
     def dim(self) -> int:
-        """Latent and output dimension: 6, or 7 with the learned gripper channel."""
+        """Output dimension: 6, or 7 with the learned gripper channel."""
         return 7 if self.gripper == "learned" else 6
+
+    @property
+    def latent_dim(self) -> int:
+        """Latent dimension: the outputs and the context coordinates."""
+        return self.dim + self.context_dims
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,8 +247,10 @@ def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> Stab
     """A fresh (untrained) Lift StableNODE; ``load_state_dict`` restores trained weights.
 
     Training sets the encoder's input mean image (``model.encoder.set_input_mean``)."""
-    d = config.dim
-    z_star = torch.as_tensor(_attractors_model_units(config, norm), dtype=torch.float32)
+    d = config.latent_dim
+    z_star = _attractors_model_units(config, norm)
+    z_star = np.pad(z_star, ((0, 0), (0, config.context_dims)))  # context 0 at the attractors
+    z_star = torch.as_tensor(z_star, dtype=torch.float32)
     factors = [ConvexLyapunov(d, torch.zeros(d), config.icnn_hidden) for _ in range(len(z_star))]
     dynamics = StableDynamics(
         MLP(d, d, config.nominal_hidden),
@@ -254,6 +270,7 @@ def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> Stab
         ),
         flow=CouplingFlow(d, n_layers=config.flow_layers, hidden=config.flow_hidden),
         attractors=z_star,
+        outputs=config.dim,
         method=config.method,
         rtol=config.rtol,
         atol=config.atol,
