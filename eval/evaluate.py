@@ -46,6 +46,7 @@ from stablenode_policy.eval.trials import (
     failed_record,
     pool_worker,
 )
+from stablenode_policy.lift.tracker import TrackerConfig
 from stablenode_policy.options import OPTIONS, add_options, integer
 
 __all__ = [
@@ -57,6 +58,8 @@ __all__ = [
 ]
 
 POLICIES = ("checkpoint", "blind", "expert")
+#: The learned gripper's stall rule by default (``--stall-steps``).
+STALL_STEPS = TrackerConfig().stall_steps
 BACKENDS = ("processes", "ray")
 
 
@@ -79,6 +82,12 @@ def load_records(path: str | Path) -> list[dict[str, Any]]:
     return records
 
 
+def _gripper_of(checkpoint: str | Path) -> str:
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    return load_checkpoint(checkpoint, kind="lift")["model_config"].get("gripper", "privileged")
+
+
 def _open_log(path: Path) -> Any:
     # Drop a torn last line before appending after it.
     if path.exists():
@@ -98,7 +107,7 @@ def evaluate(
     lift_config: dict[str, Any] | None = None,
     checkpoint: str | None = None,
     gripper: str | None = None,
-    stall_steps: int = 0,
+    stall_steps: int = STALL_STEPS,
     push: dict[str, Any] | None = None,
     compile: bool = False,
     video: int = 0,
@@ -120,7 +129,9 @@ def evaluate(
         checkpoint: The model, for ``policy="checkpoint"``.
         gripper: Override the model's gripper mode (``"privileged"``) or ``None``.
         stall_steps: The learned gripper's stall rule
-            (:class:`~stablenode_policy.lift.tracker.TrackerConfig`); 0, off.
+            (:class:`~stablenode_policy.lift.tracker.TrackerConfig`); 0, off. Recorded in the
+            run's settings only when on and the gripper is learned (records made before the
+            rule existed resume as off).
         push: Push the cube mid-episode, ``{"step": k, "distance": [lo, hi]}`` (metres;
             :func:`~stablenode_policy.eval.trials.run_trial`); ``None``, never.
         compile: Plan through a compiled Euler step (each worker compiles once, seconds).
@@ -169,6 +180,8 @@ def evaluate(
         GRASP_HEIGHT,
     )
     learned = policy == "checkpoint"
+    if learned and stall_steps and (gripper or _gripper_of(checkpoint)) != "learned":
+        stall_steps = 0  # a rule of the learned gripper alone
     spec = {  # what decides a trial's outcome; the baselines' do not name the checkpoint
         "policy": policy,
         "checkpoint": str(checkpoint) if learned else None,
@@ -363,9 +376,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--stall-steps",
         type=integer(0),
-        default=0,
+        default=STALL_STEPS,
         help="learned gripper: close where the hand has come no closer (1 mm) to the plan's "
-        "closing point in this many steps; 0: wait until within 2 cm",
+        "closing point in this many steps; 0: wait until within 2 cm, however long",
     )
     OPTIONS["rect"].add(
         p,

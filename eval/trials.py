@@ -67,7 +67,7 @@ class LearnedPolicy:
     """A trained :class:`~stablenode_policy.lift.policy.StableNODEPolicy`, as a trial runs it."""
 
     def __init__(
-        self, checkpoint: str, gripper: str | None, compile: bool = False, stall_steps: int = 0
+        self, checkpoint: str, gripper: str | None, compile: bool = False, stall_steps: int = 10
     ) -> None:
         from stablenode_policy.lift.policy import StableNODEPolicy
         from stablenode_policy.lift.tracker import TrackerConfig

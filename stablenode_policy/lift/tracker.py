@@ -63,7 +63,8 @@ class TrackerConfig:
             by ``stall_distance`` over the last ``stall_steps`` steps, it closes where it is.
             The wait is then bounded (by ``stall_steps`` per ``stall_distance`` of the distance
             it started from). 0 turns the rule off: the tracker waits until the hand is
-            within ``grasp_distance``, however long that takes.
+            within ``grasp_distance``, however long that takes (a plan that closes inside the
+            table then never closes).
         stall_distance: Metres of progress that count as coming closer.
     """
 
@@ -74,7 +75,7 @@ class TrackerConfig:
     grasp_distance: float = 0.02
     close_steps: int = 8
     lift_height: float = 0.1
-    stall_steps: int = 0
+    stall_steps: int = 10
     stall_distance: float = 0.001
 
     def __post_init__(self) -> None:
