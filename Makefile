@@ -24,16 +24,19 @@ $(STAMP): pyproject.toml constraints.txt Makefile
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
 	@touch $(STAMP)
 
-# The main job: 120 scripted demos -> train -> 1000-trial evaluation (the trained policy beside the
-# blind and expert baselines on the same trials). Each stage reuses what is already done: the
-# dataset if it exists, the checkpoint through --resume, the trials already in the JSONL.
+# The main job: 120 scripted demos -> train the image-only policy -> 1000-trial evaluation (the
+# trained policy beside the blind and expert baselines on the same trials). Each stage reuses
+# what is already done: the dataset if it exists, the checkpoint through --resume, the trials
+# already in the JSONL.
 DATA := datasets/lift_scripted.hdf5
-RUN := runs/lift120
-RESULTS := eval/results/lift120
+RUN := runs/lift120_image
+RESULTS := eval/results/lift120_image
+RECIPE := --gripper learned --context-dims 4 --augment 1200 --augment-rect 0.03 0.03 \
+	--steps 3000 --lr-end 3e-4
 
 run: $(STAMP)
 	@test -f $(DATA) || $(VENV)/bin/stablenode collect --demos 120 --seed 0 --workers 2 --out $(DATA)
-	$(VENV)/bin/stablenode train --dataset $(DATA) --demos 120 --out $(RUN) --resume
+	$(VENV)/bin/stablenode train --dataset $(DATA) --demos 120 $(RECIPE) --out $(RUN) --resume
 	$(VENV)/bin/stablenode evaluate --checkpoint $(RUN)/model.pt --trials 1000 --workers 2 \
 		--seed 0 --out $(RESULTS)
 
