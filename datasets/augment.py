@@ -22,7 +22,7 @@ frame stays as it was, matching the path's start.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -143,7 +143,11 @@ def shift_cube(frame: np.ndarray, offset: Sequence[float]) -> np.ndarray:
 
 
 def augment_demos(
-    demos: Demos, n: int, rect: Mapping[str, Sequence[float]], seed: int = 0
+    demos: Demos,
+    n: int,
+    rect: Mapping[str, Sequence[float]],
+    seed: int = 0,
+    project: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Demos:
     """``demos`` followed by ``n`` synthetic ones (module docstring), cubes uniform in ``rect``.
 
@@ -152,6 +156,13 @@ def augment_demos(
         n: Synthetic demos to add.
         rect: ``{"x_range": (lo, hi), "y_range": (lo, hi)}``, metres.
         seed: Seeds the choice of demos and cube positions.
+        project: The calibrated camera, world points ``(..., 3)`` to ``(column, row)`` pixels
+            (:func:`~stablenode_policy.envs.lift.camera_projection`); ``None`` fits the
+            affine :func:`pixel_map` instead. With it, demo ``i``'s cube moves by
+            ``project(p') - project(g_i)`` pixels, ``g_i`` its grasp point and ``p'`` the new
+            one at the same height: no map is fitted, so the demos' grasp offsets (a few mm
+            each) do not skew it. From six demos the fitted map drew a cube meant for
+            x = +3 cm where one at +2.0 cm appears.
 
     Returns:
         A :class:`Demos` of ``len(demos) + n``; synthetic names are ``"{name}+{k}"``.
@@ -160,7 +171,15 @@ def augment_demos(
     if n == 0:
         return demos
     grasp, centroids = _grasp_points(demos), _centroids(demos)
-    A = _fit_pixel_map(grasp, centroids)
+    if project is None:
+        A = _fit_pixel_map(grasp, centroids)
+    else:
+        heights = np.array(
+            [
+                p[approach_end(g, p[:, 2]), 2]
+                for p, g in zip(demos.eef_pos, demos.gripper, strict=True)
+            ]
+        )
     rng = np.random.default_rng(seed)
     (x0, x1), (y0, y1) = rect["x_range"], rect["y_range"]
     names, frames = list(demos.names), [demos.first_frames]
@@ -168,7 +187,12 @@ def augment_demos(
     for k in range(n):
         i = int(rng.integers(len(demos)))
         target = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-        offset = np.append(target, 1.0) @ A - centroids[i]
+        if project is None:
+            offset = np.append(target, 1.0) @ A - centroids[i]
+        else:
+            ends = np.array([[*target, heights[i]], [*grasp[i], heights[i]]])
+            uv = project(ends)
+            offset = uv[0] - uv[1]
         frames.append(shift_cube(demos.first_frames[i], offset)[None])
         pos, grip = demos.eef_pos[i], demos.gripper[i]
         end = max(approach_end(grip, pos[:, 2]), 1)

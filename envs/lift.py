@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -48,6 +49,7 @@ __all__ = [
     "make_lift_env",
     "close_sim_env",
     "render_frame",
+    "camera_projection",
     "seed_episode_rng",
     "LATER_FRAMES",
     "STATE_KEYS",
@@ -254,6 +256,36 @@ def close_sim_env(sim_env: Any) -> None:
     """Closes a robosuite env without corrupting other envs' renderers in this process."""
     _make_gl_current(sim_env)
     sim_env.close()
+
+
+def camera_projection(config: LiftConfig | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """The calibrated camera of ``config``'s scene: world points to pixels of its frames.
+
+    Built once from robosuite's camera matrix (intrinsics and pose, fixed for the scene), so it
+    knows nothing of any episode's cube.
+
+    Returns:
+        ``project(points)``: world points ``(..., 3)`` (metres) to sub-pixel ``(column, row)``
+        coordinates ``(..., 2)`` in the upright ``image_size`` frames :class:`LiftEnv` returns
+        (row 0 at the top), unrounded.
+    """
+    from robosuite.utils.camera_utils import get_camera_transform_matrix
+
+    config = config or LiftConfig()
+    size = config.image_size
+    sim_env = make_lift_env(config)
+    try:
+        matrix = get_camera_transform_matrix(sim_env.sim, config.camera, size, size)
+    finally:
+        close_sim_env(sim_env)
+
+    def project(points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)
+        h = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1) @ matrix.T
+        col, row = h[..., 0] / h[..., 2], h[..., 1] / h[..., 2]
+        return np.stack([col, row], axis=-1)
+
+    return project
 
 
 def render_frame(sim_env: Any, camera: str = "agentview", size: int = 84) -> np.ndarray:

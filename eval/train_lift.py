@@ -79,6 +79,7 @@ def train_lift(
     filter_key: str | None = None,
     rect: tuple[float, float] | None = None,
     augment_rect: tuple[float, float] | None = None,
+    augment_map: str = "fitted",
 ) -> Path:
     """Trains (or resumes) a Lift StableNODE; returns the checkpoint path.
 
@@ -105,6 +106,10 @@ def train_lift(
         augment_rect: Half-widths of the rectangle the synthetic demos' cubes are drawn from;
             ``None``: the training rectangle. The model's rectangle (its attractors, and the
             evaluation's default scene) stays the training rectangle.
+        augment_map: Where a synthetic demo's cube is drawn: ``"fitted"``, an affine map
+            fitted from the demos' grasp points to their cubes' pixels; ``"camera"``, the
+            scene's calibrated camera (:func:`~stablenode_policy.envs.lift.camera_projection`
+            of the scene the demos' ``env_args`` describe).
 
     In an initialized ``torch.distributed`` group, call it on every rank with the same
     arguments: all ranks train (and read the checkpoint to resume), rank 0 alone writes.
@@ -150,13 +155,24 @@ def train_lift(
             raise ValueError("--augment-rect needs --augment N")
         hx, hy = (check_number("--augment-rect", v, 0, 0.2, strict=True) for v in augment_rect)
         augment_rect = (hx, hy)
+    if augment_map not in AUGMENT_MAPS:
+        raise ValueError(f"--augment-map must be one of {AUGMENT_MAPS}, got {augment_map!r}")
+    if augment_map != "fitted" and not augment:
+        raise ValueError("--augment-map needs --augment N")
     if augment:
         from stablenode_policy.datasets.augment import augment_demos
 
         where = rect
         if augment_rect is not None:
             where = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
-        demos = augment_demos(demos, augment, where, train_config.seed)
+        project = None
+        if augment_map == "camera":
+            from stablenode_policy.envs.env_args import lift_config_from_env_args
+            from stablenode_policy.envs.lift import LiftConfig, camera_projection
+
+            fields, _ = lift_config_from_env_args(demos.env_args) if demos.env_args else ({}, [])
+            project = camera_projection(LiftConfig(**fields))
+        demos = augment_demos(demos, augment, where, train_config.seed, project=project)
     config = LiftModelConfig(**{**rect, **(model_overrides or {})})
     norm = fit_normalization(config, demos.eef_pos, demos.gripper)
     targets = torch.as_tensor(
@@ -182,6 +198,8 @@ def train_lift(
     }
     if augment_rect is not None:  # recorded only when set, so earlier runs resume unchanged
         dataset_info["augment_rect"] = list(augment_rect)
+    if augment_map != "fitted":
+        dataset_info["augment_map"] = augment_map
     if resume and path.exists():
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.
@@ -192,6 +210,7 @@ def train_lift(
             "demos": ckpt["dataset"]["names"],
             "augment": ckpt["dataset"].get("augment", 0),
             "augment_rect": ckpt["dataset"].get("augment_rect"),
+            "augment_map": ckpt["dataset"].get("augment_map", "fitted"),
         }
         now = {
             "model_config": config.to_dict(),
@@ -199,6 +218,7 @@ def train_lift(
             "demos": real_names,
             "augment": augment,
             "augment_rect": dataset_info.get("augment_rect"),
+            "augment_map": augment_map,
         }
         changed = sorted(key for key in now if jsonable(saved[key]) != jsonable(now[key]))
         if changed:
@@ -270,6 +290,8 @@ def train_lift(
 
 
 # The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
+#: ``--augment-map`` choices.
+AUGMENT_MAPS = ("fitted", "camera")
 _TRAIN_FIELDS = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
 _TRAIN_DEFAULTS = dataclasses.asdict(TrainConfig())
 _MODEL_FIELDS = (
@@ -368,6 +390,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="half-widths (m) of the rectangle the synthetic demos' cubes are drawn from "
         "(default: the training rectangle, which the model keeps either way)",
     )
+    p.add_argument(
+        "--augment-map",
+        choices=AUGMENT_MAPS,
+        default="fitted",
+        help="where a synthetic demo's cube is drawn: fitted, an affine map from the demos' "
+        "grasp points to their cubes' pixels; camera, the scene's calibrated camera (better "
+        "from a few demos)",
+    )
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     add_options(p, "force")
     p.add_argument("--tensorboard", action="store_true", help="log the loss to OUT/tensorboard")
@@ -404,6 +434,7 @@ def run(args: argparse.Namespace) -> int:
             filter_key=args.filter_key,
             rect=args.rect,
             augment_rect=args.augment_rect,
+            augment_map=args.augment_map,
         )
         if rank_and_world()[0] != 0:
             return 0

@@ -97,3 +97,43 @@ def test_synthetic_demos_show_and_reach_their_cube():
     assert augment_demos(demos, 0, RECT) is demos
     with pytest.raises(ValueError, match=">= 0"):
         augment_demos(demos, -1, RECT)
+
+
+def test_with_a_calibrated_camera_the_cube_moves_by_the_projection_of_the_path_shift():
+    demos = demos_at(CUBES)
+    true_map = np.array([[0.0, PX_PER_M], [PX_PER_M, 0.0]])  # (x, y) -> (column, row)
+
+    def project(points):
+        return 42 + np.asarray(points)[..., :2] @ true_map
+
+    out = augment_demos(demos, 20, RECT, seed=5, project=project)
+    for k in range(5, 25):
+        source = demos.names.index(out.names[k].split("+")[0])
+        end = approach_end(out.gripper[k], out.eef_pos[k][:, 2])
+        shift = out.eef_pos[k][end, :2] - demos.eef_pos[source][end, :2]
+        moved = cube_centroid(out.first_frames[k]) - cube_centroid(demos.first_frames[source])
+        np.testing.assert_allclose(moved, shift @ true_map, atol=0.15)  # bilinear sub-pixel
+
+
+@pytest.mark.sim
+def test_the_calibrated_camera_sees_the_cube_where_the_frames_show_it():
+    from stablenode_policy.envs.lift import LiftConfig, LiftEnv, camera_projection
+
+    config = LiftConfig()
+    project = camera_projection(config)
+    env = LiftEnv(config)
+    try:
+        seen = []
+        for seed in range(4):
+            obs, _ = env.reset(seed=seed)
+            seen.append((obs["cube_pos"].copy(), cube_centroid(obs["agentview_image"])))
+    finally:
+        env.close()
+    cubes = np.array([c for c, _ in seen])
+    uv = np.array([u for _, u in seen])
+    # Red-pixel centroids are not the projected centres (the camera sees the top face), but
+    # they move as the projections do: differences agree to half a pixel (the cube yaws).
+    moved, predicted = uv - uv[0], project(cubes) - project(cubes[:1])
+    np.testing.assert_allclose(moved, predicted, atol=0.5)
+    assert np.abs(moved).max() > 1.0  # the cubes did move across pixels
+    np.testing.assert_allclose(uv, project(cubes), atol=4.0)

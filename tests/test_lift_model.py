@@ -411,6 +411,13 @@ def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_
     assert cli_main(train_argv(data, wide, 3, "--augment", "6", "--resume")) == 2
     assert cli_main(train_argv(data, wide, 3, *rect_argv, "--resume")) == 0
     assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment-rect", "0.05", "0.04")) == 2
+    # cubes drawn through the scene's calibrated camera: recorded, resumes only with it
+    cam = tmp_path / "aug_camera"
+    assert cli_main(train_argv(data, cam, 2, "--augment", "6", "--augment-map", "camera")) == 0
+    assert load_checkpoint(cam / "model.pt", kind="lift")["dataset"]["augment_map"] == "camera"
+    assert "augment_map" not in ckpt["dataset"]
+    assert cli_main(train_argv(data, cam, 3, "--augment", "6", "--resume")) == 2
+    assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment-map", "camera")) == 2
 
 
 def test_train_rejects_bad_options(tmp_path, capsys):
