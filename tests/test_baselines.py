@@ -201,9 +201,10 @@ def test_ef_ends_with_the_weights_of_its_lowest_full_loss():
 
 def test_ef_training_that_breaks_down_stops_with_a_warning_and_keeps_the_best_weights():
     # lr 1 without clipping: the first step blows a scale e^{s_k} up until J_psi is singular
-    # in float32 at a batch point. With the best-weights check, training stops there, warns,
-    # and the model keeps the initial weights (the identity flow, so x_dot = -x); without it,
-    # the step raises.
+    # in float32 at a batch point, or the loss overflows first (which of the two comes first
+    # is the CPU's float32 round-off). With the best-weights check, training stops there,
+    # warns, and the model keeps the initial weights (the identity flow, so x_dot = -x);
+    # without it, the step raises.
     def run(keep):
         torch.manual_seed(0)
         x = torch.rand(300, 2) * 2 - 1
@@ -212,7 +213,8 @@ def test_ef_training_that_breaks_down_stops_with_a_warning_and_keeps_the_best_we
         kw = dict(steps=50, lr=1.0, batch_size=64, progress=False, grad_clip=None, loss="mse")
         return ef, x, fit_ef(ef, x, v, keep_best_every=keep, **kw)
 
-    with pytest.warns(RuntimeWarning, match="EF training stopped at step 1 of 50: J_psi"):
+    stopped = "EF training stopped at step 1 of 50: (J_psi|the loss became inf)"
+    with pytest.warns(RuntimeWarning, match=stopped):
         ef, x, losses = run(5)
     assert len(losses) == 1
     with torch.no_grad():
