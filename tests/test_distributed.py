@@ -83,12 +83,15 @@ def test_torchrun_trains_as_one_process_does(tmp_path, loopback):
         torch.testing.assert_close(m_b, m_a, rtol=1e-5, atol=1e-6)
     # Adam's step m / sqrt(v) does not depend on the gradient's scale, so it turns float
     # round-off in the few gradients that are ~0 (first-layer ICNN biases, ~1e-6) into steps
-    # of up to lr: most weights agree to round-off, all to within the lr of those steps.
+    # of their own: most weights agree to round-off, all within what Adam's steps can differ
+    # by. One step moves a weight by at most lr (1 - beta1) / sqrt(1 - beta2) (Kingma and Ba,
+    # sec. 2.1), so two runs of 3 steps differ by at most 6 times that.
     lr = a["train_config"]["lr"]
+    bound = 2 * a["step"] * lr * (1 - 0.9) / (1 - 0.999) ** 0.5
     close = far = 0
     for name, w_a in a["state_dict"].items():
         w_b = b["state_dict"][name]
-        torch.testing.assert_close(w_b, w_a, rtol=0, atol=lr)
+        torch.testing.assert_close(w_b, w_a, rtol=0, atol=bound)
         close += int(torch.isclose(w_b, w_a, rtol=0, atol=1e-5).sum())
         far += w_a.numel()
     assert close >= 0.99 * far
