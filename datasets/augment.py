@@ -76,11 +76,15 @@ def cube_centroid(frame: np.ndarray) -> np.ndarray:
     return np.array([np.sum(cols * w), np.sum(rows * w)]) / w.sum()
 
 
-def _grasp_points(demos: Demos) -> np.ndarray:
-    """Each demo's grasp point in the table plane, ``(N, 2)``."""
-    return np.stack(
-        [p[approach_end(g, p[:, 2]), :2] for p, g in zip(demos.eef_pos, demos.gripper, strict=True)]
-    )
+def _grasp_steps(demos: Demos) -> list[int]:
+    """Each demo's grasp step (:func:`~stablenode_policy.lift.model.approach_end`)."""
+    return [approach_end(g, p[:, 2]) for p, g in zip(demos.eef_pos, demos.gripper, strict=True)]
+
+
+def _grasp_points(demos: Demos, steps: Sequence[int] | None = None) -> np.ndarray:
+    """Each demo's grasp point (the hand at its grasp step), ``(N, 3)``."""
+    steps = _grasp_steps(demos) if steps is None else steps
+    return np.stack([p[k] for p, k in zip(demos.eef_pos, steps, strict=True)])
 
 
 def pixel_map(demos: Demos) -> np.ndarray:
@@ -90,7 +94,7 @@ def pixel_map(demos: Demos) -> np.ndarray:
     Raises:
         ValueError: fewer than 3 demos, or their grasp points are collinear.
     """
-    return _fit_pixel_map(_grasp_points(demos), _centroids(demos))
+    return _fit_pixel_map(_grasp_points(demos)[:, :2], _centroids(demos))
 
 
 def _centroids(demos: Demos) -> np.ndarray:
@@ -170,16 +174,10 @@ def augment_demos(
     check_int("n", n, 0)
     if n == 0:
         return demos
-    grasp, centroids = _grasp_points(demos), _centroids(demos)
+    steps = _grasp_steps(demos)
+    grasp, centroids = _grasp_points(demos, steps), _centroids(demos)
     if project is None:
-        A = _fit_pixel_map(grasp, centroids)
-    else:
-        heights = np.array(
-            [
-                p[approach_end(g, p[:, 2]), 2]
-                for p, g in zip(demos.eef_pos, demos.gripper, strict=True)
-            ]
-        )
+        A = _fit_pixel_map(grasp[:, :2], centroids)
     rng = np.random.default_rng(seed)
     (x0, x1), (y0, y1) = rect["x_range"], rect["y_range"]
     names, frames = list(demos.names), [demos.first_frames]
@@ -189,15 +187,14 @@ def augment_demos(
         target = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
         if project is None:
             offset = np.append(target, 1.0) @ A - centroids[i]
-        else:
-            ends = np.array([[*target, heights[i]], [*grasp[i], heights[i]]])
-            uv = project(ends)
+        else:  # the grasp point moved in the table plane, at its own height
+            uv = project(np.array([[*target, grasp[i, 2]], grasp[i]]))
             offset = uv[0] - uv[1]
         frames.append(shift_cube(demos.first_frames[i], offset)[None])
         pos, grip = demos.eef_pos[i], demos.gripper[i]
-        end = max(approach_end(grip, pos[:, 2]), 1)
+        end = max(steps[i], 1)
         w = np.minimum(1.0, np.arange(len(pos)) / end)
-        eef_pos.append(pos + w[:, None] * np.append(target - grasp[i], 0.0))
+        eef_pos.append(pos + w[:, None] * np.append(target - grasp[i, :2], 0.0))
         gripper.append(grip)
         names.append(f"{demos.names[i]}+{k}")
     return replace(

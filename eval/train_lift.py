@@ -289,9 +289,9 @@ def train_lift(
     return path
 
 
-# The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
 #: ``--augment-map`` choices.
 AUGMENT_MAPS = ("fitted", "camera")
+# The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
 _TRAIN_FIELDS = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
 _TRAIN_DEFAULTS = dataclasses.asdict(TrainConfig())
 _MODEL_FIELDS = (

@@ -67,12 +67,16 @@ class LearnedPolicy:
     """A trained :class:`~stablenode_policy.lift.policy.StableNODEPolicy`, as a trial runs it."""
 
     def __init__(
-        self, checkpoint: str, gripper: str | None, compile: bool = False, stall_steps: int = 10
+        self,
+        checkpoint: str,
+        gripper: str | None,
+        compile: bool = False,
+        stall_steps: int | None = None,
     ) -> None:
         from stablenode_policy.lift.policy import StableNODEPolicy
         from stablenode_policy.lift.tracker import TrackerConfig
 
-        tracker = TrackerConfig(stall_steps=stall_steps)
+        tracker = TrackerConfig() if stall_steps is None else TrackerConfig(stall_steps=stall_steps)
         self.policy = StableNODEPolicy.load(
             checkpoint, gripper=gripper, compile=compile, tracker_config=tracker
         )
