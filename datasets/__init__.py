@@ -3,7 +3,7 @@
 h5py and robosuite are imported only when a file is read or a scene is built.
 """
 
-from .robomimic import DemoFileError, Demos, RobomimicWriter, load_demos
+from .robomimic import DemoFileError, Demos, RobomimicWriter, load_demos, load_frames, push_steps
 from .scripted import DemoStyle, ScriptedLiftExpert, plan_lift
 
 __all__ = [
@@ -13,5 +13,7 @@ __all__ = [
     "RobomimicWriter",
     "ScriptedLiftExpert",
     "load_demos",
+    "load_frames",
     "plan_lift",
+    "push_steps",
 ]

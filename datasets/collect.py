@@ -35,13 +35,19 @@ import numpy as np
 from stablenode_policy.checks import check_int
 from stablenode_policy.envs.env_args import env_args
 from stablenode_policy.envs.gl import require_headless_gl
-from stablenode_policy.envs.lift import LiftConfig, close_sim_env, render_frame, seed_episode_rng
+from stablenode_policy.envs.lift import (
+    LiftConfig,
+    close_sim_env,
+    push_cube,
+    render_frame,
+    seed_episode_rng,
+)
 from stablenode_policy.options import OPTIONS, add_options
 
 from .robomimic import RobomimicWriter
 from .scripted import OPERATORS, DemoStyle, ScriptedLiftExpert, sample_operator
 
-__all__ = ["CollectSummary", "add_arguments", "collect_demos", "run"]
+__all__ = ["CollectSummary", "add_arguments", "collect_demos", "draw_push", "run"]
 
 #: Low-dimensional observation keys stored per step, as robomimic names them.
 LOW_DIM_KEYS = (
@@ -85,6 +91,17 @@ def _low_dim(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return obs
 
 
+def draw_push(seed: int, push: Sequence[float]) -> tuple[int, float, float]:
+    """The push of the episode with seed ``seed`` under ``push = (first, last, low, high)``:
+    ``(step, dx, dy)`` with the step uniform in ``first..last``, the distance uniform in
+    ``[low, high]`` metres and the direction uniform in angle, from the seed's own stream."""
+    first, last, low, high = push
+    rng = np.random.default_rng([seed, 2])
+    step = int(rng.integers(int(first), int(last) + 1))
+    angle, distance = rng.uniform(0, 2 * np.pi), rng.uniform(low, high)
+    return step, float(distance * np.cos(angle)), float(distance * np.sin(angle))
+
+
 def _run_attempt(
     sim_env: Any,
     expert: ScriptedLiftExpert,
@@ -92,16 +109,25 @@ def _run_attempt(
     seed: int,
     horizon: int,
     through_lift: bool = True,
+    push: Sequence[float] | None = None,
 ) -> dict[str, Any] | None:
     """One scripted episode; its record, or ``None`` if the cube was not lifted.
 
     It ends at the success step, or with ``through_lift`` at the first success step at or
-    after the end of the expert's plan (the top of the lift), within ``horizon`` steps."""
+    after the end of the expert's plan (the top of the lift), within ``horizon`` steps.
+    With ``push`` (:func:`draw_push`) the cube is pushed before its step, and the expert,
+    which reads the live cube, re-plans; the record's ``push`` is ``[step, dx, dy]``."""
     seed_episode_rng(sim_env, np.random.default_rng(seed))
     raw = sim_env.reset()
     expert.reset(raw["cube_pos"], style)
     states, actions, rewards, obs = [], [], [], [_low_dim(raw)]
-    for _ in range(horizon):
+    pushed = None if push is None else draw_push(seed, push)
+    for step in range(horizon):
+        if pushed is not None and step == pushed[0]:
+            push_cube(sim_env, pushed[1], pushed[2])
+            # The step's observation is the pushed scene's, as its state and frame are.
+            raw = sim_env._get_observations(force_update=True)
+            obs[-1] = _low_dim(raw)
         states.append(sim_env.sim.get_state().flatten())
         action = expert(raw)
         raw, reward, _, _ = sim_env.step(action)
@@ -117,6 +143,7 @@ def _run_attempt(
                 "actions": np.array(actions, dtype=np.float64),
                 "rewards": np.array(rewards, dtype=np.float64),
                 "obs": obs,
+                **({} if pushed is None else {"push": [pushed[0], *pushed[1:]]}),
             }
     return None
 
@@ -134,17 +161,25 @@ def _replay_frames(sim_env: Any, states: np.ndarray, config: LiftConfig) -> np.n
 class _Attempts:
     """Runs scripted attempts in one simulator and returns what a demo needs, or ``None``."""
 
-    def __init__(self, config: LiftConfig, through_lift: bool) -> None:
+    def __init__(
+        self, config: LiftConfig, through_lift: bool, push: Sequence[float] | None = None
+    ) -> None:
         from stablenode_policy.envs.lift import make_lift_env
 
-        self.config, self.through_lift = config, through_lift
+        self.config, self.through_lift, self.push = config, through_lift, push
         self.sim_env = make_lift_env(config)
         self.expert = ScriptedLiftExpert()
 
     def __call__(self, attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
         episode_seed, style = attempt
         record = _run_attempt(
-            self.sim_env, self.expert, style, episode_seed, self.config.horizon, self.through_lift
+            self.sim_env,
+            self.expert,
+            style,
+            episode_seed,
+            self.config.horizon,
+            self.through_lift,
+            self.push,
         )
         if record is None:
             return None
@@ -161,9 +196,9 @@ class _Attempts:
 _WORKER_ATTEMPTS: _Attempts | None = None
 
 
-def _worker_init(config: LiftConfig, through_lift: bool) -> None:
+def _worker_init(config: LiftConfig, through_lift: bool, push: Sequence[float] | None) -> None:
     global _WORKER_ATTEMPTS
-    _WORKER_ATTEMPTS = _Attempts(config, through_lift)
+    _WORKER_ATTEMPTS = _Attempts(config, through_lift, push)
 
 
 def _worker_attempt(attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
@@ -173,18 +208,22 @@ def _worker_attempt(attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
 
 @contextlib.contextmanager
 def _attempt_results(
-    attempts: list[tuple[int, DemoStyle]], config: LiftConfig, through_lift: bool, workers: int
+    attempts: list[tuple[int, DemoStyle]],
+    config: LiftConfig,
+    through_lift: bool,
+    workers: int,
+    push: Sequence[float] | None = None,
 ) -> Iterator[Iterator[dict[str, Any] | None]]:
     """Each attempt's result, in attempt order, from one simulator or ``workers`` processes."""
     if workers == 1:
-        runner = _Attempts(config, through_lift)
+        runner = _Attempts(config, through_lift, push)
         try:
             yield map(runner, attempts)
         finally:
             runner.close()
         return
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(config, through_lift))
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(config, through_lift, push))
     try:
         yield pool.imap(_worker_attempt, attempts)
     finally:
@@ -204,6 +243,7 @@ def collect_demos(
     through_lift: bool = True,
     workers: int = 1,
     operators: Sequence[str] = (),
+    push: Sequence[float] | None = None,
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos into ``out`` (robomimic schema).
 
@@ -227,6 +267,12 @@ def collect_demos(
             operator's mess (slow moves, hesitations, side approaches, re-approaches,
             regrasps). Empty: the plain scripted styles. Each demo's ``attrs`` record its
             style (``stablenode_style``, JSON) and operator (``stablenode_operator``).
+        push: ``(first, last, low, high)``: push each attempt's cube once, before a step
+            uniform in ``first..last``, by a distance uniform in ``[low, high]`` metres in a
+            direction uniform in angle (:func:`draw_push`, seeded by the attempt's seed); the
+            expert re-plans on the live cube. Each demo's ``attrs["stablenode_push"]`` holds
+            ``[step, dx, dy]`` (JSON): the frames from that step on show the pushed cube, so a
+            re-planning policy can train on them (``stablenode train --replan-data``).
 
     Returns:
         :class:`CollectSummary`.
@@ -242,6 +288,13 @@ def collect_demos(
         raise ValueError(f"max_attempts must be >= n_demos = {n_demos}, got {max_attempts!r}")
     from tqdm import tqdm
 
+    if push is not None:
+        first, last, low, high = push
+        if not (0 <= int(first) == first <= last == int(last)) or not 0 <= low <= high <= 0.2:
+            raise ValueError(
+                f"push must be (first, last, low, high) with 0 <= first <= last whole steps and "
+                f"0 <= low <= high <= 0.2 m, got {tuple(push)}"
+            )
     for operator in operators:
         if operator not in OPERATORS:
             raise ValueError(f"operators must be some of {', '.join(OPERATORS)}, got {operator!r}")
@@ -259,10 +312,12 @@ def collect_demos(
     args = env_args(config, demonstrator="ScriptedLiftExpert", seed=seed, through_lift=through_lift)
     if operators:
         args["stablenode"]["operators"] = list(operators)
+    if push is not None:
+        args["stablenode"]["push"] = [int(push[0]), int(push[1]), float(push[2]), float(push[3])]
     try:
         with (
             RobomimicWriter(out, args) as w,
-            _attempt_results(plan, config, through_lift, workers) as results,
+            _attempt_results(plan, config, through_lift, workers, push) as results,
         ):
             for record in results:
                 attempts += 1
@@ -273,6 +328,8 @@ def collect_demos(
                 attrs = {"stablenode_style": json.dumps(dataclasses.asdict(style))}
                 if operators:
                     attrs["stablenode_operator"] = operators[(attempts - 1) % len(operators)]
+                if "push" in record:
+                    attrs["stablenode_push"] = json.dumps(record["push"])
                 T = len(record["actions"])
                 frames = record["frames"]
                 steps = record["obs"]
@@ -344,6 +401,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="end each demo at the success step (default: record the scripted lift to its top)",
     )
+    parser.add_argument(
+        "--push",
+        type=float,
+        nargs=4,
+        metavar=("FIRST", "LAST", "LOW", "HIGH"),
+        help="push each cube once, before a step uniform in FIRST..LAST, by LOW to HIGH metres in "
+        "a seeded direction; the expert re-plans on the live cube (demos for a re-planning "
+        "policy, train --replan-data)",
+    )
     OPTIONS["workers"].add(parser, default=1, help="processes, one simulator each (same demos)")
     OPTIONS["force"].add(parser, help="replace an existing --out file")
     add_options(parser, "no_progress")
@@ -380,6 +446,7 @@ def run(args: argparse.Namespace) -> int:
         through_lift=not args.stop_at_success,
         workers=args.workers,
         operators=operators,
+        push=args.push,
     )
     print(
         f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "

@@ -29,7 +29,7 @@ import numpy as np
 
 from stablenode_policy.checks import check_int
 
-__all__ = ["DemoFileError", "Demos", "RobomimicWriter", "load_demos"]
+__all__ = ["DemoFileError", "Demos", "RobomimicWriter", "load_demos", "load_frames", "push_steps"]
 
 
 class DemoFileError(ValueError):
@@ -240,6 +240,56 @@ def _read(
         gripper=tuple(gripper),
         env_args=env_args,
     )
+
+
+def load_frames(
+    path: str | os.PathLike[str],
+    picks: Sequence[tuple[str, int]],
+    image_key: str = "agentview_image",
+) -> np.ndarray:
+    """The frames at given steps of given demos, uint8 ``(len(picks), H, W, 3)``.
+
+    Args:
+        path: A robomimic HDF5 file (read by :func:`load_demos` first, which checks it).
+        picks: ``(demo name, step)`` pairs.
+        image_key: The ``obs/`` key of the images.
+
+    Raises:
+        DemoFileError: a demo or step the file does not hold.
+    """
+    import h5py
+
+    path = os.fspath(path)
+    out = []
+    with h5py.File(path, "r") as f:
+        for name, step in picks:
+            key = f"data/{name}/obs/{image_key}"
+            if key not in f:
+                raise DemoFileError(f"{path}: no {key}")
+            images = f[key]
+            if not 0 <= step < images.shape[0]:
+                raise DemoFileError(f"{path}: {key} has {images.shape[0]} frames, no step {step}")
+            out.append(np.asarray(images[step], dtype=np.uint8))
+    return np.stack(out)
+
+
+def push_steps(path: str | os.PathLike[str], names: Sequence[str]) -> list[int]:
+    """Each demo's push step (``stablenode collect --push``: ``attrs["stablenode_push"]``),
+    0 for a demo that was not pushed."""
+    import h5py
+
+    steps = []
+    with h5py.File(os.fspath(path), "r") as f:
+        for name in names:
+            raw = f[f"data/{name}"].attrs.get("stablenode_push")
+            try:
+                steps.append(0 if raw is None else int(json.loads(raw)[0]))
+            except (ValueError, TypeError, IndexError) as e:
+                raise DemoFileError(
+                    f"{os.fspath(path)}: data/{name} attrs['stablenode_push'] is {raw!r}, not "
+                    f"[step, dx, dy] ({e})"
+                ) from None
+    return steps
 
 
 def _dataset(path: str, demo: Any, name: str, key: str) -> Any:

@@ -51,6 +51,7 @@ __all__ = [
     "render_frame",
     "camera_projection",
     "seed_episode_rng",
+    "push_cube",
     "LATER_FRAMES",
     "STATE_KEYS",
     "TABLE_HEIGHT",
@@ -91,6 +92,10 @@ class LiftConfig:
             reset frame (a policy that plans from the first frame can read it at any step),
             ``"zeros"``, or ``"live"``: a frame rendered at every step, for closed-loop
             policies (one render per step, ~40 ms at 84x84 against ~7 ms for the bare step).
+        frame_every: With ``"live"``, render a new frame only after every ``frame_every``-th
+            step (steps ``frame_every, 2 frame_every, ...`` after the reset) and repeat the
+            last one in between: what a policy that re-plans at that rate reads, at a
+            ``frame_every``-th of the rendering cost.
         hard_reset: Rebuild the MuJoCo model at every reset (new cube size, 0.17-1.3 s each)
             instead of robosuite's soft reset.
         scene_seed: Seeds the scene built at construction (the cube's size); ``None`` draws
@@ -105,6 +110,7 @@ class LiftConfig:
     camera: str = "agentview"
     control_freq: float = 20.0
     later_frames: Literal["repeat", "zeros", "live"] = "repeat"
+    frame_every: int = 1
     hard_reset: bool = False
     scene_seed: int | None = 0
 
@@ -130,6 +136,7 @@ class LiftConfig:
             raise ValueError(
                 f"later_frames must be one of {LATER_FRAMES}, got {self.later_frames!r}"
             )
+        object.__setattr__(self, "frame_every", check_int("frame_every", self.frame_every, 1))
         if self.scene_seed is not None:
             seed = check_int("scene_seed", self.scene_seed, what="an int or None")
             object.__setattr__(self, "scene_seed", seed)
@@ -368,6 +375,7 @@ class LiftEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
         self.sim_env = make_lift_env(self.config)
         self._frame = np.zeros((size, size, 3), np.uint8)
+        self._live = self._frame
         self._steps = 0
 
     def reset(
@@ -382,6 +390,7 @@ class LiftEnv(gym.Env):
         raw = self.sim_env.reset()
         self._steps = 0
         self._frame = render_frame(self.sim_env, self.config.camera, self.config.image_size)
+        self._live = self._frame
         return self._observation(raw, self._frame.copy()), {"is_success": False}
 
     def step(
@@ -394,10 +403,11 @@ class LiftEnv(gym.Env):
         self._steps += 1
         success = bool(self.sim_env._check_success())
         later = self.config.later_frames
-        if later == "live":
-            frame = render_frame(self.sim_env, self.config.camera, self.config.image_size)
-        elif later == "repeat":
-            frame = self._frame.copy()
+        if later == "live" and self._steps % self.config.frame_every == 0:
+            self._live = render_frame(self.sim_env, self.config.camera, self.config.image_size)
+            frame = self._live.copy()
+        elif later != "zeros":
+            frame = self._live.copy()  # the reset frame, or the last live one
         else:
             frame = np.zeros_like(self._frame)
         truncated = self._steps >= self.config.horizon
@@ -410,24 +420,11 @@ class LiftEnv(gym.Env):
         )
 
     def push_cube(self, dx: float, dy: float) -> np.ndarray:
-        """Moves the cube by ``(dx, dy)`` metres on the table, at rest, between two steps (a
-        perturbation for reactive policies); returns its new centre, shape ``(3,)``.
-
-        The cube keeps its height and yaw; a push that would leave it off the table is a
-        ``ValueError``. The frame in later observations is not changed (``later_frames``
-        decides that); ``cube_pos`` shows the new position from the next step on.
-        """
-        for name, value in (("dx", dx), ("dy", dy)):
-            check_number(name, value, finite=True)
-        sim, joint = self.sim_env.sim, self.sim_env.cube.joints[0]
-        qpos = np.array(sim.data.get_joint_qpos(joint), dtype=np.float64)
-        qpos[:2] += (dx, dy)
-        if np.any(np.abs(qpos[:2]) > _TABLE_HALF_EXTENT):
-            raise ValueError(f"a push by ({dx}, {dy}) m would put the cube off the table")
-        sim.data.set_joint_qpos(joint, qpos)
-        sim.data.set_joint_qvel(joint, np.zeros(6))
-        sim.forward()
-        return qpos[:3].copy()
+        """Moves the cube by ``(dx, dy)`` metres on the table (:func:`push_cube`); returns its
+        new centre, shape ``(3,)``. The frame in later observations is not changed
+        (``later_frames`` decides that); ``cube_pos`` shows the new position from the next
+        step on."""
+        return push_cube(self.sim_env, dx, dy)
 
     def render(self) -> np.ndarray | None:
         """The current scene as an upright uint8 ``(R, R, 3)`` frame (``R = render_size``), in
@@ -452,3 +449,23 @@ class LiftEnv(gym.Env):
         for key in STATE_KEYS:
             obs[key] = np.array(raw[key], dtype=np.float64)
         return obs
+
+
+def push_cube(sim_env: Any, dx: float, dy: float) -> np.ndarray:
+    """Moves a robosuite Lift env's cube by ``(dx, dy)`` metres on the table, at rest, between
+    two steps (a perturbation for reactive policies); returns its new centre, shape ``(3,)``.
+
+    The cube keeps its height and yaw; a push that would leave it off the table is a
+    ``ValueError``.
+    """
+    for name, value in (("dx", dx), ("dy", dy)):
+        check_number(name, value, finite=True)
+    sim, joint = sim_env.sim, sim_env.cube.joints[0]
+    qpos = np.array(sim.data.get_joint_qpos(joint), dtype=np.float64)
+    qpos[:2] += (dx, dy)
+    if np.any(np.abs(qpos[:2]) > _TABLE_HALF_EXTENT):
+        raise ValueError(f"a push by ({dx}, {dy}) m would put the cube off the table")
+    sim.data.set_joint_qpos(joint, qpos)
+    sim.data.set_joint_qvel(joint, np.zeros(6))
+    sim.forward()
+    return qpos[:3].copy()

@@ -109,6 +109,7 @@ def evaluate(
     gripper: str | None = None,
     stall_steps: int = STALL_STEPS,
     push: dict[str, Any] | None = None,
+    replan: int | None = None,
     compile: bool = False,
     video: int = 0,
     progress: bool = True,
@@ -134,6 +135,10 @@ def evaluate(
             rule existed resume as off).
         push: Push the cube mid-episode, ``{"step": k, "distance": [lo, hi]}`` (metres;
             :func:`~stablenode_policy.eval.trials.run_trial`); ``None``, never.
+        replan: The checkpoint policy re-plans from a live frame every ``replan`` steps
+            until its gripper closes (``StableNODEPolicy(replan_every=...)``; the scene
+            renders a frame every ``replan`` steps); ``None``: it plans once. Other policies
+            ignore it.
         compile: Plan through a compiled Euler step (each worker compiles once, seconds).
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
@@ -180,6 +185,11 @@ def evaluate(
         GRASP_HEIGHT,
     )
     learned = policy == "checkpoint"
+    if replan is not None:
+        check_int("--replan", replan, 1, what="an int >= 1")
+    replan = replan if learned else None
+    if replan is not None:
+        lift_config.update(later_frames="live", frame_every=replan)
     if learned and stall_steps and (gripper or _gripper_of(checkpoint)) != "learned":
         stall_steps = 0  # a rule of the learned gripper alone
     spec = {  # what decides a trial's outcome; the baselines' do not name the checkpoint
@@ -187,6 +197,7 @@ def evaluate(
         "checkpoint": str(checkpoint) if learned else None,
         "gripper": gripper if learned else None,
         **({"stall_steps": stall_steps} if learned and stall_steps else {}),
+        **({"replan": replan} if replan is not None else {}),
         "lift_config": {
             **lift_config,
             "x_range": list(scene.x_range),
@@ -212,7 +223,7 @@ def evaluate(
     else:
         settings_path.write_text(json.dumps(spec, indent=1) + "\n")
     if policy == "checkpoint":  # fail here, not in every worker
-        LearnedPolicy(spec["checkpoint"], gripper, stall_steps=stall_steps)
+        LearnedPolicy(spec["checkpoint"], gripper, stall_steps=stall_steps, replan_every=replan)
 
     log_path = folder / "trials.jsonl"
     done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
@@ -374,6 +385,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "metres, in a direction uniform in angle, both seeded by the trial (e.g. 10 0.02 0.04)",
     )
     p.add_argument(
+        "--replan",
+        type=integer(1),
+        default=None,
+        metavar="N",
+        help="the checkpoint policy re-plans from a live frame every N steps until its gripper "
+        "closes (train it with --replan-every N); default: it plans once, from the first frame",
+    )
+    p.add_argument(
         "--stall-steps",
         type=integer(0),
         default=STALL_STEPS,
@@ -449,6 +468,7 @@ def run(args: argparse.Namespace) -> int:
             gripper=args.gripper,
             stall_steps=args.stall_steps,
             push=push,
+            replan=args.replan,
             compile=args.compile,
             video=args.video,
             progress=not args.no_progress,

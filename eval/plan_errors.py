@@ -57,7 +57,8 @@ def plan_errors(
     progress: bool = True,
 ) -> list[dict[str, Any]]:
     """One record per trial: ``trial``, ``seed``, ``cube`` (its centre), ``closing`` (the
-    plan's closing point), ``lateral_mm`` and ``height_mm`` (closing point minus cube centre)."""
+    plan's closing point), ``lateral_mm`` and ``height_mm`` (closing point minus cube centre),
+    ``closing_step`` (the plan's step of its closing point: how long it takes to get there)."""
     import torch
     from tqdm.auto import tqdm
 
@@ -81,12 +82,12 @@ def plan_errors(
             cubes.append(obs["cube_pos"].copy())
     finally:
         env.close()
-    closing = np.concatenate(
-        [
-            closing_points(policy.plan(np.stack(frames[i : i + batch]), full=True))[0]
-            for i in range(0, trials, batch)
-        ]
-    )
+    points = [
+        closing_points(policy.plan(np.stack(frames[i : i + batch]), full=True))
+        for i in range(0, trials, batch)
+    ]
+    closing = np.concatenate([c for c, _ in points])
+    index = np.concatenate([k for _, k in points])
     cubes_a = np.array(cubes)
     lateral = np.linalg.norm(closing[:, :2] - cubes_a[:, :2], axis=1) * 1000
     height = (closing[:, 2] - cubes_a[:, 2]) * 1000
@@ -98,6 +99,7 @@ def plan_errors(
             "closing": np.round(closing[i], 5).tolist(),
             "lateral_mm": round(float(lateral[i]), 2),
             "height_mm": round(float(height[i]), 2),
+            "closing_step": int(index[i]),
         }
         for i in range(trials)
     ]
@@ -114,6 +116,9 @@ def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) ->
         f"height against the cube's centre: median {np.median(height):+.1f} mm, "
         f"below -20 mm: {np.mean(height < -20):.1%}, above +20 mm: {np.mean(height > 20):.1%}",
     ]
+    if all("closing_step" in r for r in records):
+        steps = np.array([r["closing_step"] for r in records])
+        lines.append(f"closing step of the plan: median {np.median(steps):.0f}, max {steps.max()}")
     cube = np.array([r["cube"] for r in records])
     closing = np.array([r["closing"] for r in records])
     for axis, name in ((0, "x"), (1, "y")):

@@ -80,6 +80,8 @@ def train_lift(
     rect: tuple[float, float] | None = None,
     augment_rect: tuple[float, float] | None = None,
     augment_map: str = "fitted",
+    replan_every: int = 0,
+    replan_data: str | Path | None = None,
 ) -> Path:
     """Trains (or resumes) a Lift StableNODE; returns the checkpoint path.
 
@@ -110,12 +112,21 @@ def train_lift(
             fitted from the demos' grasp points to their cubes' pixels; ``"camera"``, the
             scene's calibrated camera (:func:`~stablenode_policy.envs.lift.camera_projection`
             of the scene the demos' ``env_args`` describe).
+        replan_every: For a policy that re-plans from live frames
+            (``StableNODEPolicy(replan_every=...)``): also train on pairs of a later frame and
+            the rest of its demo, from every ``replan_every``-th step of each real demo while
+            its gripper is open (:func:`~stablenode_policy.lift.model.replan_starts`); each
+            rest spans its share of the demo's ODE time, so plans keep the demos' pace.
+        replan_data: A second robomimic file whose demos give such pairs only, from the step
+            each demo's cube was pushed on (``stablenode collect --push``) and every
+            ``replan_every`` steps after: frames that show the cube moved while the arm heads
+            for where it was, paired with the expert's re-planned rest.
 
     In an initialized ``torch.distributed`` group, call it on every rank with the same
     arguments: all ranks train (and read the checkpoint to resume), rank 0 alone writes.
     """
     from stablenode_policy.checkpoint import code_revision, load_checkpoint, save_checkpoint
-    from stablenode_policy.datasets import load_demos
+    from stablenode_policy.datasets import load_demos, load_frames, push_steps
     from stablenode_policy.encoders import images_to_tensor
     from stablenode_policy.lift.model import (
         LIFT_TRAIN,
@@ -124,6 +135,7 @@ def train_lift(
         build_lift_model,
         fit_normalization,
         prepare_targets,
+        replan_starts,
     )
     from stablenode_policy.train import fit
 
@@ -142,11 +154,14 @@ def train_lift(
             f"{path} exists; pass --resume to continue that run or --force to start over"
         )
 
+    replan_every = check_int("--replan-every", replan_every, 0)
+    if replan_data is not None and not replan_every:
+        raise ValueError("--replan-data needs --replan-every N")
     demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
     if len(demos) < n_demos:
         which = "" if filter_key is None else f" in mask/{filter_key}"
         raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos{which}")
-    real_names = list(demos.names)
+    real_names, real = list(demos.names), demos
     rect, warning = training_rectangle(demos.env_args, rect)
     if warning is not None and rank == 0:
         print(f"stablenode train: warning: {warning}", file=sys.stderr)
@@ -175,10 +190,33 @@ def train_lift(
         demos = augment_demos(demos, augment, where, train_config.seed, project=project)
     config = LiftModelConfig(**{**rect, **(model_overrides or {})})
     norm = fit_normalization(config, demos.eef_pos, demos.gripper)
+    frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
+    shares = None
+    replan_names: list[str] = []
+    if replan_every:
+        sources = [(dataset, real, [replan_every] * len(real))]
+        if replan_data is not None:
+            extra = load_demos(replan_data)
+            replan_names = list(extra.names)
+            sources.append((replan_data, extra, push_steps(replan_data, extra.names)))
+        later, shares = [frames], [1.0] * len(frames)
+        for source, some, firsts in sources:
+            picks = []
+            for name, pos, grip, first in zip(
+                some.names, some.eef_pos, some.gripper, firsts, strict=True
+            ):
+                for k in replan_starts(grip, replan_every, first):
+                    picks.append((name, k))
+                    eef_pos.append(pos[k:])
+                    gripper.append(grip[k:])
+                    shares.append((len(pos) - 1 - k) / (len(pos) - 1))
+            if picks:
+                later.append(load_frames(source, picks))
+        frames = np.concatenate(later)
     targets = torch.as_tensor(
-        prepare_targets(config, norm, demos.eef_pos, demos.gripper), dtype=torch.float32
+        prepare_targets(config, norm, eef_pos, gripper, shares), dtype=torch.float32
     )
-    images = images_to_tensor(demos.first_frames)
+    images = images_to_tensor(frames)
     t = torch.linspace(0.0, 1.0, config.samples)
 
     torch.manual_seed(train_config.seed)
@@ -200,6 +238,11 @@ def train_lift(
         dataset_info["augment_rect"] = list(augment_rect)
     if augment_map != "fitted":
         dataset_info["augment_map"] = augment_map
+    if replan_every:
+        dataset_info["replan_every"] = replan_every
+        dataset_info["pairs"] = len(frames)
+    if replan_data is not None:
+        dataset_info["replan_data"] = {"path": str(replan_data), "names": replan_names}
     if resume and path.exists():
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.
@@ -211,6 +254,8 @@ def train_lift(
             "augment": ckpt["dataset"].get("augment", 0),
             "augment_rect": ckpt["dataset"].get("augment_rect"),
             "augment_map": ckpt["dataset"].get("augment_map", "fitted"),
+            "replan_every": ckpt["dataset"].get("replan_every", 0),
+            "replan_data": (ckpt["dataset"].get("replan_data") or {}).get("names"),
         }
         now = {
             "model_config": config.to_dict(),
@@ -219,6 +264,8 @@ def train_lift(
             "augment": augment,
             "augment_rect": dataset_info.get("augment_rect"),
             "augment_map": augment_map,
+            "replan_every": replan_every,
+            "replan_data": replan_names if replan_data is not None else None,
         }
         changed = sorted(key for key in now if jsonable(saved[key]) != jsonable(now[key]))
         if changed:
@@ -278,6 +325,7 @@ def train_lift(
         on_step=on_step,
         optimizer=optimizer,
         start_step=start_step,
+        shares=None if shares is None else torch.tensor(shares, dtype=torch.float32),
     )
     if writer is not None:
         writer.close()
@@ -369,6 +417,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="where to train; under torchrun with cuda, each process uses cuda:LOCAL_RANK",
     )
     p.add_argument(
+        "--replan-every",
+        type=integer(0),
+        default=0,
+        metavar="N",
+        help="also train on later frames paired with the rest of their demo, every N steps "
+        "while the gripper is open, for a policy that re-plans every N steps (evaluate "
+        "--replan N); 0: first frames only",
+    )
+    p.add_argument(
+        "--replan-data",
+        type=Path,
+        help="a file of pushed demos (collect --push) whose frames from the push on, every "
+        "--replan-every steps, train re-planning too",
+    )
+    p.add_argument(
         "--checkpoint-every",
         type=integer(1),
         default=50,
@@ -435,6 +498,8 @@ def run(args: argparse.Namespace) -> int:
             rect=args.rect,
             augment_rect=args.augment_rect,
             augment_map=args.augment_map,
+            replan_every=args.replan_every,
+            replan_data=args.replan_data,
         )
         if rank_and_world()[0] != 0:
             return 0

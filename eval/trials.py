@@ -72,14 +72,28 @@ class LearnedPolicy:
         gripper: str | None,
         compile: bool = False,
         stall_steps: int | None = None,
+        replan_every: int | None = None,
     ) -> None:
         from stablenode_policy.lift.policy import StableNODEPolicy
         from stablenode_policy.lift.tracker import TrackerConfig
 
         tracker = TrackerConfig() if stall_steps is None else TrackerConfig(stall_steps=stall_steps)
         self.policy = StableNODEPolicy.load(
-            checkpoint, gripper=gripper, compile=compile, tracker_config=tracker
+            checkpoint,
+            gripper=gripper,
+            compile=compile,
+            tracker_config=tracker,
+            replan_every=replan_every,
         )
+
+    @property
+    def replan_every(self) -> int | None:
+        return self.policy.replan_every
+
+    @property
+    def replans(self) -> int:
+        """Plans made after the first in this episode."""
+        return self.policy.replans
 
     @property
     def last_plan(self) -> np.ndarray | None:
@@ -100,6 +114,7 @@ def _make_policy(spec: dict[str, Any]) -> Any:
             spec["gripper"],
             spec.get("compile", False),
             spec.get("stall_steps", 0),
+            spec.get("replan"),
         )
     return ScriptedPolicy(spec["policy"] == "blind", spec["centre"])
 
@@ -159,6 +174,8 @@ def run_trial(
             success = bool(info["is_success"])
             break
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
+    if getattr(policy, "replan_every", None):
+        record["replans"] = policy.replans
     if keep_path:
         record["executed"] = np.round(np.array(path), 5).tolist()
         plan = policy.last_plan

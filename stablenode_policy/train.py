@@ -25,7 +25,15 @@ from .checks import check_int, check_number
 from .losses import initial_point_loss, mse_trajectory_loss, trajectory_loss
 from .model import StableNODE
 
-__all__ = ["TrainConfig", "fit", "learning_rate", "LOSSES", "rank_and_world", "shooting_windows"]
+__all__ = [
+    "LOSSES",
+    "TrainConfig",
+    "at_shares",
+    "fit",
+    "learning_rate",
+    "rank_and_world",
+    "shooting_windows",
+]
 
 LOSSES = ("ahd", "mse")
 
@@ -104,6 +112,7 @@ def fit(
     optimizer: torch.optim.Optimizer | None = None,
     start_step: int = 0,
     augment: Callable[[Tensor, torch.Generator], Tensor] | None = None,
+    shares: Tensor | None = None,
 ) -> list[float]:
     """Fit ``model`` so that ``model(inputs[i], t)`` traces ``demos[i]``.
 
@@ -121,6 +130,11 @@ def fit(
             default: a fresh Adam with ``config.lr``.
         start_step: first step to run (a resumed run passes the steps already done).
         augment: ``augment(inputs, generator) -> inputs`` applied to each batch's inputs.
+        shares: optional ``(N,)`` in ``(0, 1]``: demo ``i`` spans only that share of
+            ``t``'s span, and is compared with the trajectory generated at times
+            ``t_0 + shares[i] (t - t_0)``, linear in time between the solve's outputs ``t`` as
+            the Euler solver is between its steps (:func:`at_shares`). Default: every demo
+            spans all of ``t``.
 
     Every step draws its batch (and augmentation) from a generator seeded by
     ``(config.seed, step)``, so a run resumed at any step continues exactly as the
@@ -143,6 +157,10 @@ def fit(
             f"loss='mse' compares time-aligned samples: demos hold {demos.shape[1]} samples "
             f"but t has {t.shape[0]} times"
         )
+    if shares is not None:
+        shares = torch.as_tensor(shares, dtype=t.dtype, device=t.device)
+        if shares.shape != (n,) or not ((shares > 0) & (shares <= 1)).all():
+            raise ValueError(f"shares must be ({n},) values in (0, 1], got {shares}")
     batch = n if config.batch_size is None else min(config.batch_size, n)
     check_int("start_step", start_step, 0)
     rank, world = rank_and_world()
@@ -172,6 +190,8 @@ def fit(
             # those of one process; each rank then trains on its share.
             idx, y = idx[rank::world], y[rank::world]
         z = net(y, t)
+        if shares is not None:
+            z = at_shares(z, t, shares[idx])
         mask = None if demo_mask is None else demo_mask[idx]
         if config.loss == "mse":
             loss = mse_trajectory_loss(z, demos[idx], demo_mask=mask)
@@ -206,6 +226,17 @@ def fit(
             on_step(step, losses[-1])
     model.eval()
     return losses
+
+
+def at_shares(z: Tensor, t: Tensor, shares: Tensor) -> Tensor:
+    r"""Trajectories ``z`` ``(B, T, d)`` at the times ``t`` ``(T,)``, read at
+    :math:`t_0 + s_b (t - t_0)` for each row ``b``'s share :math:`s_b \in (0, 1]` ``(B,)``:
+    linear interpolation between neighbouring outputs. Shape ``(B, T, d)``."""
+    u = t[0] + shares[:, None] * (t - t[0])  # (B, T), within [t_0, t_end]
+    i = torch.searchsorted(t, u.contiguous(), right=True).sub(1).clamp(0, len(t) - 2)
+    w = ((u - t[i]) / (t[i + 1] - t[i])).unsqueeze(-1)
+    rows = torch.arange(z.shape[0], device=z.device)[:, None]
+    return z[rows, i] + w * (z[rows, i + 1] - z[rows, i])
 
 
 def shooting_windows(

@@ -59,6 +59,7 @@ __all__ = [
     "build_lift_model",
     "fit_normalization",
     "prepare_targets",
+    "replan_starts",
 ]
 
 #: Metres a step the hand must still descend for the approach to go on past the close command
@@ -326,14 +327,16 @@ def fit_normalization(
 
 
 def _resample(
-    pos: np.ndarray, grip: np.ndarray, n: int
+    pos: np.ndarray, grip: np.ndarray, n: int, share: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``n`` samples uniform in time over a demo segment: positions, ODE-time velocities
-    (central differences, time in [0, 1]) and the gripper channel."""
+    (central differences, the segment spanning ODE time ``[0, share]``) and the gripper
+    channel."""
     steps = np.arange(len(pos), dtype=np.float64)
     tau = np.linspace(0.0, steps[-1], n)
     p = np.stack([np.interp(tau, steps, pos[:, k]) for k in range(3)], axis=-1)
-    v = np.gradient(pos, axis=0) * (len(pos) - 1)  # dp/dtau with tau = step / (T - 1)
+    # dp/dtau with tau = share * step / (T - 1)
+    v = np.gradient(pos, axis=0) * (len(pos) - 1) / share
     v = np.stack([np.interp(tau, steps, v[:, k]) for k in range(3)], axis=-1)
     g = np.interp(tau, steps, grip)
     return p, v, g
@@ -344,20 +347,41 @@ def prepare_targets(
     norm: OutputNormalization,
     eef_pos: Sequence[np.ndarray],
     gripper: Sequence[np.ndarray],
+    shares: Sequence[float] | None = None,
 ) -> np.ndarray:
     """Training trajectories in model units, shape ``(N, samples, dim)``.
 
     Each demo's learned segment (see the module docstring) is resampled to ``samples``
-    points uniform in time.
+    points uniform in time. ``shares`` (default all 1): the share of ODE time ``[0, 1]``
+    each segment spans (a demo's rest from a later step, :func:`replan_starts`), which
+    scales its velocities.
     """
     out = []
-    for pos, grip in zip(eef_pos, gripper, strict=True):
+    shares = [1.0] * len(eef_pos) if shares is None else shares
+    for pos, grip, share in zip(eef_pos, gripper, shares, strict=True):
         n = _segment(config, grip, pos)
         if n < 2:
             raise ValueError(f"a demo has {n} step(s) to learn; need >= 2")
-        p, v, g = _resample(np.asarray(pos[:n], np.float64), np.asarray(grip[:n]), config.samples)
+        pos, grip = np.asarray(pos[:n], np.float64), np.asarray(grip[:n])
+        p, v, g = _resample(pos, grip, config.samples, float(share))
         z = norm.encode(p, v)
         if config.gripper == "learned":
             z = np.concatenate([z, g[:, None]], axis=-1)
         out.append(z)
     return np.stack(out)
+
+
+def replan_starts(gripper: np.ndarray, every: int, first: int = 0) -> list[int]:
+    """The steps from which a re-planning policy's training pairs start in one demo: ``first``
+    (0, or the step a pushed demo's cube moved), then every ``every`` steps, while the gripper
+    is still open (a policy re-plans only before it closes) and two steps remain.
+
+    A pair is the frame at step ``k`` and the demo's rest from ``k``, which spans the share
+    ``(T - 1 - k) / (T - 1)`` of the demo's ODE time (:func:`prepare_targets`'s ``shares``),
+    so a plan from a later frame keeps the demo's pace instead of stretching what is left over
+    a whole unit of time.
+    """
+    every = check_int("every", every, 1)
+    closed = np.flatnonzero(np.asarray(gripper) > 0)
+    end = min(int(closed[0]) if len(closed) else len(gripper), len(gripper) - 1)
+    return list(range(int(first), end, every))

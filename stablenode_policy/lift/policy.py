@@ -12,7 +12,9 @@
 
 On the first call after :meth:`reset` the policy plans a whole end-effector path from
 ``obs["agentview_image"]`` (the paper's one image of the initial scene); every call then returns
-the :class:`~.tracker.WaypointTracker`'s OSC_POSE action along that plan. Planned
+the :class:`~.tracker.WaypointTracker`'s OSC_POSE action along that plan. With
+``replan_every=N`` it plans again from the observation's live frame every ``N`` steps until
+the gripper closes (a perturbed cube is followed; see :meth:`StableNODEPolicy.__call__`). Planned
 waypoints are the model's outputs at control-step times, ``tau_k = k / steps_per_time`` in ODE
 time, for ``plan_steps`` steps; afterwards the tracker holds the last one. A ``"privileged"``
 model (the paper's) closes the gripper near the cube from ``obs["cube_pos"]`` and lifts; a
@@ -60,6 +62,11 @@ class StableNODEPolicy:
             (:meth:`~stablenode_policy.model.StableNODE.compile_planning`): the first plan per
             batch size takes seconds to compile, later ones run several times faster; plans
             agree with eager ones to float round-off.
+        replan_every: ``None``: plan once, from the first frame (the paper's open loop).
+            ``N``: plan again from ``obs["agentview_image"]`` after every ``N``-th step while
+            the gripper is open; the env must render live frames at that rate
+            (``LiftConfig(later_frames="live", frame_every=N)``), and the model should be
+            trained for it (``stablenode train --replan-every N``).
     """
 
     def __init__(
@@ -71,8 +78,12 @@ class StableNODEPolicy:
         tracker_config: Any = None,
         gripper: str | None = None,
         compile: bool = False,
+        replan_every: int | None = None,
     ) -> None:
         self.model = model.eval()
+        if replan_every is not None:
+            replan_every = check_int("replan_every", replan_every, 1)
+        self.replan_every = replan_every
         if compile:
             self.model.compile_planning()
         self.config, self.norm = config, norm
@@ -84,6 +95,8 @@ class StableNODEPolicy:
         self.tracker = WaypointTracker(gripper or config.gripper, tracker_config)
         self.image_size = model.encoder.image_size
         self._planned = False
+        self._calls = 0
+        self.replans = 0
         self.last_plan: np.ndarray | None = None
 
     @classmethod
@@ -94,6 +107,7 @@ class StableNODEPolicy:
         tracker_config: Any = None,
         gripper: str | None = None,
         compile: bool = False,
+        replan_every: int | None = None,
     ) -> StableNODEPolicy:
         """Restores a policy from a ``stablenode train`` checkpoint.
 
@@ -111,7 +125,9 @@ class StableNODEPolicy:
             what = "weights do not fit the model"
             model = build_lift_model(config, norm)
             model.load_state_dict(ckpt["state_dict"])
-            policy = cls(model, config, norm, plan_steps, tracker_config, gripper, compile)
+            policy = cls(
+                model, config, norm, plan_steps, tracker_config, gripper, compile, replan_every
+            )
             what = "its plan of a grey frame is not finite"
             policy.plan(np.full((policy.image_size, policy.image_size, 3), 128, np.uint8))
         except (KeyError, TypeError, ValueError, RuntimeError, ArithmeticError) as e:
@@ -170,6 +186,8 @@ class StableNODEPolicy:
     def reset(self) -> None:
         """Forgets the plan; the next call plans from its observation's image."""
         self._planned = False
+        self._calls = 0
+        self.replans = 0
         self.last_plan = None
 
     def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -177,12 +195,24 @@ class StableNODEPolicy:
 
         Args:
             obs: A ``StableNODE/Lift-v0`` observation: ``agentview_image`` (read on the first
-                call after :meth:`reset`), ``robot0_eef_pos``, ``robot0_eef_quat`` and, for a
-                ``"privileged"`` model, ``cube_pos``.
+                call after :meth:`reset`, and with ``replan_every`` on every re-planning call),
+                ``robot0_eef_pos``, ``robot0_eef_quat`` and, for a ``"privileged"`` model,
+                ``cube_pos``.
+
+        A re-plan (call ``N``, ``2N``, ... after :meth:`reset`, while the tracker has not begun
+        to close) encodes the live frame to a new latent start, as the first plan encodes
+        the first frame, and the tracker starts over on the new plan from this step, keeping
+        the orientation it holds.
         """
         if not isinstance(obs, Mapping):
             raise TypeError(f"obs must be a dict of arrays, got {type(obs).__name__}")
-        if not self._planned:
+        replan = (
+            self._planned
+            and self.replan_every is not None
+            and self._calls % self.replan_every == 0
+            and self.tracker.phase == "track"
+        )
+        if not self._planned or replan:
             if "agentview_image" not in obs:
                 raise ValueError(
                     f"obs must contain 'agentview_image' to plan, got keys {sorted(obs)}"
@@ -191,6 +221,8 @@ class StableNODEPolicy:
             gripper = None
             if self.tracker.mode == "learned":
                 gripper = np.where(plan[:, 6] > 0, 1.0, -1.0)
-            self.tracker.reset(plan[:, :3], gripper)
+            self.tracker.reset(plan[:, :3], gripper, self.tracker.orientation if replan else None)
             self.last_plan, self._planned = plan, True
+            self.replans += replan
+        self._calls += 1
         return self.tracker(obs)

@@ -291,6 +291,11 @@ class WaypointTracker:
         return self._phase
 
     @property
+    def orientation(self) -> np.ndarray | None:
+        """The xyzw quaternion held, or ``None`` before the first call after :meth:`reset`."""
+        return None if self._orientation is None else self._orientation.copy()
+
+    @property
     def step_count(self) -> int:
         """Calls since the last :meth:`reset`."""
         return self._t
