@@ -243,3 +243,18 @@ def test_mess_masks_hold_equal_numbers_of_demos_without_each_kind(tmp_path):
     assert write_masks(path, 6, seed=1) == masks  # rewritten the same
     with pytest.raises(ValueError, match="only"):
         write_masks(path, 29)
+
+
+@pytest.mark.parametrize(("close_at", "replans"), [(50, 2), (2, 0)])
+def test_a_hand_waiting_at_its_closing_step_keeps_its_plan(tmp_path, close_at, replans):
+    tiny_checkpoint(tmp_path / "model.pt", gripper="learned")
+    policy = StableNODEPolicy.load(tmp_path / "model.pt", replan_every=3)
+    plan = np.zeros((80, 7))
+    plan[:, :3] = [0.2, 0.0, 0.9]  # far from the hand: it never gets within grasp distance
+    plan[:, 6] = np.where(np.arange(80) >= close_at, 1.0, -1.0)
+    policy.plan = lambda images, full=False: plan[None]
+    policy.reset()
+    obs = obs_for(np.zeros((84, 84, 3), np.uint8))
+    for _ in range(8):
+        policy(obs)
+    assert policy.tracker.phase == "track" and policy.replans == replans

@@ -13,8 +13,8 @@
 On the first call after :meth:`reset` the policy plans a whole end-effector path from
 ``obs["agentview_image"]`` (the paper's one image of the initial scene); every call then returns
 the :class:`~.tracker.WaypointTracker`'s OSC_POSE action along that plan. With
-``replan_every=N`` it plans again from the observation's live frame every ``N`` steps until
-the gripper closes (a perturbed cube is followed; see :meth:`StableNODEPolicy.__call__`). Planned
+``replan_every=N`` it plans again from the observation's live frame every ``N`` steps while
+the closing point is ahead (a pushed cube is followed; :meth:`StableNODEPolicy.__call__`). Planned
 waypoints are the model's outputs at control-step times, ``tau_k = k / steps_per_time`` in ODE
 time, for ``plan_steps`` steps; afterwards the tracker holds the last one. A ``"privileged"``
 model (the paper's) closes the gripper near the cube from ``obs["cube_pos"]`` and lifts; a
@@ -64,9 +64,9 @@ class StableNODEPolicy:
             agree with eager ones to float round-off.
         replan_every: ``None``: plan once, from the first frame (the paper's open loop).
             ``N``: plan again from ``obs["agentview_image"]`` after every ``N``-th step while
-            the gripper is open; the env must render live frames at that rate
-            (``LiftConfig(later_frames="live", frame_every=N)``), and the model should be
-            trained for it (``stablenode train --replan-every N``).
+            the gripper is open and the plan's closing step is ahead; the env must render
+            live frames at that rate (``LiftConfig(later_frames="live", frame_every=N)``),
+            and the model should be trained for it (``stablenode train --replan-every N``).
     """
 
     def __init__(
@@ -200,17 +200,21 @@ class StableNODEPolicy:
                 ``cube_pos``.
 
         A re-plan (call ``N``, ``2N``, ... after :meth:`reset`, while the tracker has not begun
-        to close) encodes the live frame to a new latent start, as the first plan encodes
-        the first frame, and the tracker starts over on the new plan from this step, keeping
-        the orientation it holds.
+        to close and, for a learned gripper, the plan's closing step is still ahead) encodes
+        the live frame to a new latent start, as the first plan encodes the first frame, and
+        the tracker starts over on the new plan from this step, keeping the orientation it
+        holds. A hand that has reached its plan's closing step and waits for the closing point
+        keeps that plan, so the stall rule's count runs on.
         """
         if not isinstance(obs, Mapping):
             raise TypeError(f"obs must be a dict of arrays, got {type(obs).__name__}")
+        tracker = self.tracker
         replan = (
             self._planned
             and self.replan_every is not None
             and self._calls % self.replan_every == 0
-            and self.tracker.phase == "track"
+            and tracker.phase == "track"
+            and (tracker.closing_index is None or tracker.step_count < tracker.closing_index)
         )
         if not self._planned or replan:
             if "agentview_image" not in obs:

@@ -291,6 +291,12 @@ class WaypointTracker:
         return self._phase
 
     @property
+    def closing_index(self) -> int | None:
+        """The plan's closing step, its first waypoint with a positive gripper channel
+        (``"learned"`` and ``"timed"`` plans), or ``None``."""
+        return self._close_index
+
+    @property
     def orientation(self) -> np.ndarray | None:
         """The xyzw quaternion held, or ``None`` before the first call after :meth:`reset`."""
         return None if self._orientation is None else self._orientation.copy()
