@@ -36,7 +36,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from stablenode_policy.checks import check_int
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.eval.scene import DISTRIBUTIONS, scene_of
 from stablenode_policy.eval.trials import (
@@ -46,8 +46,9 @@ from stablenode_policy.eval.trials import (
     failed_record,
     pool_worker,
 )
+from stablenode_policy.lift.policy import REPLAN_DISTANCE
 from stablenode_policy.lift.tracker import TrackerConfig
-from stablenode_policy.options import OPTIONS, add_options, integer
+from stablenode_policy.options import OPTIONS, add_options, integer, number
 
 __all__ = [
     "POLICIES",
@@ -110,6 +111,7 @@ def evaluate(
     stall_steps: int = STALL_STEPS,
     push: dict[str, Any] | None = None,
     replan: int | None = None,
+    replan_distance: float = REPLAN_DISTANCE,
     compile: bool = False,
     video: int = 0,
     progress: bool = True,
@@ -139,6 +141,8 @@ def evaluate(
             until its gripper closes (``StableNODEPolicy(replan_every=...)``; the scene
             renders a frame every ``replan`` steps); ``None``: it plans once. Other policies
             ignore it.
+        replan_distance: Metres a new plan's goal must move to replace the current plan
+            (``StableNODEPolicy(replan_distance=...)``); recorded with ``replan``.
         compile: Plan through a compiled Euler step (each worker compiles once, seconds).
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
@@ -190,6 +194,7 @@ def evaluate(
     replan = replan if learned else None
     if replan is not None:
         lift_config.update(later_frames="live", frame_every=replan)
+        check_number("--replan-distance", replan_distance, 0, finite=True)
     if learned and stall_steps and (gripper or _gripper_of(checkpoint)) != "learned":
         stall_steps = 0  # a rule of the learned gripper alone
     spec = {  # what decides a trial's outcome; the baselines' do not name the checkpoint
@@ -197,7 +202,7 @@ def evaluate(
         "checkpoint": str(checkpoint) if learned else None,
         "gripper": gripper if learned else None,
         **({"stall_steps": stall_steps} if learned and stall_steps else {}),
-        **({"replan": replan} if replan is not None else {}),
+        **({"replan": replan, "replan_distance": replan_distance} if replan is not None else {}),
         "lift_config": {
             **lift_config,
             "x_range": list(scene.x_range),
@@ -223,7 +228,13 @@ def evaluate(
     else:
         settings_path.write_text(json.dumps(spec, indent=1) + "\n")
     if policy == "checkpoint":  # fail here, not in every worker
-        LearnedPolicy(spec["checkpoint"], gripper, stall_steps=stall_steps, replan_every=replan)
+        LearnedPolicy(
+            spec["checkpoint"],
+            gripper,
+            stall_steps=stall_steps,
+            replan_every=replan,
+            replan_distance=replan_distance if replan is not None else None,
+        )
 
     log_path = folder / "trials.jsonl"
     done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
@@ -393,6 +404,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "closes (train it with --replan-every N); default: it plans once, from the first frame",
     )
     p.add_argument(
+        "--replan-distance",
+        type=number(0),
+        default=REPLAN_DISTANCE,
+        metavar="M",
+        help="with --replan: a new plan replaces the current one only if its closing point "
+        "lies more than M metres from the current one's",
+    )
+    p.add_argument(
         "--stall-steps",
         type=integer(0),
         default=STALL_STEPS,
@@ -469,6 +488,7 @@ def run(args: argparse.Namespace) -> int:
             stall_steps=args.stall_steps,
             push=push,
             replan=args.replan,
+            replan_distance=args.replan_distance,
             compile=args.compile,
             video=args.video,
             progress=not args.no_progress,

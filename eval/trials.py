@@ -73,6 +73,7 @@ class LearnedPolicy:
         compile: bool = False,
         stall_steps: int | None = None,
         replan_every: int | None = None,
+        replan_distance: float | None = None,
     ) -> None:
         from stablenode_policy.lift.policy import StableNODEPolicy
         from stablenode_policy.lift.tracker import TrackerConfig
@@ -84,6 +85,7 @@ class LearnedPolicy:
             compile=compile,
             tracker_config=tracker,
             replan_every=replan_every,
+            **({} if replan_distance is None else {"replan_distance": replan_distance}),
         )
 
     @property
@@ -92,8 +94,13 @@ class LearnedPolicy:
 
     @property
     def replans(self) -> int:
-        """Plans made after the first in this episode."""
+        """Plans taken after the first in this episode."""
         return self.policy.replans
+
+    @property
+    def plans(self) -> int:
+        """Plans made in this episode, taken or not."""
+        return self.policy.plans
 
     @property
     def last_plan(self) -> np.ndarray | None:
@@ -115,6 +122,7 @@ def _make_policy(spec: dict[str, Any]) -> Any:
             spec.get("compile", False),
             spec.get("stall_steps", 0),
             spec.get("replan"),
+            spec.get("replan_distance"),
         )
     return ScriptedPolicy(spec["policy"] == "blind", spec["centre"])
 
@@ -175,7 +183,7 @@ def run_trial(
             break
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
     if getattr(policy, "replan_every", None):
-        record["replans"] = policy.replans
+        record.update(plans=policy.plans, replans=policy.replans)
     if keep_path:
         record["executed"] = np.round(np.array(path), 5).tolist()
         plan = policy.last_plan

@@ -105,9 +105,10 @@ def test_the_policy_replans_from_live_frames_until_it_closes(tmp_path):
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (8, 84, 84, 3), dtype=np.uint8)
     once = StableNODEPolicy.load(tmp_path / "model.pt")
-    every = StableNODEPolicy.load(tmp_path / "model.pt", replan_every=3)
+    every = StableNODEPolicy.load(tmp_path / "model.pt", replan_every=3, replan_distance=0.0)
+    keeps = StableNODEPolicy.load(tmp_path / "model.pt", replan_every=3, replan_distance=10.0)
     quat = np.array([0.0, 1.0, 0.0, 0.0])
-    for policy in (once, every):
+    for policy in (once, every, keeps):
         policy.reset()
         for i in range(8):
             turned = quat if i == 0 else np.array([1.0, 0.0, 0.0, 0.0])
@@ -118,6 +119,9 @@ def test_the_policy_replans_from_live_frames_until_it_closes(tmp_path):
     assert every.replans == 2  # at calls 3 and 6, from those frames
     np.testing.assert_allclose(every.last_plan, every.plan(frames[6], full=True)[0])
     assert every.tracker.step_count == 2  # the tracker started over at call 6
+    # plans whose goals stay within replan_distance of the current one are not taken
+    assert keeps.plans == 3 and keeps.replans == 0 and keeps.tracker.step_count == 8
+    np.testing.assert_allclose(keeps.last_plan, once.last_plan)
     np.testing.assert_allclose(every.tracker.orientation, quat)  # held through the re-plans
     every.reset()
     assert every.replans == 0
@@ -177,10 +181,11 @@ def test_evaluate_replans_from_live_frames(tmp_path):
     assert cli_main(argv) == 0
     settings = json.loads((tmp_path / "checkpoint" / "run.json").read_text())
     assert settings["replan"] == 5
+    assert settings["replan_distance"] == 0.01
     assert settings["lift_config"]["later_frames"] == "live"
     assert settings["lift_config"]["frame_every"] == 5
     record = json.loads((tmp_path / "checkpoint" / "trials.jsonl").read_text().splitlines()[0])
-    assert record["replans"] >= 1
+    assert record["plans"] >= 1 + record["replans"]
     assert cli_main([*argv[:-5], "--replan", "0", "--out", str(tmp_path / "b")]) == 2
 
 
@@ -249,12 +254,19 @@ def test_mess_masks_hold_equal_numbers_of_demos_without_each_kind(tmp_path):
 def test_a_hand_waiting_at_its_closing_step_keeps_its_plan(tmp_path, close_at, replans):
     tiny_checkpoint(tmp_path / "model.pt", gripper="learned")
     policy = StableNODEPolicy.load(tmp_path / "model.pt", replan_every=3)
-    plan = np.zeros((80, 7))
-    plan[:, :3] = [0.2, 0.0, 0.9]  # far from the hand: it never gets within grasp distance
-    plan[:, 6] = np.where(np.arange(80) >= close_at, 1.0, -1.0)
-    policy.plan = lambda images, full=False: plan[None]
+    plans = []
+
+    def plan(images, full=False):  # each plan's goal 5 cm beyond the last one's
+        p = np.zeros((80, 7))
+        p[:, :3] = [0.2 + 0.05 * len(plans), 0.0, 0.9]  # far: the hand never gets within 2 cm
+        p[:, 6] = np.where(np.arange(80) >= close_at, 1.0, -1.0)
+        plans.append(p)
+        return p[None]
+
+    policy.plan = plan
     policy.reset()
     obs = obs_for(np.zeros((84, 84, 3), np.uint8))
     for _ in range(8):
         policy(obs)
     assert policy.tracker.phase == "track" and policy.replans == replans
+    assert policy.plans == 1 + replans

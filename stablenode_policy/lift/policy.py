@@ -34,16 +34,19 @@ import numpy as np
 import torch
 
 from ..checkpoint import load_checkpoint
-from ..checks import check_int
+from ..checks import check_int, check_number
 from ..encoders import images_to_tensor
 from ..model import StableNODE
 from .model import LiftModelConfig, OutputNormalization, build_lift_model
 from .tracker import WaypointTracker
 
-__all__ = ["PLAN_HORIZON", "StableNODEPolicy"]
+__all__ = ["PLAN_HORIZON", "REPLAN_DISTANCE", "StableNODEPolicy"]
 
 #: Default plan length in units of the demos' mean duration.
 PLAN_HORIZON = 2.0
+#: Metres a re-plan's goal must move for it to replace the plan being followed (half the
+#: smallest push ``evaluate --push`` makes in the README's runs; grasps tolerate ~15 mm).
+REPLAN_DISTANCE = 0.01
 
 
 class StableNODEPolicy:
@@ -67,6 +70,11 @@ class StableNODEPolicy:
             the gripper is open and the plan's closing step is ahead; the env must render
             live frames at that rate (``LiftConfig(later_frames="live", frame_every=N)``),
             and the model should be trained for it (``stablenode train --replan-every N``).
+        replan_distance: A new plan replaces the one being followed only if its goal (its
+            closing point, or its last waypoint for a privileged model) lies more than this
+            many metres from the current plan's: a moved cube is followed, while an unmoved
+            scene keeps the plan and its clock (each plan starts from rest, as the demos do,
+            so replacing it every few steps would keep the hand slow).
     """
 
     def __init__(
@@ -79,11 +87,13 @@ class StableNODEPolicy:
         gripper: str | None = None,
         compile: bool = False,
         replan_every: int | None = None,
+        replan_distance: float = REPLAN_DISTANCE,
     ) -> None:
         self.model = model.eval()
         if replan_every is not None:
             replan_every = check_int("replan_every", replan_every, 1)
         self.replan_every = replan_every
+        self.replan_distance = check_number("replan_distance", replan_distance, 0, finite=True)
         if compile:
             self.model.compile_planning()
         self.config, self.norm = config, norm
@@ -97,6 +107,7 @@ class StableNODEPolicy:
         self._planned = False
         self._calls = 0
         self.replans = 0
+        self.plans = 0
         self.last_plan: np.ndarray | None = None
 
     @classmethod
@@ -108,6 +119,7 @@ class StableNODEPolicy:
         gripper: str | None = None,
         compile: bool = False,
         replan_every: int | None = None,
+        replan_distance: float = REPLAN_DISTANCE,
     ) -> StableNODEPolicy:
         """Restores a policy from a ``stablenode train`` checkpoint.
 
@@ -126,7 +138,15 @@ class StableNODEPolicy:
             model = build_lift_model(config, norm)
             model.load_state_dict(ckpt["state_dict"])
             policy = cls(
-                model, config, norm, plan_steps, tracker_config, gripper, compile, replan_every
+                model,
+                config,
+                norm,
+                plan_steps,
+                tracker_config,
+                gripper,
+                compile,
+                replan_every,
+                replan_distance,
             )
             what = "its plan of a grey frame is not finite"
             policy.plan(np.full((policy.image_size, policy.image_size, 3), 128, np.uint8))
@@ -188,6 +208,7 @@ class StableNODEPolicy:
         self._planned = False
         self._calls = 0
         self.replans = 0
+        self.plans = 0
         self.last_plan = None
 
     def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -201,10 +222,12 @@ class StableNODEPolicy:
 
         A re-plan (call ``N``, ``2N``, ... after :meth:`reset`, while the tracker has not begun
         to close and, for a learned gripper, the plan's closing step is still ahead) encodes
-        the live frame to a new latent start, as the first plan encodes the first frame, and
-        the tracker starts over on the new plan from this step, keeping the orientation it
-        holds. A hand that has reached its plan's closing step and waits for the closing point
-        keeps that plan, so the stall rule's count runs on.
+        the live frame to a new latent start, as the first plan encodes the first frame. If
+        the new plan's goal is more than ``replan_distance`` from the current one's, the
+        tracker starts over on it from this step, keeping the orientation it holds
+        (``replans`` counts these; ``plans`` counts every plan made). A hand that has
+        reached its plan's closing step and waits for the closing point keeps that plan, so
+        the stall rule's count runs on.
         """
         if not isinstance(obs, Mapping):
             raise TypeError(f"obs must be a dict of arrays, got {type(obs).__name__}")
@@ -222,11 +245,23 @@ class StableNODEPolicy:
                     f"obs must contain 'agentview_image' to plan, got keys {sorted(obs)}"
                 )
             plan = self.plan(obs["agentview_image"], full=True)[0]
-            gripper = None
-            if self.tracker.mode == "learned":
-                gripper = np.where(plan[:, 6] > 0, 1.0, -1.0)
-            self.tracker.reset(plan[:, :3], gripper, self.tracker.orientation if replan else None)
-            self.last_plan, self._planned = plan, True
-            self.replans += replan
+            self.plans += 1
+            moved = not replan or (
+                np.linalg.norm(self._goal(plan) - self._goal(self.last_plan)) > self.replan_distance
+            )
+            if moved:
+                gripper = None
+                if tracker.mode == "learned":
+                    gripper = np.where(plan[:, 6] > 0, 1.0, -1.0)
+                tracker.reset(plan[:, :3], gripper, tracker.orientation if replan else None)
+                self.last_plan, self._planned = plan, True
+                self.replans += replan
         self._calls += 1
-        return self.tracker(obs)
+        return tracker(obs)
+
+    def _goal(self, plan: np.ndarray) -> np.ndarray:
+        """A full plan's closing point (its first waypoint with a positive gripper channel)
+        for a learned gripper, else (or if it never closes) its last waypoint."""
+        if self.tracker.mode == "learned" and (plan[:, 6] > 0).any():
+            return plan[int(np.argmax(plan[:, 6] > 0)), :3]
+        return plan[-1, :3]
