@@ -2,10 +2,11 @@
 
 Holds :func:`wilson_interval` (the 95% interval of a success rate) and :func:`summarize`, which
 writes ``OUT/summary.json``, ``OUT/summary.md``, ``OUT/success_map.png`` (outcomes over the
-cube rectangle) and ``OUT/paths.png`` (planned against executed end-effector paths). Reads the
-records with :func:`~stablenode_policy.eval.evaluate.load_records` and takes
-:data:`~stablenode_policy.eval.trials.PATH_TRIALS` from the worker side; matplotlib is imported
-only when the figures are drawn.
+cube rectangle, or over where pushed cubes ended up) and ``OUT/paths.png`` (planned against
+executed end-effector paths). Reads the records with
+:func:`~stablenode_policy.eval.evaluate.load_records` and takes
+:data:`~stablenode_policy.eval.trials.PATH_TRIALS` from the worker side; matplotlib is
+imported only when the figures are drawn.
 """
 
 from __future__ import annotations
@@ -72,6 +73,15 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
     return rows
 
 
+def _cube_xy(record: dict[str, Any]) -> list[float]:
+    """Where a trial's cube sat on the table for its grasp: its start, moved by its push."""
+    if "cube" not in record:
+        return [np.nan, np.nan]
+    x, y = record["cube"][:2]
+    dx, dy = record.get("push", (0.0, 0.0))
+    return [x + dx, y + dy]
+
+
 def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
     import matplotlib
 
@@ -81,14 +91,16 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
     fig, axes = plt.subplots(1, len(policies), figsize=(4 * len(policies), 3.6), squeeze=False)
     for ax, policy in zip(axes[0], policies, strict=True):
         records = [r for r in load_records(out / policy / "trials.jsonl") if r["trial"] < trials]
-        cubes = np.array([r["cube"][:2] if "cube" in r else [np.nan] * 2 for r in records])
+        cubes = np.array([_cube_xy(r) for r in records])
+        pushed = any("push" in r for r in records)
         ok = np.array([bool(r["success"]) for r in records])
         if len(records):
             ax.scatter(*cubes[ok].T * 100, s=6, c="tab:green", label="lifted")
             ax.scatter(*cubes[~ok].T * 100, s=10, c="tab:red", marker="x", label="failed")
         ax.set_title(f"{policy}: {ok.mean() if len(ok) else float('nan'):.1%} of {len(ok)}")
-        ax.set_xlabel("cube x (cm)")
-        ax.set_ylabel("cube y (cm)")
+        where = "pushed cube" if pushed else "cube"
+        ax.set_xlabel(f"{where} x (cm)")
+        ax.set_ylabel(f"{where} y (cm)")
         ax.set_aspect("equal")
         ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
@@ -110,7 +122,9 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
         for ax, (a, b) in zip(axes, ((0, 2), (0, 1)), strict=True):
             ax.plot(planned[:, a], planned[:, b], "--", color=color, lw=1)
             ax.plot(executed[:, a], executed[:, b], "-", color=color, lw=1.2)
-            ax.plot(*np.array(r["cube"])[[a, b]], "s", color=color, ms=5)
+            cube = np.array(r["cube"], dtype=float)
+            cube[:2] = _cube_xy(r)
+            ax.plot(*cube[[a, b]], "s", color=color, ms=5)
         axes[0].plot([], [], "-", color=color, label=f"{policy} trial {r['trial']}")
     axes[0].set(xlabel="x (m)", ylabel="z (m)", title="side view: planned -- / executed -")
     axes[1].set(xlabel="x (m)", ylabel="y (m)", title="top view")

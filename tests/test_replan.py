@@ -270,3 +270,12 @@ def test_a_hand_waiting_at_its_closing_step_keeps_its_plan(tmp_path, close_at, r
         policy(obs)
     assert policy.tracker.phase == "track" and policy.replans == replans
     assert policy.plans == 1 + replans
+
+
+def test_the_success_map_puts_a_pushed_cube_where_it_was_grasped():
+    from stablenode_policy.eval.lift_report import _cube_xy
+
+    assert _cube_xy({"cube": [0.01, 0.02, 0.83], "push": [0.03, -0.01]}) == pytest.approx(
+        [0.04, 0.01]
+    )
+    assert _cube_xy({"cube": [0.01, 0.02, 0.83]}) == pytest.approx([0.01, 0.02])
