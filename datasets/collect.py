@@ -38,6 +38,7 @@ from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.envs.lift import (
     LiftConfig,
     close_sim_env,
+    draw_push_vector,
     push_cube,
     render_frame,
     seed_episode_rng,
@@ -98,8 +99,7 @@ def draw_push(seed: int, push: Sequence[float]) -> tuple[int, float, float]:
     first, last, low, high = push
     rng = np.random.default_rng([seed, 2])
     step = int(rng.integers(int(first), int(last) + 1))
-    angle, distance = rng.uniform(0, 2 * np.pi), rng.uniform(low, high)
-    return step, float(distance * np.cos(angle)), float(distance * np.sin(angle))
+    return (step, *draw_push_vector(rng, low, high))
 
 
 def _run_attempt(

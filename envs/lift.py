@@ -52,6 +52,7 @@ __all__ = [
     "camera_projection",
     "seed_episode_rng",
     "push_cube",
+    "draw_push_vector",
     "LATER_FRAMES",
     "STATE_KEYS",
     "TABLE_HEIGHT",
@@ -469,3 +470,10 @@ def push_cube(sim_env: Any, dx: float, dy: float) -> np.ndarray:
     sim.data.set_joint_qvel(joint, np.zeros(6))
     sim.forward()
     return qpos[:3].copy()
+
+
+def draw_push_vector(rng: np.random.Generator, low: float, high: float) -> tuple[float, float]:
+    """A push ``(dx, dy)`` in metres: direction uniform in angle, then length uniform in
+    ``[low, high]``, drawn from ``rng`` in that order."""
+    angle, distance = rng.uniform(0, 2 * math.pi), rng.uniform(low, high)
+    return distance * math.cos(angle), distance * math.sin(angle)

@@ -58,13 +58,11 @@ def measure(
         live = {} if rate is None else {"later_frames": "live", "frame_every": rate}
         policy = LearnedPolicy(checkpoint, None, replan_every=rate)
         policy.policy.plan = _Timed(policy.policy.plan)
-        variants.append(
-            {"rate": rate, "env": LiftEnv(**scene, **live), "policy": policy, "render_s": 0.0}
-        )
+        env = LiftEnv(**scene, **live)
+        variants.append({"rate": rate, "env": env, "policy": policy, "render_s": 0.0})
+        variants[-1].update(steps=0, seconds=0.0, successes=0, replans=0)
     spec = None if push is None else {"step": push[0], "distance": list(push[1:])}
     render = lift.render_frame
-    for v in variants:
-        v.update(steps=0, seconds=0.0, successes=0, replans=0)
     try:
         for i in range(trials):
             for v in variants:

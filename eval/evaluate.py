@@ -233,7 +233,7 @@ def evaluate(
             gripper,
             stall_steps=stall_steps,
             replan_every=replan,
-            replan_distance=replan_distance if replan is not None else None,
+            replan_distance=replan_distance,
         )
 
     log_path = folder / "trials.jsonl"

@@ -52,14 +52,17 @@ def demo_mess(path: str | Path) -> dict[str, tuple[str, ...]]:
     return out
 
 
-def write_masks(path: str | Path, n: int, seed: int = 0) -> dict[str, list[str]]:
+def write_masks(
+    path: str | Path, n: int, seed: int = 0, mess: dict[str, tuple[str, ...]] | None = None
+) -> dict[str, list[str]]:
     """Writes ``mask/mess_any`` and one ``mask/mess_without_<kind>`` per kind (spaces as
-    underscores) into ``path``: ``n`` demos each, drawn with ``seed``. Returns the masks."""
+    underscores) into ``path``: ``n`` demos each, drawn with ``seed`` (``mess``: the demos'
+    kinds, :func:`demo_mess`, read from ``path`` if not given). Returns the masks."""
     import h5py
 
     from stablenode_policy.datasets.scripted import MESS
 
-    mess = demo_mess(path)
+    mess = demo_mess(path) if mess is None else mess
     names = sorted(mess, key=lambda s: int(s.rpartition("_")[2]))
     rng = np.random.default_rng(seed)
     pools = {"mess_any": names}
@@ -80,7 +83,13 @@ def write_masks(path: str | Path, n: int, seed: int = 0) -> dict[str, list[str]]
 
 
 def _measure(
-    dataset: Path, key: str, chosen: list[str], n: int, out: Path, runs: Path, trials: int
+    dataset: Path,
+    key: str,
+    chosen: list[str],
+    mess: dict[str, tuple[str, ...]],
+    out: Path,
+    runs: Path,
+    trials: int,
 ) -> dict[str, Any]:
     import dataclasses
 
@@ -97,7 +106,7 @@ def _measure(
     checkpoint = train_lift(
         dataset,
         runs / key,
-        n,
+        len(chosen),
         RECIPE["model"],
         config,
         resume=True,
@@ -111,7 +120,6 @@ def _measure(
     records = plan_errors(checkpoint, trials, progress=False)
     lateral = np.array([r["lateral_mm"] for r in records])
     steps = np.array([r["closing_step"] for r in records])
-    mess = demo_mess(dataset)
     row = {
         "mask": key,
         "demos": chosen,
@@ -165,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     OPTIONS["out"].add(p, default=Path("eval/results/mess"), help="folder for the records")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    masks = write_masks(args.dataset, args.demos, args.seed)
+    mess = demo_mess(args.dataset)
+    masks = write_masks(args.dataset, args.demos, args.seed, mess)
     keys = list(masks) if args.only is None else [k.strip() for k in args.only.split(",")]
     unknown = sorted(set(keys) - set(masks))
     if unknown:
@@ -173,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for key in keys:
         t0 = time.perf_counter()
-        rows.append(_measure(args.dataset, key, masks[key], args.demos, args.out, args.runs,
+        rows.append(_measure(args.dataset, key, masks[key], mess, args.out, args.runs,
                              args.trials))  # fmt: skip
         print(f"{key}: median {rows[-1]['median_mm']} mm ({time.perf_counter() - t0:.0f} s)")
     done = [json.loads((args.out / f"{k}.json").read_text()) for k in masks

@@ -23,28 +23,12 @@ from typing import Any
 
 import numpy as np
 
+from stablenode_policy.lift.policy import closing_points
+
 __all__ = ["closing_points", "main", "plan_errors"]
 
 #: Lateral error bands (mm) reported with their success rates.
 BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, np.inf)
-
-
-def closing_points(plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each plan's closing point and its index: the first waypoint whose gripper channel
-    (``plans[..., 6]``) is positive, else the last waypoint.
-
-    Args:
-        plans: ``(B, T, 7)`` full plans (``StableNODEPolicy.plan(..., full=True)``).
-
-    Returns:
-        ``(B, 3)`` positions and ``(B,)`` indices.
-    """
-    plans = np.asarray(plans)
-    if plans.ndim != 3 or plans.shape[-1] < 7:
-        raise ValueError(f"plans must be (B, T, >=7) with a gripper channel, got {plans.shape}")
-    closes = plans[..., 6] > 0
-    index = np.where(closes.any(axis=1), closes.argmax(axis=1), plans.shape[1] - 1)
-    return plans[np.arange(len(plans)), index, :3], index
 
 
 def plan_errors(

@@ -196,9 +196,10 @@ def run_trial(
 
 
 def _push(env: Any, push: dict[str, Any], seed: int) -> list[float]:
+    from stablenode_policy.envs.lift import draw_push_vector
+
     rng = np.random.default_rng([seed, 1])  # its own stream: the episode's draws are unchanged
-    angle, distance = rng.uniform(0, 2 * math.pi), rng.uniform(*push["distance"])
-    dx, dy = distance * math.cos(angle), distance * math.sin(angle)
+    dx, dy = draw_push_vector(rng, *push["distance"])
     env.push_cube(dx, dy)
     return [round(dx, 6), round(dy, 6)]
 

@@ -40,13 +40,31 @@ from ..model import StableNODE
 from .model import LiftModelConfig, OutputNormalization, build_lift_model
 from .tracker import WaypointTracker
 
-__all__ = ["PLAN_HORIZON", "REPLAN_DISTANCE", "StableNODEPolicy"]
+__all__ = ["PLAN_HORIZON", "REPLAN_DISTANCE", "StableNODEPolicy", "closing_points"]
 
 #: Default plan length in units of the demos' mean duration.
 PLAN_HORIZON = 2.0
 #: Metres a re-plan's goal must move for it to replace the plan being followed (half the
 #: smallest push ``evaluate --push`` makes in the README's runs; grasps tolerate ~15 mm).
 REPLAN_DISTANCE = 0.01
+
+
+def closing_points(plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each plan's closing point and its index: the first waypoint whose gripper channel
+    (``plans[..., 6]``) is positive, else the last waypoint.
+
+    Args:
+        plans: ``(B, T, 7)`` full plans (``StableNODEPolicy.plan(..., full=True)``).
+
+    Returns:
+        ``(B, 3)`` positions and ``(B,)`` indices.
+    """
+    plans = np.asarray(plans)
+    if plans.ndim != 3 or plans.shape[-1] < 7:
+        raise ValueError(f"plans must be (B, T, >=7) with a gripper channel, got {plans.shape}")
+    closes = plans[..., 6] > 0
+    index = np.where(closes.any(axis=1), closes.argmax(axis=1), plans.shape[1] - 1)
+    return plans[np.arange(len(plans)), index, :3], index
 
 
 class StableNODEPolicy:
@@ -260,8 +278,8 @@ class StableNODEPolicy:
         return tracker(obs)
 
     def _goal(self, plan: np.ndarray) -> np.ndarray:
-        """A full plan's closing point (its first waypoint with a positive gripper channel)
-        for a learned gripper, else (or if it never closes) its last waypoint."""
-        if self.tracker.mode == "learned" and (plan[:, 6] > 0).any():
-            return plan[int(np.argmax(plan[:, 6] > 0)), :3]
+        """A full plan's closing point (:func:`closing_points`) for a learned gripper, else
+        its last waypoint."""
+        if self.tracker.mode == "learned":
+            return closing_points(plan[None])[0][0]
         return plan[-1, :3]
