@@ -37,6 +37,7 @@ __all__ = [
     "REACH",
     "REDNESS",
     "augment_demos",
+    "backproject",
     "cube_mask",
     "cube_centroid",
     "pixel_map",
@@ -146,12 +147,47 @@ def shift_cube(frame: np.ndarray, offset: Sequence[float]) -> np.ndarray:
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
+def backproject(
+    project: Callable[[np.ndarray], np.ndarray],
+    uv: Sequence[float],
+    z: float,
+    start: Sequence[float] = (0.0, 0.0),
+) -> np.ndarray:
+    """The point ``(x, y, z)`` at height ``z`` that ``project`` sees at pixel ``uv``.
+
+    On a plane a pinhole camera is a homography, smooth and one-to-one, so Newton's method
+    from ``start`` (``x, y``, metres) with a central-difference Jacobian converges in a few
+    steps.
+
+    Raises:
+        ValueError: it does not converge to within 1e-6 px (or the camera sees the plane
+            edge-on).
+    """
+    p, uv, h = np.array([*start, z], dtype=np.float64), np.asarray(uv, dtype=np.float64), 1e-4
+    for _ in range(20):
+        r = project(p[None])[0] - uv
+        if np.abs(r).max() < 1e-6:
+            return p
+        jac = np.column_stack(
+            [
+                (project((p + e)[None])[0] - project((p - e)[None])[0]) / (2 * h)
+                for e in h * np.eye(3)[:2]
+            ]
+        )
+        try:
+            p[:2] -= np.linalg.solve(jac, r)
+        except np.linalg.LinAlgError:
+            break
+    raise ValueError(f"no point at height {z} projects to pixel {tuple(uv)}")
+
+
 def augment_demos(
     demos: Demos,
     n: int,
     rect: Mapping[str, Sequence[float]],
     seed: int = 0,
     project: Callable[[np.ndarray], np.ndarray] | None = None,
+    shared_offset: bool = False,
 ) -> Demos:
     """``demos`` followed by ``n`` synthetic ones (module docstring), cubes uniform in ``rect``.
 
@@ -167,17 +203,29 @@ def augment_demos(
             one at the same height: no map is fitted, so the demos' grasp offsets (a few mm
             each) do not skew it. From six demos the fitted map drew a cube meant for
             x = +3 cm where one at +2.0 cm appears.
+        shared_offset: With ``project``: each demo's grasp point lies a few mm from where
+            the camera sees its cube (``o_i = g_i - q_i``, ``q_i`` the point at the grasp's
+            height seen at the cube's centroid, :func:`backproject`), and the plain camera
+            map keeps that demo's own ``o_i``, so one cube image means a different grasp
+            point in each demo's copies. With ``shared_offset`` every copy uses the mean
+            offset ``o``: the cube is drawn where the camera sees ``p' - o``, one image, one
+            grasp point, the map's slope the camera's.
 
     Returns:
         A :class:`Demos` of ``len(demos) + n``; synthetic names are ``"{name}+{k}"``.
     """
     check_int("n", n, 0)
+    if shared_offset and project is None:
+        raise ValueError("shared_offset needs the calibrated camera (project)")
     if n == 0:
         return demos
     steps = _grasp_steps(demos)
     grasp, centroids = _grasp_points(demos, steps), _centroids(demos)
     if project is None:
         A = _fit_pixel_map(grasp[:, :2], centroids)
+    elif shared_offset:
+        seen = [backproject(project, c, g[2], g[:2]) for c, g in zip(centroids, grasp, strict=True)]
+        offset_xy = np.mean(grasp[:, :2] - np.array(seen)[:, :2], axis=0)
     rng = np.random.default_rng(seed)
     (x0, x1), (y0, y1) = rect["x_range"], rect["y_range"]
     names, frames = list(demos.names), [demos.first_frames]
@@ -187,6 +235,8 @@ def augment_demos(
         target = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
         if project is None:
             offset = np.append(target, 1.0) @ A - centroids[i]
+        elif shared_offset:  # where the camera sees the cube of a grasp at target
+            offset = project(np.array([[*(target - offset_xy), grasp[i, 2]]]))[0] - centroids[i]
         else:  # the grasp point moved in the table plane, at its own height
             uv = project(np.array([[*target, grasp[i, 2]], grasp[i]]))
             offset = uv[0] - uv[1]

@@ -181,13 +181,14 @@ def train_lift(
         if augment_rect is not None:
             where = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
         project = None
-        if augment_map == "camera":
+        if augment_map in ("camera", "camera-mean"):
             from stablenode_policy.envs.env_args import lift_config_from_env_args
             from stablenode_policy.envs.lift import LiftConfig, camera_projection
 
             fields, _ = lift_config_from_env_args(demos.env_args) if demos.env_args else ({}, [])
             project = camera_projection(LiftConfig(**fields))
-        demos = augment_demos(demos, augment, where, train_config.seed, project=project)
+        shared = augment_map == "camera-mean"
+        demos = augment_demos(demos, augment, where, train_config.seed, project, shared)
     config = LiftModelConfig(**{**rect, **(model_overrides or {})})
     norm = fit_normalization(config, demos.eef_pos, demos.gripper)
     frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
@@ -338,7 +339,7 @@ def train_lift(
 
 
 #: ``--augment-map`` choices.
-AUGMENT_MAPS = ("fitted", "camera")
+AUGMENT_MAPS = ("fitted", "camera", "camera-mean")
 # The flags that set TrainConfig and LiftModelConfig fields (the rest are train_lift's own).
 _TRAIN_FIELDS = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
 _TRAIN_DEFAULTS = dataclasses.asdict(TrainConfig())
@@ -458,8 +459,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=AUGMENT_MAPS,
         default="fitted",
         help="where a synthetic demo's cube is drawn: fitted, an affine map from the demos' "
-        "grasp points to their cubes' pixels; camera, the scene's calibrated camera (better "
-        "from a few demos)",
+        "grasp points to their cubes' pixels; camera, the scene's calibrated camera, each "
+        "demo's copies keeping its own grasp offset from the cube; camera-mean, the camera with "
+        "the demos' mean grasp offset, so one cube image means one grasp point",
     )
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     add_options(p, "force")

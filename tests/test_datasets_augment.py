@@ -8,6 +8,7 @@ import pytest
 from stablenode_policy.datasets import Demos, DemoStyle, plan_lift
 from stablenode_policy.datasets.augment import (
     augment_demos,
+    backproject,
     cube_centroid,
     cube_mask,
     pixel_map,
@@ -113,6 +114,58 @@ def test_with_a_calibrated_camera_the_cube_moves_by_the_projection_of_the_path_s
         shift = out.eef_pos[k][end, :2] - demos.eef_pos[source][end, :2]
         moved = cube_centroid(out.first_frames[k]) - cube_centroid(demos.first_frames[source])
         np.testing.assert_allclose(moved, shift @ true_map, atol=0.15)  # bilinear sub-pixel
+
+
+def test_backprojection_inverts_a_perspective_camera_on_a_plane():
+    def project(points):  # a pinhole 1.2 m away, looking down at 40 degrees
+        p = np.asarray(points, dtype=np.float64)
+        c, s = np.cos(0.7), np.sin(0.7)
+        depth = 1.2 + c * (0.8 - p[..., 2]) + s * p[..., 0]
+        row = 42 + 90 * (c * p[..., 0] - s * (0.8 - p[..., 2])) / depth
+        return np.stack([42 + 90 * p[..., 1] / depth, row], axis=-1)
+
+    for point in ([0.02, -0.01, 0.83], [-0.03, 0.02, 0.86], [0.0, 0.0, 0.8]):
+        uv = project(np.array(point))
+        np.testing.assert_allclose(backproject(project, uv, point[2]), point, atol=1e-8)
+    with pytest.raises(ValueError, match="no point"):  # a camera that sees the plane edge-on
+        backproject(lambda p: np.stack([p[..., 0], p[..., 0]], axis=-1), (1.0, 2.0), 0.8)
+
+
+def test_with_a_shared_offset_one_cube_image_means_one_grasp_point():
+    # Each demo grasps a few mm beside where its frame shows the cube, by a different offset.
+    true_map = np.array([[0.0, PX_PER_M], [PX_PER_M, 0.0]])
+
+    def project(points):
+        return 42 + np.asarray(points)[..., :2] @ true_map
+
+    demos = demos_at(CUBES)
+    offsets = np.array(
+        [[0.004, 0.0], [-0.003, 0.002], [0.0, -0.004], [0.002, 0.003], [-0.003, -0.001]]
+    )
+    frames = np.stack([scene(np.add(c, -o)) for c, o in zip(CUBES, offsets, strict=True)])
+    demos = Demos(demos.path, demos.names, frames, demos.eef_pos, demos.gripper)
+    grasp = np.array(
+        [p[approach_end(g, p[:, 2]), :2] for p, g in zip(demos.eef_pos, demos.gripper, strict=True)]
+    )
+    seen = np.array([backproject(project, cube_centroid(f), 0.82)[:2] for f in frames])
+    mean_offset = np.mean(grasp - seen, axis=0)
+
+    def drawn_minus_grasp(out):
+        """Per copy: where its frame shows the cube, minus where the camera sees its grasp."""
+        rows = []
+        for k in range(len(demos), len(out)):
+            target = out.eef_pos[k][approach_end(out.gripper[k], out.eef_pos[k][:, 2]), :2]
+            rows.append(cube_centroid(out.first_frames[k]) - project(target))
+        return np.array(rows)
+
+    shared = drawn_minus_grasp(augment_demos(demos, 30, RECT, 4, project, shared_offset=True))
+    np.testing.assert_allclose(
+        shared, np.broadcast_to(-mean_offset @ true_map, shared.shape), atol=0.2
+    )
+    own = drawn_minus_grasp(augment_demos(demos, 30, RECT, 4, project))
+    assert np.ptp(own, axis=0).max() > 1.5  # each copy keeps its demo's offset: up to 2.4 px apart
+    with pytest.raises(ValueError, match="calibrated camera"):
+        augment_demos(demos, 3, RECT, shared_offset=True)
 
 
 @pytest.mark.sim

@@ -418,6 +418,17 @@ def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_
     assert "augment_map" not in ckpt["dataset"]
     assert cli_main(train_argv(data, cam, 3, "--augment", "6", "--resume")) == 2
     assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment-map", "camera")) == 2
+    # the camera with one grasp offset for all copies: another map, so no resume across them
+    mean = tmp_path / "aug_camera_mean"
+    mean_argv = ("--augment", "6", "--augment-map", "camera-mean")
+    assert cli_main(train_argv(data, mean, 2, *mean_argv)) == 0
+    assert (
+        load_checkpoint(mean / "model.pt", kind="lift")["dataset"]["augment_map"] == "camera-mean"
+    )
+    assert (
+        cli_main(train_argv(data, mean, 3, "--augment", "6", "--augment-map", "camera", "--resume"))
+        == 2
+    )
 
 
 def test_train_rejects_bad_options(tmp_path, capsys):
