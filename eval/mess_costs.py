@@ -27,7 +27,8 @@ import numpy as np
 
 __all__ = ["demo_mess", "main", "write_masks"]
 
-#: The headline recipe (the Makefile's ``RECIPE``), which every model here trains with.
+#: The headline recipe, which every model here trains with: the Makefile's ``RECIPE`` (a test
+#: holds the two equal).
 RECIPE = {
     "model": {"gripper": "learned", "context_dims": 4},
     "train": {"steps": 3000, "lr_end": 3e-4},

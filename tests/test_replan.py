@@ -279,3 +279,27 @@ def test_the_success_map_puts_a_pushed_cube_where_it_was_grasped():
         [0.04, 0.01]
     )
     assert _cube_xy({"cube": [0.01, 0.02, 0.83]}) == pytest.approx([0.01, 0.02])
+
+
+def test_mess_costs_trains_the_makefiles_recipe():
+    import shlex
+
+    from stablenode_policy.cli import build_parser
+    from stablenode_policy.eval.mess_costs import RECIPE
+
+    text = (Path(__file__).resolve().parents[1] / "Makefile").read_text().replace("\\\n", " ")
+    line = next(ln for ln in text.splitlines() if ln.startswith("RECIPE :="))
+    tokens = shlex.split(line.partition(":=")[2])
+    flags = {t for t in tokens if t.startswith("--")}
+    assert flags == {
+        "--gripper",
+        "--context-dims",
+        "--steps",
+        "--lr-end",
+        "--augment",
+        "--augment-rect",
+    }
+    args = build_parser().parse_args(["train", *tokens])
+    assert {"gripper": args.gripper, "context_dims": args.context_dims} == RECIPE["model"]
+    assert {"steps": args.steps, "lr_end": args.lr_end} == RECIPE["train"]
+    assert (args.augment, tuple(args.augment_rect)) == (RECIPE["augment"], RECIPE["augment_rect"])
