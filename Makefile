@@ -24,21 +24,21 @@ $(STAMP): pyproject.toml constraints.txt Makefile
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
 	@touch $(STAMP)
 
-# The main job: 120 scripted demos -> train the image-only policy -> 1000-trial evaluation (the
-# trained policy beside the blind and expert baselines on the same trials). Each stage reuses
-# what is already done: the dataset if it exists, the checkpoint through --resume, the trials
-# already in the JSONL.
-DATA := datasets/lift_scripted.hdf5
+# The main job: 120 scripted demos -> train the image-only policy (the default recipe,
+# `stablenode train --show-recipe`) -> 1000-trial evaluation (the trained policy beside the
+# blind and expert baselines on the same trials). Everything it writes stays under runs/. Each
+# stage reuses what is already done: the dataset if it exists, the checkpoint through
+# --resume, the trials already in the JSONL. The demos carry the wrist camera too, so robomimic's
+# image agents (`stablenode baseline bc-rnn`) train on the same file.
+DATA := runs/datasets/lift_scripted.hdf5
 RUN := runs/lift120_image
-RESULTS := eval/results/lift120_image
-RECIPE := --gripper learned --context-dims 4 --augment 1200 --augment-rect 0.03 0.03 \
-	--steps 3000 --lr-end 3e-4
 
 run: $(STAMP)
-	@test -f $(DATA) || $(VENV)/bin/stablenode collect --demos 120 --seed 0 --workers 2 --out $(DATA)
-	$(VENV)/bin/stablenode train --dataset $(DATA) --demos 120 $(RECIPE) --out $(RUN) --resume
+	@test -f $(DATA) || $(VENV)/bin/stablenode collect --demos 120 --seed 0 --workers 2 \
+		--wrist-camera --out $(DATA)
+	$(VENV)/bin/stablenode train --dataset $(DATA) --out $(RUN) --resume
 	$(VENV)/bin/stablenode evaluate --checkpoint $(RUN)/model.pt --trials 1000 --workers 2 \
-		--seed 0 --out $(RESULTS)
+		--seed 0 --out $(RUN)/evaluation
 
 demo: $(STAMP)
 	$(VENV)/bin/stablenode demo --shape Angle --out runs/demo

@@ -50,6 +50,9 @@ from .scripted import OPERATORS, DemoStyle, ScriptedLiftExpert, sample_operator
 
 __all__ = ["CollectSummary", "add_arguments", "collect_demos", "draw_push", "run"]
 
+#: robosuite's wrist camera on the Panda's hand (robomimic's ``robot0_eye_in_hand_image``).
+WRIST_CAMERA = "robot0_eye_in_hand"
+
 #: Low-dimensional observation keys stored per step, as robomimic names them.
 LOW_DIM_KEYS = (
     "object",
@@ -148,13 +151,18 @@ def _run_attempt(
     return None
 
 
-def _replay_frames(sim_env: Any, states: np.ndarray, config: LiftConfig) -> np.ndarray:
-    """Upright frames of the given flattened MuJoCo states, uint8 ``(len(states), S, S, 3)``."""
-    frames = np.empty((len(states), config.image_size, config.image_size, 3), np.uint8)
+def _replay_frames(
+    sim_env: Any, states: np.ndarray, config: LiftConfig, cameras: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """Upright frames of the given flattened MuJoCo states from each camera:
+    ``{"<camera>_image": uint8 (len(states), S, S, 3)}``."""
+    size = config.image_size
+    frames = {f"{c}_image": np.empty((len(states), size, size, 3), np.uint8) for c in cameras}
     for i, state in enumerate(states):
         sim_env.sim.set_state_from_flattened(state)
         sim_env.sim.forward()
-        frames[i] = render_frame(sim_env, config.camera, config.image_size)
+        for camera in cameras:
+            frames[f"{camera}_image"][i] = render_frame(sim_env, camera, size)
     return frames
 
 
@@ -162,11 +170,16 @@ class _Attempts:
     """Runs scripted attempts in one simulator and returns what a demo needs, or ``None``."""
 
     def __init__(
-        self, config: LiftConfig, through_lift: bool, push: Sequence[float] | None = None
+        self,
+        config: LiftConfig,
+        through_lift: bool,
+        push: Sequence[float] | None = None,
+        cameras: Sequence[str] = ("agentview",),
     ) -> None:
         from stablenode_policy.envs.lift import make_lift_env
 
         self.config, self.through_lift, self.push = config, through_lift, push
+        self.cameras = tuple(cameras)
         self.sim_env = make_lift_env(config)
         self.expert = ScriptedLiftExpert()
 
@@ -186,7 +199,7 @@ class _Attempts:
         # Read per demo: a hard-resetting config rebuilds the model every episode.
         record["model_file"] = self.sim_env.sim.model.get_xml()
         states = np.vstack([record["states"], record["final_state"]])
-        record["frames"] = _replay_frames(self.sim_env, states, self.config)
+        record["frames"] = _replay_frames(self.sim_env, states, self.config, self.cameras)
         return record
 
     def close(self) -> None:
@@ -196,9 +209,14 @@ class _Attempts:
 _WORKER_ATTEMPTS: _Attempts | None = None
 
 
-def _worker_init(config: LiftConfig, through_lift: bool, push: Sequence[float] | None) -> None:
+def _worker_init(
+    config: LiftConfig,
+    through_lift: bool,
+    push: Sequence[float] | None,
+    cameras: Sequence[str],
+) -> None:
     global _WORKER_ATTEMPTS
-    _WORKER_ATTEMPTS = _Attempts(config, through_lift, push)
+    _WORKER_ATTEMPTS = _Attempts(config, through_lift, push, cameras)
 
 
 def _worker_attempt(attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
@@ -213,17 +231,20 @@ def _attempt_results(
     through_lift: bool,
     workers: int,
     push: Sequence[float] | None = None,
+    cameras: Sequence[str] = ("agentview",),
 ) -> Iterator[Iterator[dict[str, Any] | None]]:
     """Each attempt's result, in attempt order, from one simulator or ``workers`` processes."""
     if workers == 1:
-        runner = _Attempts(config, through_lift, push)
+        runner = _Attempts(config, through_lift, push, cameras)
         try:
             yield map(runner, attempts)
         finally:
             runner.close()
         return
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(config, through_lift, push))
+    pool = ctx.Pool(
+        workers, initializer=_worker_init, initargs=(config, through_lift, push, cameras)
+    )
     try:
         yield pool.imap(_worker_attempt, attempts)
     finally:
@@ -244,6 +265,7 @@ def collect_demos(
     workers: int = 1,
     operators: Sequence[str] = (),
     push: Sequence[float] | None = None,
+    wrist_camera: bool = False,
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos into ``out`` (robomimic schema).
 
@@ -273,6 +295,9 @@ def collect_demos(
             expert re-plans on the live cube. Each demo's ``attrs["stablenode_push"]`` holds
             ``[step, dx, dy]`` (JSON): the frames from that step on show the pushed cube, so a
             re-planning policy can train on them (``stablenode train --replan-data``).
+        wrist_camera: Also store robosuite's wrist camera (``robot0_eye_in_hand_image``, the
+            same size, upright) beside ``agentview_image``: robomimic's standard image
+            observations, so that its image agents train on the same demos.
 
     Returns:
         :class:`CollectSummary`.
@@ -309,7 +334,9 @@ def collect_demos(
             plan.append((episode_seed, DemoStyle.sample(rng)))
     attempts = 0
     bar = tqdm(total=n_demos, desc="collect", unit="demo", disable=not progress)
+    cameras = (config.camera, WRIST_CAMERA) if wrist_camera else (config.camera,)
     args = env_args(config, demonstrator="ScriptedLiftExpert", seed=seed, through_lift=through_lift)
+    args["env_kwargs"]["camera_names"] = list(cameras)
     if operators:
         args["stablenode"]["operators"] = list(operators)
     if push is not None:
@@ -317,7 +344,7 @@ def collect_demos(
     try:
         with (
             RobomimicWriter(out, args) as w,
-            _attempt_results(plan, config, through_lift, workers, push) as results,
+            _attempt_results(plan, config, through_lift, workers, push, cameras) as results,
         ):
             for record in results:
                 attempts += 1
@@ -335,7 +362,8 @@ def collect_demos(
                 steps = record["obs"]
                 obs = {k: np.stack([o[k] for o in steps[:-1]]) for k in steps[0]}
                 next_obs = {k: np.stack([o[k] for o in steps[1:]]) for k in steps[0]}
-                obs["agentview_image"], next_obs["agentview_image"] = frames[:-1], frames[1:]
+                for key, images in frames.items():
+                    obs[key], next_obs[key] = images[:-1], images[1:]
                 dones = np.zeros(T, dtype=np.int64)
                 dones[-1] = 1
                 w.add_demo(
@@ -367,7 +395,9 @@ def collect_demos(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``stablenode collect`` options."""
     parser.add_argument("--demos", type=int, default=120, help="successful demos to keep")
-    OPTIONS["out"].add(parser, default=Path("datasets/lift_scripted.hdf5"), help="output .hdf5")
+    OPTIONS["out"].add(
+        parser, default=Path("runs/datasets/lift_scripted.hdf5"), help="output .hdf5"
+    )
     OPTIONS["seed"].add(parser, help="seeds episodes, styles and split")
     OPTIONS["rect"].add(
         parser,
@@ -410,6 +440,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "a seeded direction; the expert re-plans on the live cube (demos for a re-planning "
         "policy, train --replan-data)",
     )
+    parser.add_argument(
+        "--wrist-camera",
+        action="store_true",
+        help="also store the wrist camera's frames (robot0_eye_in_hand_image), robomimic's "
+        "standard image observations, so its image agents (stablenode baseline bc-rnn) train "
+        "on the same demos",
+    )
     OPTIONS["workers"].add(parser, default=1, help="processes, one simulator each (same demos)")
     OPTIONS["force"].add(parser, help="replace an existing --out file")
     add_options(parser, "no_progress")
@@ -447,6 +484,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         operators=operators,
         push=args.push,
+        wrist_camera=args.wrist_camera,
     )
     print(
         f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "

@@ -41,9 +41,11 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from stablenode_policy.checks import check_int, check_number
+from stablenode_policy.checks import SetupError, check_int, check_number
 
 __all__ = [
+    "SimulatorBuildError",
+    "TESTED_SIMULATOR",
     "LiftConfig",
     "LiftEnv",
     "make_lift_env",
@@ -57,6 +59,28 @@ __all__ = [
     "STATE_KEYS",
     "TABLE_HEIGHT",
 ]
+
+#: The simulator versions the package is tested with (constraints.txt) and the mujoco range
+#: robosuite 1.5.2 was measured to work with (pyproject.toml says which failed and how).
+TESTED_SIMULATOR = {"robosuite": "1.5.2", "mujoco": "3.3.7", "mujoco range": ">=3.3,<3.10"}
+
+
+class SimulatorBuildError(SetupError):
+    """robosuite could not build the scene with the simulator versions installed here: a
+    pairing nobody tested. The message names the versions found and the tested ones."""
+
+
+def _simulator_error(error: BaseException) -> SimulatorBuildError:
+    import mujoco
+    import robosuite
+
+    tested = ", ".join(f"{k} {v}" for k, v in TESTED_SIMULATOR.items())
+    return SimulatorBuildError(
+        f"robosuite {robosuite.__version__} could not build Lift with mujoco "
+        f"{mujoco.__version__} ({type(error).__name__}: {str(error)[:200] or 'no message'}); "
+        f"tested: {tested}. Install a tested pairing, e.g. pip install 'mujoco>=3.3,<3.10'"
+    )
+
 
 #: World-frame height of the table top (robosuite's ``Lift.table_offset``), metres.
 TABLE_HEIGHT = 0.8
@@ -208,6 +232,9 @@ def make_lift_env(config: LiftConfig | None = None, **changes: Any) -> Any:
     Returns:
         The ``robosuite.environments.manipulation.lift.Lift`` instance. Its ``rng`` drives the
         cube placement and the arm's start-pose noise; replace it to seed an episode.
+
+    Raises:
+        SimulatorBuildError: robosuite failed to build the scene with the installed mujoco.
     """
     config = (config or LiftConfig()).replace(**changes)
     from .gl import require_headless_gl
@@ -229,9 +256,12 @@ def make_lift_env(config: LiftConfig | None = None, **changes: Any) -> Any:
         z_offset=0.01,
         rng=rng,
     )
-    env = robosuite.make(
-        "Lift", placement_initializer=sampler, seed=config.scene_seed, **config.env_kwargs()
-    )
+    try:
+        env = robosuite.make(
+            "Lift", placement_initializer=sampler, seed=config.scene_seed, **config.env_kwargs()
+        )
+    except (AssertionError, AttributeError, TypeError) as e:  # what untested pairings raised
+        raise _simulator_error(e) from e
     seed_episode_rng(env, rng)
     # robosuite hides its debugging sites (the gripper's green aiming line) only in reset();
     # hide them now so that a frame rendered before the first reset is a clean one too.

@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=integer(32, 1024), default=192, help="each view's side, pixels")
     p.add_argument("--fps", type=float, default=10.0, help="frames per second")
     OPTIONS["out"].add(
-        p, default=Path("docs/lift120_rollout.webp"), help="the animation (.webp or .gif)"
+        p, default=Path("runs/lift120_rollout.webp"), help="the animation (.webp or .gif)"
     )
     args = p.parse_args(argv)
     shown = animate_rollout(args.checkpoint, args.dataset, args.out, args.seed, args.size, args.fps)

@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hard", type=integer(0), default=1000, help="hard-reset trials")
     p.add_argument("--every", type=integer(1), default=100, help="trials between samples")
     p.add_argument("--settle", type=integer(0), default=500, help="growth is counted from here")
-    OPTIONS["out"].add(p, default=Path("eval/results/soak"), help="folder for the records")
+    OPTIONS["out"].add(p, default=Path("runs/soak"), help="folder for the records")
     OPTIONS["no_progress"].add(p)
     args = p.parse_args(argv)
     verdict = soak(

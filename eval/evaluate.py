@@ -36,7 +36,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from stablenode_policy.checks import check_int, check_number
+from stablenode_policy.baselines.robomimic_agent import RobomimicAgent, is_robomimic_checkpoint
+from stablenode_policy.checks import SetupError, check_int, check_number
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.eval.scene import DISTRIBUTIONS, scene_of
 from stablenode_policy.eval.trials import (
@@ -189,16 +190,23 @@ def evaluate(
         GRASP_HEIGHT,
     )
     learned = policy == "checkpoint"
+    robomimic = learned and is_robomimic_checkpoint(checkpoint)
+    if robomimic and (replan is not None or gripper is not None or compile):
+        raise ValueError(
+            f"{checkpoint} is a robomimic checkpoint, a closed-loop agent fed live frames at "
+            "every step: --replan, --gripper and --compile apply to StableNODE checkpoints only"
+        )
     if replan is not None:
         check_int("--replan", replan, 1, what="an int >= 1")
     replan = replan if learned else None
     if replan is not None:
         lift_config.update(later_frames="live", frame_every=replan)
         check_number("--replan-distance", replan_distance, 0, finite=True)
-    if learned and stall_steps and (gripper or _gripper_of(checkpoint)) != "learned":
+    if robomimic or (learned and stall_steps and (gripper or _gripper_of(checkpoint)) != "learned"):
         stall_steps = 0  # a rule of the learned gripper alone
     spec = {  # what decides a trial's outcome; the baselines' do not name the checkpoint
         "policy": policy,
+        **({"agent": "robomimic"} if robomimic else {}),
         "checkpoint": str(checkpoint) if learned else None,
         "gripper": gripper if learned else None,
         **({"stall_steps": stall_steps} if learned and stall_steps else {}),
@@ -218,7 +226,7 @@ def evaluate(
     settings_path = folder / "run.json"
     faults = dict(faults or {})
     if any(kind not in FAULTS for kind in faults.values()):
-        raise ValueError(f"faults must map trials to 'raise' or 'kill', got {faults!r}")
+        raise ValueError(f"faults must map trials to one of {FAULTS}, got {faults!r}")
     run_spec = {**spec, "video": video, "out": str(folder), "faults": faults}
     run_spec["compile"] = compile  # how fast it plans, not what: resumes may differ in it
     if settings_path.exists():
@@ -227,7 +235,9 @@ def evaluate(
             raise ValueError(f"{settings_path} records other settings ({saved}); use another --out")
     else:
         settings_path.write_text(json.dumps(spec, indent=1) + "\n")
-    if policy == "checkpoint":  # fail here, not in every worker
+    if robomimic:  # fail here, not in every worker
+        RobomimicAgent(spec["checkpoint"])
+    elif policy == "checkpoint":
         LearnedPolicy(
             spec["checkpoint"],
             gripper,
@@ -248,6 +258,8 @@ def evaluate(
 
             def write(record: dict[str, Any]) -> None:
                 nonlocal successes
+                if "fatal" in record:  # the installation cannot run any trial: stop now
+                    raise SetupError(f"trial {record['trial']}: {record['fatal']}")
                 if record["trial"] in done:
                     return
                 done[record["trial"]] = record
@@ -377,7 +389,12 @@ def _run_ray(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.lift.model import GRIPPER_MODES
 
-    p.add_argument("--checkpoint", type=Path, help="a `stablenode train` checkpoint")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="a `stablenode train` checkpoint, or any robomimic checkpoint (.pth, e.g. from "
+        "`stablenode baseline bc-rnn`), run closed-loop on live frames",
+    )
     p.add_argument(
         "--policy",
         default=None,
@@ -444,9 +461,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="control steps per trial (default: the checkpoint's env_args horizon, else 200)",
     )
     p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
-    OPTIONS["out"].add(
-        p, default=Path("eval/results/lift120"), help="folder for records and tables"
-    )
+    OPTIONS["out"].add(p, default=Path("runs/evaluate"), help="folder for records and tables")
     p.add_argument(
         "--backend",
         choices=BACKENDS,

@@ -230,7 +230,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         + ")",
     )
     p.add_argument("--points", type=int, default=100, help="training samples per demo")
-    OPTIONS["out"].add(p, default=Path("eval/results/lasa"), help="folder for records and summary")
+    OPTIONS["out"].add(p, default=Path("runs/lasa"), help="folder for records and summary")
     OPTIONS["seed"].add(p, help="first seed")
     p.add_argument(
         "--seeds", type=int, default=1, help="train every pair with seeds SEED .. SEED+N-1"

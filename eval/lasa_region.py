@@ -384,7 +384,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "recipe's quadratic weight of V0: 1 for paper, 0.01 for no-flow)",
     )
     p.add_argument("--starts", type=integer(1), default=1000, help="random starts in the region")
-    OPTIONS["out"].add(p, default=Path("eval/results/lasa_region"), help="folder for JSON and PNG")
+    OPTIONS["out"].add(p, default=Path("runs/lasa_region"), help="folder for JSON and PNG")
     add_options(p, "no_progress")
 
 

@@ -297,7 +297,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, "seed")
     p.add_argument("--gamma", type=float, default=70.0, help="sigmoid scale (default: 70)")
     p.add_argument("--form", choices=("harmonic", "convex"), default="harmonic", help="blend form")
-    OPTIONS["out"].add(p, default=Path("eval/results/lasa_two"), help="folder for JSON and PNGs")
+    OPTIONS["out"].add(p, default=Path("runs/lasa_two"), help="folder for JSON and PNGs")
     add_options(p, "no_progress")
 
 

@@ -47,6 +47,7 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
         lo, hi = wilson_interval(k, n)
         steps = [r["steps"] for r in records if r["success"]]
         seconds = [r["seconds"] for r in records if "seconds" in r]
+        policy_ms = [r["policy_ms"] for r in records if "policy_ms" in r]
         rows[policy] = {
             "trials": n,
             "successes": k,
@@ -55,6 +56,8 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
             "median_steps_to_success": float(np.median(steps)) if steps else None,
             "mean_seconds_per_trial": float(np.mean(seconds)) if seconds else None,
             "errors": sum(r.get("error") is not None for r in records),
+            # the policy's own cost per control step (records made before it was kept: None)
+            "policy_ms_per_step": float(np.mean(policy_ms)) if policy_ms else None,
         }
     (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
     lines = [

@@ -27,14 +27,8 @@ import numpy as np
 
 __all__ = ["demo_mess", "main", "write_masks"]
 
-#: The headline recipe, which every model here trains with: the Makefile's ``RECIPE`` (a test
-#: holds the two equal).
-RECIPE = {
-    "model": {"gripper": "learned", "context_dims": 4},
-    "train": {"steps": 3000, "lr_end": 3e-4},
-    "augment": 1200,
-    "augment_rect": (0.03, 0.03),
-}
+#: The recipe every model here trains with: ``stablenode train``'s default (the headline).
+RECIPE_NAME = "image"
 
 
 def demo_mess(path: str | Path) -> dict[str, tuple[str, ...]]:
@@ -99,20 +93,23 @@ def _measure(
     from stablenode_policy.eval.plan_errors import plan_errors
     from stablenode_policy.eval.train_lift import train_lift
     from stablenode_policy.lift.model import LIFT_TRAIN
+    from stablenode_policy.lift.recipes import LIFT_RECIPES
 
     record_path = out / f"{key}.json"
     if record_path.exists():
         return json.loads(record_path.read_text())
-    config = dataclasses.replace(LIFT_TRAIN, **RECIPE["train"])
+    recipe = LIFT_RECIPES[RECIPE_NAME].resolved()
+    config = dataclasses.replace(LIFT_TRAIN, steps=recipe["steps"], lr_end=recipe["lr_end"])
     checkpoint = train_lift(
         dataset,
         runs / key,
         len(chosen),
-        RECIPE["model"],
+        {"gripper": recipe["gripper"], "context_dims": recipe["context_dims"]},
         config,
         resume=True,
-        augment=RECIPE["augment"],
-        augment_rect=RECIPE["augment_rect"],
+        augment=recipe["augment"],
+        augment_rect=recipe["augment_rect"],
+        augment_map=recipe["augment_map"],
         filter_key=key,
         progress=False,
         command=f"python -m stablenode_policy.eval.mess_costs (filter key {key})",
@@ -165,13 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__.split("\n\n")[0],
         formatter_class=HelpFormatter,
     )
-    p.add_argument("--dataset", type=Path, default=Path("datasets/lift_mh.hdf5"))
+    p.add_argument("--dataset", type=Path, default=Path("runs/datasets/lift_mh.hdf5"))
     p.add_argument("--demos", type=integer(2), default=50, help="real demos per model")
     p.add_argument("--trials", type=integer(1), default=1000, help="plans measured per model")
     p.add_argument("--seed", type=integer(0), default=0, help="seeds the draws of the demos")
     p.add_argument("--only", default=None, help="comma-separated masks to run (default: all)")
     p.add_argument("--runs", type=Path, default=Path("runs/mess"), help="training folders")
-    OPTIONS["out"].add(p, default=Path("eval/results/mess"), help="folder for the records")
+    OPTIONS["out"].add(p, default=Path("runs/mess_costs"), help="folder for the records")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     mess = demo_mess(args.dataset)

@@ -37,6 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Record fields that differ between any two runs.
 TIMING = {
     "train_seconds",
+    "train_cpu_seconds",
+    "policy_ms",
     "wall_seconds",
     "seconds",
     "revision",

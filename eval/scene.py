@@ -35,12 +35,14 @@ def scene_of(
     """The :class:`~stablenode_policy.envs.LiftConfig` fields that the trials run in.
 
     In order, later ones winning: the scene the checkpoint's ``env_args`` describe (its
-    controller rate, horizon, frame size and reset kind; a key that this env cannot honour is
-    printed, one line), the rectangle the model was trained for, :data:`ROBOSUITE_EPISODES`
+    controller rate, horizon, frame size and reset kind; a robomimic checkpoint's are its
+    dataset's, with the rectangle; a key that this env cannot honour is printed, one line),
+    the rectangle the model was trained for, :data:`ROBOSUITE_EPISODES`
     for ``distribution="robosuite"``, then ``rect`` (half-widths) and ``horizon``. Fields equal
     to the default ``LiftConfig`` are left out, except the rectangle and the horizon, so
     that records of the default scene keep their settings.
     """
+    from stablenode_policy.baselines.robomimic_agent import read_robomimic_checkpoint
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.env_args import lift_config_from_env_args
     from stablenode_policy.envs.lift import LiftConfig
@@ -48,17 +50,22 @@ def scene_of(
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"--distribution must be one of {DISTRIBUTIONS}, got {distribution!r}")
     fields: dict[str, Any] = {}
-    if checkpoint is not None:
+    env_args, model_config = None, None
+    robomimic = None if checkpoint is None else read_robomimic_checkpoint(checkpoint)
+    if robomimic is not None:  # its env_args are its dataset's, which name the rectangle
+        env_args = robomimic["env_metadata"]
+    elif checkpoint is not None:
         saved = load_checkpoint(checkpoint, kind="lift")
-        if saved.get("env_args"):
-            fields, unhonoured = lift_config_from_env_args(saved["env_args"])
-            if unhonoured:
-                print(
-                    f"evaluate: {checkpoint}'s env_args ask for what this Lift env cannot "
-                    f"honour; it runs its own instead of: {'; '.join(unhonoured)}",
-                    file=sys.stderr,
-                )
-        model_config = saved["model_config"]
+        env_args, model_config = saved.get("env_args"), saved["model_config"]
+    if env_args:
+        fields, unhonoured = lift_config_from_env_args(env_args)
+        if unhonoured:
+            print(
+                f"evaluate: {checkpoint}'s env_args ask for what this Lift env cannot "
+                f"honour; it runs its own instead of: {'; '.join(unhonoured)}",
+                file=sys.stderr,
+            )
+    if model_config is not None:
         fields |= {key: list(model_config[key]) for key in ("x_range", "y_range")}
     if distribution == "robosuite":
         fields |= ROBOSUITE_EPISODES

@@ -64,7 +64,7 @@ CHECKPOINT_NAME = "model.pt"
 def train_lift(
     dataset: str | Path,
     out: str | Path,
-    n_demos: int,
+    n_demos: int | None,
     model_overrides: dict[str, Any] | None = None,
     train_config: Any = None,
     *,
@@ -88,7 +88,8 @@ def train_lift(
     Args:
         dataset: robomimic HDF5 file.
         out: Output folder; the checkpoint is ``out/model.pt``.
-        n_demos: Demos to train on (the first ``n_demos`` of the file or of its mask).
+        n_demos: Demos to train on (the first ``n_demos`` of the file or of its mask);
+            ``None``: all of them.
         model_overrides: :class:`~stablenode_policy.lift.model.LiftModelConfig` fields.
         train_config: A :class:`~stablenode_policy.train.TrainConfig`; ``None``: the default
             recipe, :data:`~stablenode_policy.lift.model.LIFT_TRAIN`.
@@ -141,7 +142,7 @@ def train_lift(
 
     rank = rank_and_world()[0]
     device = torch.device(device)
-    n_demos = check_int("--demos", n_demos, 1)
+    n_demos = None if n_demos is None else check_int("--demos", n_demos, 1)
     augment = check_int("--augment", augment, 0)
     checkpoint_every = check_int("--checkpoint-every", checkpoint_every, 1)
     train_config = train_config or LIFT_TRAIN
@@ -158,7 +159,7 @@ def train_lift(
     if replan_data is not None and not replan_every:
         raise ValueError("--replan-data needs --replan-every N")
     demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
-    if len(demos) < n_demos:
+    if n_demos is not None and len(demos) < n_demos:
         which = "" if filter_key is None else f" in mask/{filter_key}"
         raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos{which}")
     real_names, real = list(demos.names), demos
@@ -227,11 +228,11 @@ def train_lift(
     images, targets, t = images.to(device), targets.to(device), t.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=train_config.lr)
     losses: list[float] = []
-    start_step, elapsed = 0, 0.0
+    start_step, elapsed, cpu_elapsed = 0, 0.0, 0.0
     dataset_info = {
         "path": str(dataset),
         "names": real_names,
-        "demos": n_demos,
+        "demos": len(real_names),
         "filter_key": filter_key,
         "augment": augment,
     }
@@ -276,6 +277,7 @@ def train_lift(
         norm = OutputNormalization.from_dict(ckpt["normalization"])
         start_step, losses = int(ckpt["step"]), list(ckpt["losses"])
         elapsed = float(ckpt.get("train_seconds", 0.0))
+        cpu_elapsed = float(ckpt.get("train_cpu_seconds", 0.0))
     # Every rank has read the checkpoint before rank 0 may replace it.
     barrier()
     if start_step >= train_config.steps:
@@ -284,7 +286,7 @@ def train_lift(
         return path
 
     writer = tensorboard_writer(out) if tensorboard and rank == 0 else None
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
 
     def save(step: int) -> None:
         with torch.no_grad():
@@ -302,6 +304,8 @@ def train_lift(
             # The latent initial states of the training frames, per dimension.
             latent_range={"low": x0.min(0).values.tolist(), "high": x0.max(0).values.tolist()},
             train_seconds=elapsed + time.perf_counter() - t_start,
+            # This process's CPU time in training (all threads): the peers' common currency.
+            train_cpu_seconds=cpu_elapsed + time.process_time() - c_start,
             dataset=dataset_info,
             env_args=demos.env_args,
             revision=code_revision(),
@@ -367,10 +371,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--dataset",
         type=Path,
-        default=Path("datasets/lift_scripted.hdf5"),
+        default=Path("runs/datasets/lift_scripted.hdf5"),
         help="robomimic HDF5 file of Lift demos (ours or robomimic's)",
     )
-    p.add_argument("--demos", type=integer(1), default=120, help="demos to train on (file order)")
+    from stablenode_policy.lift.recipes import DEFAULT_RECIPE, LIFT_RECIPES
+
+    p.add_argument(
+        "--recipe",
+        choices=tuple(LIFT_RECIPES),
+        default=DEFAULT_RECIPE,
+        help="the named settings to train with; a flag given beside it overrides that one "
+        "setting. "
+        + "; ".join(f"{r.name}: {r.summary}" for r in LIFT_RECIPES.values())
+        + f" (default: {DEFAULT_RECIPE})",
+    )
+    p.add_argument(
+        "--show-recipe",
+        action="store_true",
+        help="print the recipe's settings as flags, with the overrides given, and exit",
+    )
+    p.add_argument(
+        "--demos",
+        type=integer(1),
+        help="demos to train on, the first of the file or of --filter-key's split (default: "
+        "the recipe's, else all of them)",
+    )
     p.add_argument(
         "--filter-key",
         help="train on the demos of robomimic's mask/<KEY> (e.g. train); default: all of data/",
@@ -467,12 +492,49 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_options(p, "force")
     p.add_argument("--tensorboard", action="store_true", help="log the loss to OUT/tensorboard")
     add_options(p, "no_progress")
+    _defer_to_recipe(p)
+
+
+def _defer_to_recipe(p: argparse.ArgumentParser) -> None:
+    """Makes the options a recipe may set default to ``None`` (given, or the recipe's)."""
+    from stablenode_policy.lift.recipes import BASE
+
+    for action in p._actions:
+        if action.dest in BASE:
+            action.default = None
+            if action.help and "(default" not in action.help:
+                action.help += " (default: the recipe's)"
+
+
+def apply_recipe(args: argparse.Namespace) -> dict[str, Any]:
+    """Fills the recipe-covered options left unset with ``--recipe``'s values (in place);
+    returns the effective settings."""
+    from stablenode_policy.lift.recipes import LIFT_RECIPES
+
+    settings = LIFT_RECIPES[args.recipe].resolved()
+    for key in settings:
+        value = getattr(args, key)
+        if value is None:  # as argparse gives a multi-value flag: a list
+            value = settings[key]
+            setattr(args, key, list(value) if isinstance(value, tuple) else value)
+        else:
+            settings[key] = tuple(value) if isinstance(value, list) else value
+    return settings
 
 
 def run(args: argparse.Namespace) -> int:
     from stablenode_policy.lift.model import LIFT_TRAIN, LiftModelConfig
+    from stablenode_policy.lift.recipes import LIFT_RECIPES, LiftRecipe
     from stablenode_policy.options import config_from_args
 
+    settings = apply_recipe(args)
+    if args.show_recipe:
+        recipe = LIFT_RECIPES[args.recipe]
+        base = recipe.resolved()
+        changed = {k: v for k, v in settings.items() if v != base[k]}
+        shown = LiftRecipe(args.recipe, "", {**recipe.settings, **changed})
+        print(f"{args.recipe}: {shlex.join(shown.flags())}")
+        return 0
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     config = config_from_args(args, LIFT_TRAIN, _TRAIN_FIELDS)

@@ -36,8 +36,9 @@ __all__ = [
 #: Trials whose planned and executed paths are stored in their records (for the figure).
 PATH_TRIALS = 4
 #: Faults a trial can be given on purpose (``evaluate(..., faults={trial: kind})``, for tests):
-#: ``"raise"`` makes the trial raise, ``"kill"`` makes the worker running it exit (status 17).
-FAULTS = ("raise", "kill")
+#: ``"raise"`` makes the trial raise, ``"kill"`` makes the worker running it exit (status 17),
+#: ``"simulator"`` makes its env fail to build as an untested mujoco pairing does.
+FAULTS = ("raise", "kill", "simulator")
 
 
 class ScriptedPolicy:
@@ -115,6 +116,10 @@ class LearnedPolicy:
 
 
 def _make_policy(spec: dict[str, Any]) -> Any:
+    if spec["policy"] == "checkpoint" and spec.get("agent") == "robomimic":
+        from stablenode_policy.baselines.robomimic_agent import RobomimicAgent
+
+        return RobomimicAgent(spec["checkpoint"])
     if spec["policy"] == "checkpoint":
         return LearnedPolicy(
             spec["checkpoint"],
@@ -167,13 +172,18 @@ def run_trial(
         model = env.sim_env.sim.model
         size = model.geom_size[model.geom_name2id("cube_g0")]
         record["cube_size"] = [round(float(v), 6) for v in size]
+    if hasattr(policy, "bind"):  # a closed-loop agent that renders its own observations
+        policy.bind(env)
     policy.reset(obs)
     path = [obs["robot0_eef_pos"].copy()]
-    success, steps = False, 0
+    success, steps, policy_s = False, 0, 0.0
     while True:
         if push is not None and steps == push["step"]:
             record["push"] = _push(env, push, seed)
-        obs, _, terminated, truncated, info = env.step(policy(obs))
+        t = time.perf_counter()
+        action = policy(obs)
+        policy_s += time.perf_counter() - t
+        obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         path.append(obs["robot0_eef_pos"].copy())
         if video is not None:
@@ -182,6 +192,8 @@ def run_trial(
             success = bool(info["is_success"])
             break
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
+    # The policy's own cost per control step (planning, rendering what it reads, acting).
+    record["policy_ms"] = round(1000 * policy_s / max(steps, 1), 3)
     if getattr(policy, "replan_every", None):
         record.update(plans=policy.plans, replans=policy.replans)
     if keep_path:
@@ -245,6 +257,10 @@ class TrialRunner:
     def run(self, trial: int, seed: int) -> dict[str, Any]:
         spec = self.spec
         try:
+            if self.faults.get(trial) == "simulator":  # see FAULTS
+                from stablenode_policy.envs.lift import _simulator_error
+
+                raise _simulator_error(AssertionError("injected: the model does not load"))
             if self.env is None:
                 self.env = _make_env(spec)
             if self.policy is None:
@@ -259,6 +275,11 @@ class TrialRunner:
             keep = trial < PATH_TRIALS
             return run_trial(self.env, self.policy, trial, seed, keep, video, spec.get("push"))
         except Exception as e:  # recorded, and the run goes on with a fresh env
+            from stablenode_policy.checks import SetupError
+
+            if isinstance(e, SetupError):  # no trial can run: the run stops (evaluate)
+                self.close()
+                return {"trial": trial, "seed": seed, "fatal": f"{type(e).__name__}: {e}"}
             record = failed_record(trial, seed, f"{type(e).__name__}: {e}")
             record["traceback"] = traceback.format_exc(limit=5)
             self.close()

@@ -1,67 +1,90 @@
 """stablenode-policy: provably stable motion generators learned with Stable Neural ODEs.
 
-The library modules here hold the math and the learning and never import a simulator;
-``stablenode_policy.envs``, ``.datasets`` and ``.eval`` build on them.
+The public API, for everything the README uses::
+
+    from stablenode_policy import StableNODEPolicy, LiftEnv, StableNODE, ConvexLyapunov
+
+Names are imported on first use (PEP 562), so ``import stablenode_policy`` imports neither
+torch nor the simulator nor gymnasium. The library modules here hold the math and the learning
+and never import a simulator; ``stablenode_policy.envs``, ``.datasets`` and ``.eval`` build on
+them. Gymnasium finds the envs under ``StableNODE/``: importing ``stablenode_policy.envs``
+registers them, and so does ``gymnasium.make("stablenode_policy:StableNODE/Lift-v0")``
+(gymnasium imports the package named before the colon).
 """
 
 from __future__ import annotations
 
-from .constraints import RegionLyapunov
-from .dynamics import DynamicsTerms, StableDynamics
-from .encoders import ConvEncoder, images_to_tensor
-from .flows import AffineCoupling, CouplingFlow, mlp_conditioner
-from .losses import (
-    average_hausdorff,
-    initial_point_loss,
-    mse_trajectory_loss,
-    trajectory_loss,
-)
-from .lyapunov import (
-    ConvexLyapunov,
-    Lyapunov,
-    ProductLyapunov,
-    SigmoidBlendLyapunov,
-)
-from .model import SolverConfig, StableNODE
-from .nets import ICNN, MLP
+import importlib
+import sys
+from pathlib import Path
+from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "ICNN",
-    "MLP",
-    "AffineCoupling",
-    "ConvEncoder",
-    "ConvexLyapunov",
-    "CouplingFlow",
-    "DynamicsTerms",
-    "Lyapunov",
-    "ProductLyapunov",
-    "RegionLyapunov",
-    "SigmoidBlendLyapunov",
-    "SolverConfig",
-    "StableDynamics",
-    "StableNODE",
-    "average_hausdorff",
-    "images_to_tensor",
-    "initial_point_loss",
-    "mlp_conditioner",
-    "mse_trajectory_loss",
-    "trajectory_loss",
-]
+# name -> module (relative to this package) that defines it
+_PUBLIC: dict[str, str] = {
+    # layer 1: the paper's math
+    "ICNN": ".nets",
+    "MLP": ".nets",
+    "AffineCoupling": ".flows",
+    "CouplingFlow": ".flows",
+    "mlp_conditioner": ".flows",
+    "ConvEncoder": ".encoders",
+    "images_to_tensor": ".encoders",
+    "ConvexLyapunov": ".lyapunov",
+    "Lyapunov": ".lyapunov",
+    "ProductLyapunov": ".lyapunov",
+    "SigmoidBlendLyapunov": ".lyapunov",
+    "RegionLyapunov": ".constraints",
+    "DynamicsTerms": ".dynamics",
+    "StableDynamics": ".dynamics",
+    "SolverConfig": ".model",
+    "StableNODE": ".model",
+    "average_hausdorff": ".losses",
+    "initial_point_loss": ".losses",
+    "mse_trajectory_loss": ".losses",
+    "trajectory_loss": ".losses",
+    # layer 2: the Lift task
+    "StableNODEPolicy": ".lift.policy",
+    "RobomimicPolicy": ".lift.robomimic_policy",
+    "TrackerConfig": ".lift.tracker",
+    "LiftModelConfig": ".lift.model",
+    "LIFT_RECIPES": ".lift.recipes",
+    # layer 3: env, data, peers (each imports its own heavy dependencies when used)
+    "LiftEnv": ".envs.lift",
+    "LiftConfig": ".envs.lift",
+    "load_demos": ".datasets.robomimic",
+    "RobomimicAgent": ".baselines.robomimic_agent",
+}
+
+__all__ = sorted(_PUBLIC)
+
+# envs/, datasets/ and eval/ are top-level folders that install as subpackages of this one
+# (pyproject's package-dir). Imported from a source checkout instead (the repository root on
+# sys.path, an installed copy or none), this folder lacks them: look for them beside it, so the
+# checkout imports the same package an install does.
+_here = Path(__file__).resolve().parent
+if not (_here / "envs").is_dir() and (_here.parent / "envs" / "__init__.py").is_file():
+    __path__.append(str(_here.parent))  # type: ignore[name-defined]  # noqa: F821
 
 
-def _register_envs() -> None:
-    # The entry point is a string, so registering imports no simulator; gymnasium imports
-    # stablenode_policy.envs.lift only when the env is made.
-    from gymnasium.envs.registration import register, registry
-
-    if "StableNODE/Lift-v0" not in registry:
-        register(
-            id="StableNODE/Lift-v0",
-            entry_point="stablenode_policy.envs.lift:LiftEnv",
-            max_episode_steps=200,  # LiftConfig().horizon (tests/test_envs.py checks they agree)
-        )
+def __getattr__(name: str) -> Any:
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'stablenode_policy' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
 
 
-_register_envs()
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
+
+
+# gymnasium.make("stablenode_policy:StableNODE/Lift-v0") imports this package with gymnasium
+# already loaded: register then (cheap: the entry point is a string). Without gymnasium loaded,
+# nothing is imported; stablenode_policy.envs registers when it is imported.
+if "gymnasium" in sys.modules:
+    from .registration import register_envs
+
+    register_envs()

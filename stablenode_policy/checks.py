@@ -14,7 +14,12 @@ import numbers
 from collections.abc import Sequence
 from typing import NoReturn
 
-__all__ = ["check_int", "check_number", "check_widths"]
+__all__ = ["SetupError", "check_int", "check_number", "check_widths"]
+
+
+class SetupError(RuntimeError):
+    """What the installation cannot do (a simulator that does not build, a missing library):
+    not the user's input, but reported as plainly (the command line prints the message)."""
 
 
 def _is_int(value: object) -> bool:

@@ -14,6 +14,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from stablenode_policy.checks import SetupError
 from stablenode_policy.options import HelpFormatter
 
 __all__ = ["main", "COMMANDS"]
@@ -38,6 +39,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": (
         "stablenode_policy.eval.evaluate",
         "headless Lift success-rate evaluation of a policy over many trials",
+    ),
+    "baseline": (
+        "stablenode_policy.eval.baseline",
+        "train a peer agent (robomimic's BC-RNN) on the same demonstrations",
     ),
     "verify": (
         "stablenode_policy.eval.verify",
@@ -73,7 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"stablenode {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, TypeError, OSError, KeyError) as e:
+    except (ValueError, TypeError, OSError, KeyError, SetupError) as e:
         if args.debug:
             raise
         print(f"stablenode {args.command}: error: {e}", file=sys.stderr)

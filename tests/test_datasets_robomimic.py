@@ -371,5 +371,6 @@ def test_truncated_file_and_too_short_demos_are_clear_errors(tmp_path, capsys):
     assert "truncated.hdf5" in capsys.readouterr().err
     one = write_tiny(tmp_path / "one.hdf5", steps=(1,))
     argv = ["train", "--dataset", str(one), "--demos", "1", "--out", str(tmp_path / "r")]
+    argv += ["--recipe", "paper"]
     assert cli_main([*argv, "--no-progress"]) == 2
     assert ">= 2 steps" in capsys.readouterr().err

@@ -1,5 +1,8 @@
 """The README's Gymnasium loop with the shipped image-only checkpoint, on the real simulator."""
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -7,15 +10,37 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
-CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "lift120_image.pt"
+ROOT = Path(__file__).resolve().parents[1]
+CHECKPOINT = ROOT / "checkpoints" / "lift120_image.pt"
+
+
+def readme_snippet() -> str:
+    """The README's quick-start: its Python block that makes the env."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    (snippet,) = [b for b in blocks if "gym.make" in b]
+    return snippet
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["root", "outside"])
+def test_the_readme_snippet_as_written_lifts_the_cube_on_seed_0(where, tmp_path):
+    """Run as a user runs it, from the checkout's root and from elsewhere (the checkpoint named
+    by its full path there), in a fresh interpreter: no import beforehand registers the env."""
+    code = readme_snippet()
+    cwd = ROOT
+    if where == "outside":
+        code, cwd = code.replace('"checkpoints/lift120_image.pt"', repr(str(CHECKPOINT))), tmp_path
+    out = subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "True"
 
 
 @pytest.mark.parametrize("seed", [0, 7])
 def test_the_readme_loop_lifts_the_cube_from_pixels_alone(seed):
-    import stablenode_policy  # noqa: F401  (registers StableNODE/Lift-v0)
-    from stablenode_policy.lift import StableNODEPolicy
+    from stablenode_policy import StableNODEPolicy
 
-    env = gym.make("StableNODE/Lift-v0")
+    env = gym.make("stablenode_policy.envs:StableNODE/Lift-v0")
     policy = StableNODEPolicy.load(CHECKPOINT)
     assert policy.config.gripper == "learned" and policy.config.context_dims > 0
     try:

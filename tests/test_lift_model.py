@@ -338,6 +338,8 @@ def test_learned_gripper_policy_commands_its_own_gripper(tmp_path):
 def train_argv(data, out, steps, *extra):
     return [
         "train",
+        "--recipe",
+        "paper",
         "--dataset",
         str(data),
         "--demos",

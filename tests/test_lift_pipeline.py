@@ -44,7 +44,7 @@ def trained(tmp_path_factory):
     data = root / "demos.hdf5"
     assert cli_main(["collect", "--demos", "2", "--out", str(data), "--no-progress"]) == 0
     argv = ["train", "--dataset", str(data), "--demos", "2", "--out", str(root / "run")]
-    argv += ["--steps", "3", "--no-progress", *TINY_NETS]
+    argv += ["--recipe", "paper", "--steps", "3", "--no-progress", *TINY_NETS]
     assert cli_main(argv) == 0
     return root, root / "run" / "model.pt"
 
@@ -111,7 +111,7 @@ def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path):
 
 def _without_timing(records):
     records = sorted(records, key=lambda r: r["trial"])  # in the order trials finished
-    return [{k: v for k, v in r.items() if k != "seconds"} for r in records]
+    return [{k: v for k, v in r.items() if k not in ("seconds", "policy_ms")} for r in records]
 
 
 def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained):

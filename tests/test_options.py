@@ -147,16 +147,26 @@ def test_typed_checks():
         number(0, strict=True)("0")
 
 
-def _subparsers():
-    p = build_parser()
+def _subparsers(p=None):
+    p = p or build_parser()
     (sub,) = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
     return sub.choices
+
+
+def _leaf_parsers():
+    """Every command's parser, a command with its own subcommands (baseline) by those."""
+    for name, parser in _subparsers().items():
+        if any(isinstance(a, argparse._SubParsersAction) for a in parser._actions):
+            for sub_name, sub in _subparsers(parser).items():
+                yield f"{name} {sub_name}", sub
+        else:
+            yield name, parser
 
 
 def test_every_option_of_every_command_has_help_and_its_default_shown():
     subs = _subparsers()
     assert set(subs) == set(COMMANDS)
-    for name, parser in subs.items():
+    for name, parser in _leaf_parsers():
         text = parser.format_help()
         for action in parser._actions:
             if not action.option_strings or action.dest == "help":
@@ -169,19 +179,23 @@ def test_every_option_of_every_command_has_help_and_its_default_shown():
         assert "(default: " in text
 
 
-def test_train_defaults_are_the_lift_recipe():
-    """`stablenode train` with no tuning flags trains what `make run` trains."""
+def test_train_defaults_are_the_default_recipe_on_the_lift_training_config():
+    """`stablenode train` with no tuning flags trains what `make run` trains: the default
+    recipe's settings, and LIFT_TRAIN's and LiftModelConfig's for the rest."""
+    from stablenode_policy.eval.train_lift import apply_recipe
+    from stablenode_policy.lift.recipes import DEFAULT_RECIPE, LIFT_RECIPES
+
     args = build_parser().parse_args(["train"])
-    fields = ("steps", "lr", "batch_size", "k", "k_end", "seed")
-    assert config_from_args(args, LIFT_TRAIN, fields) == LIFT_TRAIN
-    assert (args.steps, args.lr, args.batch_size, args.k, args.k_end) == (1000, 3e-3, 40, 15, 15)
+    assert args.recipe == DEFAULT_RECIPE and args.steps is None  # not yet filled in
+    settings = apply_recipe(args)
+    assert settings == LIFT_RECIPES[DEFAULT_RECIPE].resolved()
+    fields = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
+    config = config_from_args(args, LIFT_TRAIN, fields)
+    assert config == dataclasses.replace(LIFT_TRAIN, steps=3000, lr_end=3e-4)
+    assert (args.lr, args.batch_size, args.k, args.k_end) == (3e-3, 40, 15, 15)
     model = LiftModelConfig()
-    assert (args.gripper, args.samples, args.alpha, args.s) == (
-        model.gripper,
-        model.samples,
-        model.alpha,
-        model.s,
-    )
+    assert (args.gripper, args.context_dims) == ("learned", 4)
+    assert (args.samples, args.alpha, args.s) == (model.samples, model.alpha, model.s)
     assert args.nominal_hidden == model.nominal_hidden and args.channels is None
 
 

@@ -281,25 +281,25 @@ def test_the_success_map_puts_a_pushed_cube_where_it_was_grasped():
     assert _cube_xy({"cube": [0.01, 0.02, 0.83]}) == pytest.approx([0.01, 0.02])
 
 
-def test_mess_costs_trains_the_makefiles_recipe():
-    import shlex
+def test_mess_costs_trains_the_default_recipe_as_train_would(monkeypatch, tmp_path):
+    """mess_costs calls train_lift with what `stablenode train` with no recipe flags passes."""
+    from stablenode_policy.cli import main as cli_main
+    from stablenode_policy.eval import mess_costs, train_lift
 
-    from stablenode_policy.cli import build_parser
-    from stablenode_policy.eval.mess_costs import RECIPE
+    calls = []
 
-    text = (Path(__file__).resolve().parents[1] / "Makefile").read_text().replace("\\\n", " ")
-    line = next(ln for ln in text.splitlines() if ln.startswith("RECIPE :="))
-    tokens = shlex.split(line.partition(":=")[2])
-    flags = {t for t in tokens if t.startswith("--")}
-    assert flags == {
-        "--gripper",
-        "--context-dims",
-        "--steps",
-        "--lr-end",
-        "--augment",
-        "--augment-rect",
-    }
-    args = build_parser().parse_args(["train", *tokens])
-    assert {"gripper": args.gripper, "context_dims": args.context_dims} == RECIPE["model"]
-    assert {"steps": args.steps, "lr_end": args.lr_end} == RECIPE["train"]
-    assert (args.augment, tuple(args.augment_rect)) == (RECIPE["augment"], RECIPE["augment_rect"])
+    def fake_train_lift(dataset, out, n_demos, overrides, config, **kwargs):
+        calls.append((overrides, config, kwargs))
+        raise StopIteration  # what was asked is all this test needs
+
+    monkeypatch.setattr(train_lift, "train_lift", fake_train_lift)
+    with pytest.raises(StopIteration):
+        cli_main(["train", "--dataset", str(tmp_path / "d.hdf5"), "--out", str(tmp_path / "x")])
+    with pytest.raises(StopIteration):
+        mess_costs._measure(tmp_path / "d.hdf5", "k", ["a"], {}, tmp_path, tmp_path, 1)
+    (cli_overrides, cli_config, cli_kwargs), (mc_overrides, mc_config, mc_kwargs) = calls
+    assert mc_config == cli_config
+    assert {k: cli_overrides[k] for k in mc_overrides} == mc_overrides
+    for key in ("augment", "augment_rect", "augment_map"):
+        a, b = mc_kwargs[key], cli_kwargs[key]
+        assert (list(a) if isinstance(a, tuple) else a) == b, key

@@ -1,0 +1,178 @@
+"""Success against training cost: peers' checkpoints along their training and StableNODE's
+checkpoints, evaluated on the same seeded trials, in one figure.
+
+``stablenode baseline curve --run runs/bc_rnn_image --stablenode checkpoints/lift120_image.pt``
+picks, from each BC-RNN run (:mod:`stablenode_policy.baselines.bc_rnn`), the checkpoint nearest
+after every ``--every-cpu-hours`` of training and the last one, runs ``--trials`` seeded trials
+of each through :func:`~stablenode_policy.eval.evaluate.evaluate` (resumable: a stopped curve
+picks up where it was), runs the same trials of each StableNODE checkpoint, and writes
+``OUT/curve.json`` (one point per checkpoint: training CPU-seconds, successes, Wilson interval,
+ms per control step), ``OUT/curve.md`` and ``OUT/curve.png``.
+
+Training cost is CPU-seconds of the training process (all its threads): a BC-RNN run's
+``models/*.json`` sidecars, a StableNODE checkpoint's ``train_cpu_seconds``; a checkpoint
+trained before that was recorded gives its wall-clock ``train_seconds`` when its command line
+says ``--threads 1`` (one thread: CPU time and wall time agree), and is left off otherwise.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shlex
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["pick_checkpoints", "stablenode_cost", "training_curve"]
+
+
+def pick_checkpoints(run: Path, every_cpu_hours: float) -> list[tuple[Path, dict[str, Any]]]:
+    """A BC-RNN run's checkpoints to evaluate: the first at or after each multiple of
+    ``every_cpu_hours`` of training CPU time, and the last; with their sidecar records."""
+    saved = []
+    for path in sorted(run.glob("models/model_step_*.pth")):
+        sidecar = path.with_suffix(".json")
+        if sidecar.exists():
+            saved.append((path, json.loads(sidecar.read_text())))
+    if not saved:
+        raise ValueError(f"{run} holds no checkpoints (models/model_step_*.pth with .json)")
+    picked, mark = [], every_cpu_hours * 3600
+    for path, meta in saved:
+        if meta["cpu_s"] >= mark:
+            picked.append((path, meta))
+            while mark <= meta["cpu_s"]:
+                mark += every_cpu_hours * 3600
+    if picked[-1][0] != saved[-1][0]:
+        picked.append(saved[-1])
+    return picked
+
+
+def stablenode_cost(checkpoint: Path) -> float | None:
+    """A StableNODE checkpoint's training CPU-seconds (module docstring), or ``None``."""
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(checkpoint, kind="lift")
+    if "train_cpu_seconds" in ckpt:
+        return float(ckpt["train_cpu_seconds"])
+    tokens = shlex.split(str(ckpt.get("command") or ""))
+    one_thread = any(a == "--threads" and b == "1" for a, b in itertools.pairwise(tokens))
+    return float(ckpt["train_seconds"]) if one_thread else None
+
+
+def _point(out: Path, name: str, checkpoint: Path, trials: int, workers: int) -> dict[str, Any]:
+    from stablenode_policy.eval.evaluate import evaluate
+    from stablenode_policy.eval.lift_report import wilson_interval
+    from stablenode_policy.eval.scene import scene_of
+
+    records = evaluate(
+        out / name,
+        "checkpoint",
+        trials,
+        seed=0,
+        workers=workers,
+        lift_config=scene_of(checkpoint),
+        checkpoint=str(checkpoint),
+        progress=False,
+    )
+    k = sum(bool(r["success"]) for r in records)
+    ms = [r["policy_ms"] for r in records if "policy_ms" in r]
+    return {
+        "checkpoint": str(checkpoint),
+        "trials": len(records),
+        "successes": k,
+        "wilson95": [round(v, 4) for v in wilson_interval(k, len(records))],
+        "errors": sum(r.get("error") is not None for r in records),
+        "policy_ms_per_step": round(sum(ms) / len(ms), 2) if ms else None,
+    }
+
+
+def training_curve(
+    out: str | Path,
+    runs: Sequence[str | Path],
+    stablenode: Sequence[str | Path] = (),
+    *,
+    trials: int = 50,
+    every_cpu_hours: float = 1.0,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Evaluates (or resumes) the curve's points and writes its records and figure."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    curve: dict[str, Any] = {"trials": trials, "seed": 0, "peers": {}, "stablenode": []}
+    for run in map(Path, runs):
+        meta = json.loads((run / "meta.json").read_text())
+        label = f"BC-RNN {meta['kind']}" + (f" ({meta['backbone']})" if meta["backbone"] else "")
+        points = []
+        for path, saved in pick_checkpoints(run, every_cpu_hours):
+            point = _point(out, f"{run.name}/{path.stem}", path, trials, workers)
+            points.append({"step": saved["step"], "cpu_s": saved["cpu_s"], **point})
+            print(f"{label} step {saved['step']}: {point['successes']}/{point['trials']}")
+        curve["peers"][run.name] = {"label": label, "meta": meta, "points": points}
+    for checkpoint in map(Path, stablenode):
+        cost = stablenode_cost(checkpoint)
+        point = _point(out, f"stablenode/{checkpoint.parent.name}_{checkpoint.stem}", checkpoint,
+                       trials, workers)  # fmt: skip
+        curve["stablenode"].append({"cpu_s": cost, **point})
+        print(f"StableNODE {checkpoint}: {point['successes']}/{point['trials']}")
+    (out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
+    (out / "curve.md").write_text(_table(curve))
+    _figure(curve, out / "curve.png")
+    return curve
+
+
+def _table(curve: dict[str, Any]) -> str:
+    lines = [
+        f"Success on trials 0-{curve['trials'] - 1} (seeds 0-{curve['trials'] - 1}) against "
+        "training CPU time.",
+        "",
+        "| agent | checkpoint | training CPU-h | success | 95% Wilson | ms per step | errors |",
+        "|---|---|---:|---:|---|---:|---:|",
+    ]
+    rows = [(p["label"], pt) for p in curve["peers"].values() for pt in p["points"]]
+    rows += [("StableNODE", pt) for pt in curve["stablenode"]]
+    for label, pt in rows:
+        cpu = "-" if pt["cpu_s"] is None else f"{pt['cpu_s'] / 3600:.2f}"
+        lo, hi = pt["wilson95"]
+        ms = "-" if pt["policy_ms_per_step"] is None else f"{pt['policy_ms_per_step']:.1f}"
+        lines.append(
+            f"| {label} | `{Path(pt['checkpoint']).name}` | {cpu} | "
+            f"{pt['successes']}/{pt['trials']} | {lo:.1%} - {hi:.1%} | {ms} | {pt['errors']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _figure(curve: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stablenode_policy.eval.figures import save_figure
+
+    def bars(points: list[dict[str, Any]]) -> tuple[list[float], list[float], list[list[float]]]:
+        x = [p["cpu_s"] / 3600 for p in points]
+        y = [p["successes"] / p["trials"] for p in points]
+        lo = [yy - p["wilson95"][0] for yy, p in zip(y, points, strict=True)]
+        hi = [p["wilson95"][1] - yy for yy, p in zip(y, points, strict=True)]
+        return x, y, [lo, hi]
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for peer in curve["peers"].values():
+        x, y, err = bars(peer["points"])
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=peer["label"])
+    points = [p for p in curve["stablenode"] if p["cpu_s"] is not None]
+    if points:
+        x, y, err = bars(points)
+        ax.errorbar(
+            x, y, yerr=err, marker="*", markersize=12, ls="none", capsize=3, color="black",
+            label="StableNODE (image only)",
+        )  # fmt: skip
+    ax.set_xlabel("training CPU-hours")
+    ax.set_ylabel(f"success on {curve['trials']} seeded trials")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="center right")
+    ax.set_title("Lift, same demos and trials: success against training cost")
+    save_figure(fig, path)

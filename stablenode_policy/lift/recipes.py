@@ -1,0 +1,135 @@
+"""Named training recipes for Lift: the one place each recipe's settings are written.
+
+``stablenode train`` trains :data:`DEFAULT_RECIPE` when no recipe is named; ``--recipe NAME``
+picks another, and a flag given beside it overrides that one setting (``--recipe six-demo
+--steps 3000``). ``stablenode train --recipe NAME --show-recipe`` prints a recipe as flags. The
+Makefile, the benchmarks, the README and the tests read recipes from here.
+
+A recipe's settings are keyed by the ``stablenode train`` option they set (argparse ``dest``
+names: ``context_dims`` is ``--context-dims``); a setting a recipe does not name takes the
+option's own default (:data:`BASE`). Each recipe names the checkpoint it trained:
+
+- ``image``, the headline: the cube read from pixels alone, the gripper's close learned, four
+  latent context coordinates, 1200 synthetic demos over +-3 cm, 3000 steps with a cosine decay
+  (``checkpoints/lift120_image.pt``, 1000/1000 on the paper's rectangle);
+- ``wide``: the image recipe with the synthetic cubes drawn over the demos' own rectangle
+  (``checkpoints/wide120_image.pt``, from demos on the wide rectangle);
+- ``six-demo``: six demos and 1200 synthetic ones, 6000 steps (``checkpoints/lift6_image.pt``);
+- ``reactive``: the image recipe trained to re-plan from a live frame every 5 steps, 4000 steps
+  (``checkpoints/lift120_reactive.pt``; add ``--replan-data`` pushed demos, ``collect --push``);
+- ``paper``: the paper's model as published, one latent coordinate per output, the gripper's
+  close read from the cube's true position (privileged), 1000 steps
+  (``checkpoints/lift120.pt``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import Any
+
+__all__ = ["BASE", "DEFAULT_RECIPE", "LIFT_RECIPES", "LiftRecipe", "recipe_flag"]
+
+
+@dataclasses.dataclass(frozen=True)
+class LiftRecipe:
+    """One named recipe.
+
+    Attributes:
+        name: What ``--recipe`` calls it.
+        summary: One line for ``--help``.
+        settings: ``stablenode train`` option dests and their values.
+        checkpoint: The shipped checkpoint this recipe trained, or ``""``.
+    """
+
+    name: str
+    summary: str
+    settings: Mapping[str, Any]
+    checkpoint: str = ""
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.settings) - set(BASE))
+        if unknown:
+            raise ValueError(f"recipe {self.name!r} sets unknown options {unknown}")
+        object.__setattr__(self, "settings", MappingProxyType(dict(self.settings)))
+
+    def resolved(self) -> dict[str, Any]:
+        """Every recipe-covered option's value under this recipe (:data:`BASE` filled in)."""
+        return {**BASE, **self.settings}
+
+    def flags(self) -> list[str]:
+        """The recipe as ``stablenode train`` flags (its own settings only)."""
+        return [token for key, value in self.settings.items() for token in recipe_flag(key, value)]
+
+
+def recipe_flag(key: str, value: Any) -> list[str]:
+    """One setting as command-line tokens: ``("augment_rect", (0.03, 0.03))`` ->
+    ``["--augment-rect", "0.03", "0.03"]``."""
+    flag = "--" + {"encoder_head": "encoder", "nominal_hidden": "hidden"}.get(key, key).replace(
+        "_", "-"
+    )
+    if isinstance(value, (tuple, list)):
+        return [flag, *map(str, value)]
+    return [flag, str(value)]
+
+
+#: The options a recipe may set and their values when it does not: the defaults
+#: ``stablenode train`` had before recipes (the paper's model and LIFT_TRAIN); ``demos=None``
+#: is every demo of the file (or of ``--filter-key``'s split).
+BASE: dict[str, Any] = {
+    "demos": None,
+    "gripper": "privileged",
+    "context_dims": 0,
+    "steps": 1000,
+    "lr_end": None,
+    "augment": 0,
+    "augment_rect": None,
+    "augment_map": "fitted",
+    "replan_every": 0,
+}
+
+_IMAGE = {
+    "gripper": "learned",
+    "context_dims": 4,
+    "augment": 1200,
+    "augment_rect": (0.03, 0.03),
+    "steps": 3000,
+    "lr_end": 3e-4,
+}
+
+#: Every named recipe, the default first.
+LIFT_RECIPES: dict[str, LiftRecipe] = {
+    r.name: r
+    for r in (
+        LiftRecipe("image", "the headline: from pixels alone", _IMAGE, "lift120_image.pt"),
+        LiftRecipe(
+            "wide",
+            "image, the synthetic cubes over the demos' own rectangle",
+            {k: v for k, v in _IMAGE.items() if k != "augment_rect"},
+            "wide120_image.pt",
+        ),
+        LiftRecipe(
+            "six-demo",
+            "six demos and 1200 synthetic ones",
+            {"demos": 6, **{k: v for k, v in _IMAGE.items() if k != "augment_rect"}}
+            | {"steps": 6000},
+            "lift6_image.pt",
+        ),
+        LiftRecipe(
+            "reactive",
+            "image, re-planning from a live frame every 5 steps (add --replan-data)",
+            {**_IMAGE, "steps": 4000, "replan_every": 5},
+            "lift120_reactive.pt",
+        ),
+        LiftRecipe(
+            "paper",
+            "the paper's model: privileged gripper, no context coordinates",
+            {"gripper": "privileged", "context_dims": 0, "steps": 1000},
+            "lift120.pt",
+        ),
+    )
+}
+
+#: What ``stablenode train`` trains when no ``--recipe`` is given.
+DEFAULT_RECIPE = "image"
