@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MPLBACKEND := Agg
 
-.PHONY: run demo test setup lint clean
+.PHONY: run demo test test-fast setup lint clean
 
 setup: $(STAMP)
 
@@ -47,8 +47,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# Two xdist workers (one per core); tests that start Ray share one worker (tests/conftest.py).
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=10
+
+# The developer's loop: math, CLI and I/O, no simulator and nothing marked slow.
+test-fast: lint
+	$(PY) -m pytest -q -n 2 -m "not sim and not slow" --durations=10
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import os
 import queue
 from collections.abc import Mapping
 from pathlib import Path
@@ -50,6 +49,7 @@ from stablenode_policy.eval.trials import (
 from stablenode_policy.lift.policy import REPLAN_DISTANCE
 from stablenode_policy.lift.tracker import TrackerConfig
 from stablenode_policy.options import OPTIONS, add_options, integer, number
+from stablenode_policy.records import append_jsonl, open_jsonl, read_jsonl
 
 __all__ = [
     "POLICIES",
@@ -70,33 +70,13 @@ BACKENDS = ("processes", "ray")
 
 def load_records(path: str | Path) -> list[dict[str, Any]]:
     """The records of a ``trials.jsonl``; a torn last line (a killed writer) is ignored."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    records = []
-    lines = path.read_text().splitlines()
-    for i, line in enumerate(lines):
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i != len(lines) - 1:
-                raise ValueError(f"{path}: line {i + 1} is not JSON") from None
-    return records
+    return read_jsonl(path)
 
 
 def _gripper_of(checkpoint: str | Path) -> str:
     from stablenode_policy.checkpoint import load_checkpoint
 
     return load_checkpoint(checkpoint, kind="lift")["model_config"].get("gripper", "privileged")
-
-
-def _open_log(path: Path) -> Any:
-    # Drop a torn last line before appending after it.
-    if path.exists():
-        data = path.read_bytes()
-        if data and not data.endswith(b"\n"):
-            path.write_bytes(data[: data.rfind(b"\n") + 1])
-    return path.open("a", encoding="utf-8")
 
 
 def evaluate(
@@ -254,7 +234,7 @@ def evaluate(
         total=trials, initial=len(done), desc=policy, disable=not progress, dynamic_ncols=True
     )
     if pending:
-        with _open_log(log_path) as log:
+        with open_jsonl(log_path) as log:
 
             def write(record: dict[str, Any]) -> None:
                 nonlocal successes
@@ -263,9 +243,7 @@ def evaluate(
                 if record["trial"] in done:
                     return
                 done[record["trial"]] = record
-                log.write(json.dumps(record) + "\n")
-                log.flush()
-                os.fsync(log.fileno())
+                append_jsonl(log, record)
                 successes += bool(record["success"])
                 bar.update(1)
                 bar.set_postfix(success=f"{successes / len(done):.1%}")

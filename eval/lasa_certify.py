@@ -16,8 +16,6 @@ and seed, the three parts of the end-point certificate:
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +23,7 @@ import numpy as np
 import torch
 
 from stablenode_policy.eval.lasa_records import checkpoint_path, load_records, record_path
+from stablenode_policy.records import write_json
 
 __all__ = ["RADIUS_FRACTION", "END_MM", "certificate_table", "certify"]
 
@@ -75,10 +74,7 @@ def certify(out: str | Path, samples: int = 10_000, progress: bool = True) -> li
         )
         r["verify"] = {k: report[k] for k in _VERIFY_KEYS} | {"samples": samples}
         path = record_path(out, r["shape"], r["method"], r["seed"])
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(r, indent=2))
-        os.replace(tmp, path)
-        written.append(path)
+        written.append(write_json(path, r))
     return written
 
 

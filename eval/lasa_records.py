@@ -10,12 +10,12 @@ pairs. ``METHOD`` is :func:`method_label`: ``stablenode`` for the default recipe
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from stablenode_policy.lasa_model import LASA_RECIPES
+from stablenode_policy.records import write_json
 
 __all__ = [
     "RECORD_METHODS",
@@ -98,10 +98,7 @@ def write_record(out: Path, record: dict[str, Any]) -> Path:
         out = sampling_folder(out, (mode, int(n)))
     path = record_path(out, record["shape"], record["method"], record["seed"])
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
-    return path
+    return write_json(path, record)
 
 
 def load_records(out: str | Path) -> list[dict[str, Any]]:

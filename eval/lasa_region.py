@@ -29,8 +29,6 @@ those the one closest to the demos, then to their centroid.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,6 +42,7 @@ from stablenode_policy.datasets.lasa import LasaShape, load_shape
 from stablenode_policy.eval.figures import save_figure
 from stablenode_policy.eval.lasa_plane import add_recipe_arguments, fit_stablenode
 from stablenode_policy.options import OPTIONS, add_options, integer, number
+from stablenode_policy.records import write_json
 
 __all__ = [
     "Region",
@@ -354,10 +353,7 @@ def run_region(
         "settings": trained.settings,
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    path = out / f"{shape_name}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
+    path = write_json(out / f"{shape_name}.json", record)
     return path, png, record
 
 

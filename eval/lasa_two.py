@@ -33,8 +33,6 @@ critical points in red, as Fig. 3a).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -46,6 +44,7 @@ from stablenode_policy.datasets.lasa import LasaShape, Normalization, load_shape
 from stablenode_policy.eval.figures import save_figure
 from stablenode_policy.eval.lasa_plane import add_recipe_arguments
 from stablenode_policy.options import OPTIONS, add_options
+from stablenode_policy.records import write_json
 
 __all__ = [
     "ATTRACTORS",
@@ -274,10 +273,7 @@ def run_two(
         "figures": [fields.name, lyap.name],
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    path = out / f"{stem}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, path)
+    path = write_json(out / f"{stem}.json", record)
     return path, record
 
 

@@ -143,8 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
     outcomes = None
     if args.trials_file is not None:
-        with open(args.trials_file) as f:
-            rows = [json.loads(line) for line in f if line.strip()]
+        from stablenode_policy.records import read_jsonl
+
+        rows = read_jsonl(args.trials_file)
         outcomes = {
             r["trial"]: bool(r["success"]) for r in rows if r["seed"] == args.seed + r["trial"]
         }

@@ -17,3 +17,12 @@ def _seeded():
     """Every test starts from the same random state, whatever ran before it."""
     torch.manual_seed(0)
     np.random.seed(0)  # noqa: NPY002 (the legacy global state, for code that draws from it)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that start a local Ray instance run one after another in one xdist worker
+    (``make test`` runs ``pytest -n 2 --dist loadgroup``): two Ray heads on one machine contend
+    for its cores and ports."""
+    for item in items:
+        if "ray" in item.name.split("[")[0].split("_"):
+            item.add_marker(pytest.mark.xdist_group("ray"))

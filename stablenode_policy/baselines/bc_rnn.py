@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from stablenode_policy.records import append_jsonl, open_jsonl, write_json
+
 __all__ = ["KINDS", "SETTINGS", "bc_rnn_config", "robomimic_modules", "train_bc_rnn"]
 
 #: The two BC-RNN rows: robomimic's paper-config settings for image and low-dim datasets.
@@ -208,9 +210,7 @@ def _check_dataset(dataset: Path, keys: list[str]) -> None:
 
 
 def _write_json(path: Path, value: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(value, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_json(path, value, indent=1, newline=True)
 
 
 def train_bc_rnn(
@@ -369,7 +369,7 @@ def train_bc_rnn(
 
     last: dict[str, Any] = {}
     last_save = wall_s
-    with (out / "log.jsonl").open("a", encoding="utf-8") as log:
+    with open_jsonl(out / "log.jsonl") as log:
         while not done():
             n = log_steps if steps is None else min(log_steps, steps - step)
             n = min(n, epoch_steps - step % epoch_steps)  # chunks end on epoch boundaries
@@ -389,8 +389,7 @@ def train_bc_rnn(
                 "wall_s": round(wall_s, 1),
                 "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
             }
-            log.write(json.dumps(last) + "\n")
-            log.flush()
+            append_jsonl(log, last, fsync=False)
             if progress:
                 print(
                     f"bc-rnn {kind}: step {step}, loss {last['loss']:.4f}, "
