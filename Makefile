@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MPLBACKEND := Agg
 
-.PHONY: run demo test test-fast setup lint clean
+.PHONY: run demo test test-fast docs setup lint clean
 
 setup: $(STAMP)
 
@@ -47,8 +47,13 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# The docs site (mkdocs.yml): guides and results from docs/, API pages from the docstrings;
+# strict, so a broken page or docstring fails `make test`. Built into runs/site.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
+
 # Two xdist workers (one per core); tests that start Ray share one worker (tests/conftest.py).
-test: lint
+test: lint docs
 	$(PY) -m pytest -q -n 2 --dist loadgroup --durations=10
 
 # The developer's loop: math, CLI and I/O, no simulator and nothing marked slow.

@@ -243,7 +243,8 @@ def train_bc_rnn(
         resume: Continue from ``out/resume.pt`` (it must exist); else ``out`` must hold no run.
         threads: torch threads.
         seed: robomimic's ``train.seed``.
-        backbone, filter_key: See :func:`bc_rnn_config`.
+        backbone: The image backbone (:func:`bc_rnn_config`).
+        filter_key: Train on ``mask/<filter_key>`` demos only (:func:`bc_rnn_config`).
         progress: Print a line per ``log_steps``.
 
     Returns:
