@@ -15,6 +15,7 @@ registers them, and so does ``gymnasium.make("stablenode_policy:StableNODE/Lift-
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import sys
 from pathlib import Path
 from typing import Any
@@ -61,11 +62,28 @@ __all__ = sorted(_PUBLIC)
 
 # envs/, datasets/ and eval/ are top-level folders that install as subpackages of this one
 # (pyproject's package-dir). Imported from a source checkout instead (the repository root on
-# sys.path, an installed copy or none), this folder lacks them: look for them beside it, so the
-# checkout imports the same package an install does.
+# sys.path, shadowing an installed copy or none), this folder lacks them: a finder maps the three
+# names onto the folders beside it, as an install does, so the checkout imports the same package.
 _here = Path(__file__).resolve().parent
+_MAPPED = ("envs", "datasets", "eval")
+
+
+class _CheckoutFinder:
+    """``stablenode_policy.{envs,datasets,eval}`` from the checkout's top-level folders."""
+
+    @staticmethod
+    def find_spec(name: str, path: Any = None, target: Any = None) -> Any:
+        head, _, sub = name.partition(".")
+        if head != __name__ or sub not in _MAPPED:
+            return None
+        init = _here.parent / sub / "__init__.py"
+        return importlib.util.spec_from_file_location(
+            name, init, submodule_search_locations=[str(init.parent)]
+        )
+
+
 if not (_here / "envs").is_dir() and (_here.parent / "envs" / "__init__.py").is_file():
-    __path__.append(str(_here.parent))  # type: ignore[name-defined]  # noqa: F821
+    sys.meta_path.append(_CheckoutFinder())
 
 
 def __getattr__(name: str) -> Any:

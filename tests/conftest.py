@@ -1,6 +1,13 @@
 import numpy as np
 import pytest
 import torch
+from hypothesis import settings
+
+# Every fuzzer replays: its examples are drawn from a seed fixed by the test's name (derandomize),
+# or from `pytest --hypothesis-seed=N`; a failure prints the blob that reproduces it
+# (@reproduce_failure) besides the falsifying example.
+settings.register_profile("replayable", derandomize=True, print_blob=True)
+settings.load_profile("replayable")
 
 
 @pytest.fixture

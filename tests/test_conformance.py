@@ -586,7 +586,6 @@ FLOW_BATCH_SHAPES = [(), (1,), (7,), (2, 5)]  # (*, d): a single point, 1-D and 
 def test_flow_batch_shapes(case):
     flow = case.make()
     d = case.dim
-    assert FLOW_BATCH_SHAPES
     for shape in FLOW_BATCH_SHAPES:
         n = math.prod(shape)
         flat = _points(n, d, seed=23, scale=2.0)

@@ -26,8 +26,23 @@ VALUES = [
 ]  # fmt: skip
 
 
+def _leaves() -> dict[str, argparse.ArgumentParser]:
+    """Every command's parser; a command with subcommands of its own (baseline) by those."""
+    leaves = {}
+    for name, parser in SUBPARSERS.items():
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if subs:
+            leaves |= {f"{name} {sub}": p for sub, p in subs[0].choices.items()}
+        else:
+            leaves[name] = parser
+    return leaves
+
+
+LEAVES = _leaves()
+
+
 def options(command: str) -> list[str]:
-    parser = SUBPARSERS[command]
+    parser = LEAVES[command]
     return sorted(s for a in parser._actions for s in a.option_strings if s not in ("-h", "--help"))
 
 
@@ -40,7 +55,11 @@ def argv_for(command: str):
     return st.lists(token, max_size=8)
 
 
-@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_the_fuzzed_commands_are_every_command():
+    assert {name.split()[0] for name in LEAVES} == set(COMMANDS)
+
+
+@pytest.mark.parametrize("command", sorted(LEAVES))
 def test_every_command_line_parses_or_is_a_usage_error(command):
     @settings(
         max_examples=EXAMPLES,
@@ -54,7 +73,7 @@ def test_every_command_line_parses_or_is_a_usage_error(command):
         err = io.StringIO()
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             try:
-                PARSER.parse_args([command, *argv])
+                PARSER.parse_args([*command.split(), *argv])
             except SystemExit as e:
                 assert e.code == 2, (argv, e.code)
                 # after the usage lines, the error line (a value with a newline in it may

@@ -211,7 +211,9 @@ def test_a_killed_collect_leaves_the_previous_dataset(tmp_path):
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not list(tmp_path.glob(".demos.hdf5.*")):
         time.sleep(0.2)
+    assert list(tmp_path.glob(".demos.hdf5.*")), "collect never began its new file"
     time.sleep(2.0)  # mid-collection
+    assert proc.poll() is None, "collect ended before it could be killed mid-way"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert path.read_bytes() == b"the previous dataset"

@@ -74,7 +74,8 @@ def test_no_flags_give_the_recipe_back():
     recipe = _Config(n=7, widths=(2, 3), limit=4.0)
     args = _parser(recipe).parse_args([])
     assert config_from_args(args, recipe, FIELDS) == recipe
-    assert config_from_args(build_parser().parse_args(["train"]), LIFT_TRAIN, ("lr",)) is not None
+    # train's own parser: no --lr given, the training config's lr comes back
+    assert config_from_args(build_parser().parse_args(["train"]), LIFT_TRAIN, ("lr",)) == LIFT_TRAIN
 
 
 def test_flags_parse_into_the_field_types():
