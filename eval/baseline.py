@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--filter-key", help="train on mask/FILTER_KEY demos only (default: all)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument(
+        "--records",
+        type=Path,
+        help="also copy the run's small records (log, config, checkpoint sidecars) here at "
+        "every checkpoint, e.g. a folder under eval/results/ to commit",
+    )
     OPTIONS["seed"].add(p, default=1, help="robomimic's train.seed")
     OPTIONS["threads"].add(p, default=1, help="torch CPU threads")
     OPTIONS["out"].add(p, default=Path("runs/bc_rnn"), help="run folder")
@@ -123,6 +129,7 @@ def _train(args: argparse.Namespace) -> int:
         backbone=args.backbone,
         filter_key=args.filter_key,
         progress=not args.no_progress,
+        records=args.records,
     )
     if last:
         print(

@@ -33,7 +33,8 @@ def image_run(wrist_demo, tmp_path_factory):
     from stablenode_policy.baselines.bc_rnn import train_bc_rnn
 
     out = tmp_path_factory.mktemp("bc") / "image"
-    train_bc_rnn(wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9)
+    records = out.parent / "records"
+    train_bc_rnn(wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9, records=records)
     return out
 
 
@@ -142,6 +143,13 @@ def test_checkpoints_load_through_robomimics_own_loader(image_run):
     assert action.shape == (7,) and np.isfinite(action).all()
     log = [json.loads(line) for line in (image_run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [2, 4] and all(np.isfinite(r["loss"]) for r in log)
+    # The small records travel to --records at each checkpoint; the weights do not.
+    records = image_run.parent / "records"
+    assert (records / "log.jsonl").read_text() == (image_run / "log.jsonl").read_text()
+    assert sorted(p.name for p in (records / "models").iterdir()) == [
+        "model_step_0000002.json",
+        "model_step_0000004.json",
+    ]
 
 
 def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tmp_path):

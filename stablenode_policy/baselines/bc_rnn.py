@@ -45,7 +45,14 @@ import numpy as np
 
 from stablenode_policy.records import append_jsonl, open_jsonl, write_json
 
-__all__ = ["KINDS", "SETTINGS", "bc_rnn_config", "robomimic_modules", "train_bc_rnn"]
+__all__ = [
+    "KINDS",
+    "SETTINGS",
+    "bc_rnn_config",
+    "copy_small_records",
+    "robomimic_modules",
+    "train_bc_rnn",
+]
 
 #: The two BC-RNN rows: robomimic's paper-config settings for image and low-dim datasets.
 #: ``epoch_steps``: gradient steps in one of robomimic's epochs (its learning-rate schedule and
@@ -209,6 +216,20 @@ def _check_dataset(dataset: Path, keys: list[str]) -> None:
         raise ValueError(f"{dataset}: {demos[0]} has no obs {', '.join(missing)}{hint}")
 
 
+def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[str]) -> Path:
+    """Copies a run's small records (everything but weights) into ``records``; returns it."""
+    import shutil
+
+    run, records = Path(run), Path(records)
+    (records / "models").mkdir(parents=True, exist_ok=True)
+    for name in ("meta.json", "config.json", "log.jsonl"):
+        if (run / name).exists():
+            shutil.copyfile(run / name, records / name)
+    for sidecar in (run / "models").glob("model_step_*.json"):
+        shutil.copyfile(sidecar, records / "models" / sidecar.name)
+    return records
+
+
 def _write_json(path: Path, value: Any) -> None:
     write_json(path, value, indent=1, newline=True)
 
@@ -228,6 +249,7 @@ def train_bc_rnn(
     backbone: str | None = None,
     filter_key: str | None = None,
     progress: bool = True,
+    records: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Trains (or resumes) robomimic's BC-RNN on ``dataset`` into ``out`` (module docstring).
 
@@ -246,6 +268,9 @@ def train_bc_rnn(
         backbone: The image backbone (:func:`bc_rnn_config`).
         filter_key: Train on ``mask/<filter_key>`` demos only (:func:`bc_rnn_config`).
         progress: Print a line per ``log_steps``.
+        records: A folder (e.g. under ``eval/results/``) that receives a copy of the run's
+            small records (``meta.json``, ``config.json``, ``log.jsonl``, the checkpoints'
+            ``.json`` sidecars) at every checkpoint, so the curve survives the run's machine.
 
     Returns:
         The last ``log.jsonl`` record.
@@ -367,6 +392,8 @@ def train_bc_rnn(
         tmp = state_path.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, state_path)
+        if records is not None:
+            copy_small_records(out, records)
 
     last: dict[str, Any] = {}
     last_save = wall_s
