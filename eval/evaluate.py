@@ -35,9 +35,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from stablenode_policy.baselines.robomimic_agent import RobomimicAgent, is_robomimic_checkpoint
 from stablenode_policy.checks import SetupError, check_int, check_number
 from stablenode_policy.envs.gl import require_headless_gl
+from stablenode_policy.eval.robomimic_agent import RobomimicAgent, is_robomimic_checkpoint
 from stablenode_policy.eval.scene import DISTRIBUTIONS, scene_of
 from stablenode_policy.eval.trials import (
     FAULTS,

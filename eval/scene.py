@@ -42,10 +42,10 @@ def scene_of(
     to the default ``LiftConfig`` are left out, except the rectangle and the horizon, so
     that records of the default scene keep their settings.
     """
-    from stablenode_policy.baselines.robomimic_agent import read_robomimic_checkpoint
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.env_args import lift_config_from_env_args
     from stablenode_policy.envs.lift import LiftConfig
+    from stablenode_policy.eval.robomimic_agent import read_robomimic_checkpoint
 
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"--distribution must be one of {DISTRIBUTIONS}, got {distribution!r}")

@@ -117,7 +117,7 @@ class LearnedPolicy:
 
 def _make_policy(spec: dict[str, Any]) -> Any:
     if spec["policy"] == "checkpoint" and spec.get("agent") == "robomimic":
-        from stablenode_policy.baselines.robomimic_agent import RobomimicAgent
+        from stablenode_policy.eval.robomimic_agent import RobomimicAgent
 
         return RobomimicAgent(spec["checkpoint"])
     if spec["policy"] == "checkpoint":

@@ -14,7 +14,7 @@ from test_datasets_robomimic import write_tiny
 from test_lift_model import tiny_checkpoint, train_argv, write_synthetic_file
 
 import stablenode_policy.checkpoint as checkpoint_module
-import stablenode_policy.eval.evaluate as evaluate_module
+import stablenode_policy.records as records_module
 from stablenode_policy.checkpoint import load_checkpoint, save_checkpoint
 from stablenode_policy.cli import main as cli_main
 from stablenode_policy.datasets import RobomimicWriter, load_demos
@@ -123,7 +123,7 @@ def test_trial_records_on_a_full_disk_stay_whole_and_resume(tmp_path, monkeypatc
         calls["n"] += 1
         raise FULL
 
-    monkeypatch.setattr(evaluate_module.os, "fsync", fsync_fills_up)
+    monkeypatch.setattr(records_module.os, "fsync", fsync_fills_up)
     argv = ["evaluate", "--policy", "blind", "--trials", "4", "--workers", "1"]
     argv += ["--out", str(out), "--no-progress"]
     assert cli_main(argv) == 2

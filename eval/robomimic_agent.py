@@ -72,7 +72,7 @@ class RobomimicAgent:
     def __init__(self, checkpoint: str | os.PathLike[str]) -> None:
         import torch
 
-        from .bc_rnn import robomimic_modules
+        from stablenode_policy.baselines.bc_rnn import robomimic_modules
 
         data = read_robomimic_checkpoint(checkpoint)
         if data is None:
