@@ -1,0 +1,89 @@
+"""The success-against-training-cost curve: which checkpoints of a peer's run it evaluates, what
+a StableNODE checkpoint's training cost is, and the records and figure it writes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from stablenode_policy.cli import main as cli_main
+from stablenode_policy.eval import peer_curve
+
+
+def fake_run(root, cpu_seconds):
+    run = root / "bc_rnn_image"
+    (run / "models").mkdir(parents=True)
+    meta = {"kind": "image", "backbone": "ShallowConv"}
+    (run / "meta.json").write_text(json.dumps(meta))
+    for i, cpu in enumerate(cpu_seconds):
+        stem = f"model_step_{1000 * (i + 1):07d}"
+        (run / "models" / f"{stem}.pth").write_bytes(b"weights")
+        (run / "models" / f"{stem}.json").write_text(
+            json.dumps({"step": 1000 * (i + 1), "cpu_s": cpu, **meta})
+        )
+    return run
+
+
+def test_it_picks_the_first_checkpoint_after_each_cpu_hour_and_the_last(tmp_path):
+    run = fake_run(tmp_path, [1700, 3500, 3700, 5300, 7300, 8000, 12000])
+    picked = [meta["cpu_s"] for _, meta in peer_curve.pick_checkpoints(run, 1.0)]
+    # 3600 s -> 3700; 7200 -> 7300; 10800 -> 12000 (the last too)
+    assert picked == [3700, 7300, 12000]
+    picked = [meta["cpu_s"] for _, meta in peer_curve.pick_checkpoints(run, 0.5)]
+    # 1800 -> 3500; 3600 -> 3700; 5400 and 7200 -> 7300 (one checkpoint serves both marks);
+    # 9000 -> 12000
+    assert picked == [3500, 3700, 7300, 12000]
+    with pytest.raises(ValueError, match="holds no checkpoints"):
+        peer_curve.pick_checkpoints(tmp_path / "empty", 1.0)
+
+
+def test_a_stablenode_checkpoint_costs_its_cpu_seconds_or_one_threads_wall_time(monkeypatch):
+    saved = {}
+    monkeypatch.setattr(
+        "stablenode_policy.checkpoint.load_checkpoint", lambda path, kind=None: saved[str(path)]
+    )
+    saved["a"] = {"train_cpu_seconds": 900.0, "train_seconds": 500.0, "command": ""}
+    saved["b"] = {"train_seconds": 583.0, "command": "stablenode train --threads 1 --out x"}
+    saved["c"] = {"train_seconds": 505.0, "command": "stablenode train --out x"}
+    saved["d"] = {"train_seconds": 505.0, "command": "stablenode train --threads 12"}
+    costs = [peer_curve.stablenode_cost(name) for name in "abcd"]
+    assert costs == [900.0, 583.0, None, None]
+
+
+def test_the_curve_writes_its_records_table_and_figure(tmp_path, monkeypatch):
+    run = fake_run(tmp_path, [1800, 3700, 7300])
+    evaluated = []
+
+    def point(out, name, checkpoint, trials, workers):
+        evaluated.append(name)
+        k = {"model_step_0002000": 10, "model_step_0003000": 30}.get(checkpoint.stem, 49)
+        return {"checkpoint": str(checkpoint), "trials": trials, "successes": k,
+                "wilson95": [k / trials - 0.1, min(1.0, k / trials + 0.1)], "errors": 0,
+                "policy_ms_per_step": 150.0}  # fmt: skip
+
+    monkeypatch.setattr(peer_curve, "_point", point)
+    monkeypatch.setattr(peer_curve, "stablenode_cost", lambda path: 583.0)
+    out = tmp_path / "curve"
+    curve = peer_curve.training_curve(out, [run], [tmp_path / "sn" / "model.pt"], trials=50)
+    assert evaluated == [
+        "bc_rnn_image/model_step_0002000",
+        "bc_rnn_image/model_step_0003000",
+        "stablenode/sn_model",
+    ]
+    points = curve["peers"]["bc_rnn_image"]["points"]
+    assert [(p["step"], p["cpu_s"], p["successes"]) for p in points] == [
+        (2000, 3700, 10),
+        (3000, 7300, 30),
+    ]
+    assert curve["stablenode"][0]["cpu_s"] == 583.0
+    assert json.loads((out / "curve.json").read_text()) == json.loads(json.dumps(curve))
+    table = (out / "curve.md").read_text()
+    assert "| BC-RNN image (ShallowConv) | `model_step_0003000.pth` | 2.03 | 30/50 |" in table
+    assert "| StableNODE | `model.pt` | 0.16 | 49/50 |" in table
+    assert (out / "curve.png").stat().st_size > 10_000
+
+
+def test_the_command_needs_something_to_draw(capsys):
+    assert cli_main(["baseline", "curve", "--out", "runs/never"]) == 2
+    assert "--run or --stablenode" in capsys.readouterr().err
