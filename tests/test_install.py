@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -23,8 +24,19 @@ MUJOCO_FAILS = ("3.10.0", "3.11.0", "3.12.0", "3.17.0", "4.0.0")
 def wheel(tmp_path_factory):
     """The wheel `pip wheel .` builds (its build backend from the package index)."""
     out = tmp_path_factory.mktemp("wheel")
+    # From a copy of the tracked files: setuptools writes build/ beside the sources it builds.
+    source = out / "source"
+    tracked = (
+        subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
+        .stdout.decode()
+        .split("\0")
+    )
+    for name in filter(None, tracked):
+        if (ROOT / name).is_file():
+            (source / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, source / name)
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(ROOT)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(source)],
         check=True,
         capture_output=True,
     )

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -260,7 +261,7 @@ def test_per_shape_table_bolds_the_best_of_each_row(bench):
 
 
 def test_training_time_table_reads_the_records(bench, capsys):
-    from stablenode_policy.eval.bench_lasa_train import main as bench_main
+    bench_main = _bench_lasa_train().main
 
     out, _ = bench
     assert bench_main(["--records", str(out)]) == 0
@@ -293,7 +294,7 @@ def test_common_summary_pools_only_the_pairs_every_method_has(bench, tmp_path):
 
 
 def test_training_benchmark_trains_each_method_here_and_writes_its_table(tmp_path, capsys):
-    from stablenode_policy.eval.bench_lasa_train import main as bench_main
+    bench_main = _bench_lasa_train().main
 
     out = tmp_path / "bench.md"
     args = ["--shapes", "Angle,Sine", "--methods", "stablenode,ef", "--steps", "2", "--out"]
@@ -331,3 +332,14 @@ def test_tables_only_rewrites_the_tables_from_the_records_and_trains_nothing(ben
     assert main(argv) == 0
     assert {name: (copy / name).read_text() for name in tables} == before
     assert sorted(p.relative_to(copy) for p in copy.rglob("*.json")) == records
+
+
+def _bench_lasa_train():
+    """benchmarks/bench_lasa_train.py (the benchmarks are scripts, not installed modules)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_lasa_train.py"
+    spec = importlib.util.spec_from_file_location("bench_lasa_train", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

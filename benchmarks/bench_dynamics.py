@@ -1,7 +1,7 @@
 """Benchmark of the stable field: the cost of f_hat against the nominal f alone, and of a
 dopri5 solve (with its number of function evaluations).
 
-Run: ``python -m stablenode_policy.eval.bench_dynamics`` (one torch thread, float32 and
+Run: ``python benchmarks/bench_dynamics.py`` (one torch thread, float32 and
 float64). Figures are medians over repeats; compare the ratios, which are measured in one run.
 """
 

@@ -1,6 +1,6 @@
 """Evaluation throughput of the two backends of ``stablenode evaluate`` on this machine.
 
-Run ``python -m stablenode_policy.eval.bench_backends --checkpoint checkpoints/lift120.pt``.
+Run ``python benchmarks/bench_backends.py --checkpoint checkpoints/lift120.pt``.
 The same seeded trials run with ``--backend processes`` and ``--backend ray`` (a local Ray
 instance on the loopback interface), with 1 and 2 workers each, into fresh folders. Prints
 trials/s for each, wall time from the call to the last record (start-up included: process

@@ -1,6 +1,6 @@
 """What re-planning from live frames costs per control step, and what each rate buys.
 
-Run ``python -m stablenode_policy.eval.bench_replan --checkpoint checkpoints/NAME.pt`` on a
+Run ``python benchmarks/bench_replan.py --checkpoint checkpoints/NAME.pt`` on a
 checkpoint trained with ``--replan-every``. For the open-loop policy (one plan from the first
 frame) and for each ``--rates`` value ``N`` (a live frame rendered and a plan made every ``N``
 steps until the gripper closes), it runs the same seeded episodes, with the cube pushed as
@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from stablenode_policy.options import HelpFormatter, integer
 
     parser = argparse.ArgumentParser(
-        prog="python -m stablenode_policy.eval.bench_replan",
+        prog="python benchmarks/bench_replan.py",
         description=__doc__.splitlines()[0],
         formatter_class=HelpFormatter,
     )

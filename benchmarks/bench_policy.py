@@ -1,6 +1,6 @@
 """How fast a trained Lift policy plans and how close evaluation runs to the simulator's bound.
 
-Run ``python -m stablenode_policy.eval.bench_policy --checkpoint checkpoints/lift120.pt``.
+Run ``python benchmarks/bench_policy.py --checkpoint checkpoints/lift120.pt``.
 Prints, on this machine, with one torch thread:
 
 - planning latency for one image (median of repeated ``policy.plan``; target under 10 ms),

@@ -1,6 +1,6 @@
 """How much the Gymnasium Lift env costs on top of robosuite.
 
-Run ``python -m stablenode_policy.eval.bench_env``. Prints, on this machine:
+Run ``python benchmarks/bench_env.py``. Prints, on this machine:
 
 - robosuite's bare step rate (the same Lift scene, zero actions, no rendering);
 - :class:`~stablenode_policy.envs.LiftEnv`'s step rate with no policy (zero actions);
@@ -85,7 +85,7 @@ def measure(horizon: int = 200, episodes: int = 5) -> dict[str, float]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m stablenode_policy.eval.bench_env")
+    parser = argparse.ArgumentParser(prog="python benchmarks/bench_env.py")
     parser.add_argument("--horizon", type=int, default=200, help="steps per episode")
     parser.add_argument("--episodes", type=int, default=5, help="timed repetitions")
     args = parser.parse_args(argv)

@@ -1,6 +1,6 @@
 """Soak: does one evaluation worker stay flat over thousands of trials?
 
-Run ``python -m stablenode_policy.eval.bench_soak --out eval/results/soak``. One process runs
+Run ``python benchmarks/bench_soak.py --out eval/results/soak``. One process runs
 the trials of ``stablenode evaluate`` one after another through the same
 :class:`~stablenode_policy.eval.trials.TrialRunner` a worker uses (the checkpoint's policy, its
 simulator, trial ``i`` with seed ``i``): ``--soft`` trials with soft resets, then ``--hard``
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     from stablenode_policy.options import OPTIONS, HelpFormatter, integer
 
     p = argparse.ArgumentParser(
-        prog="python -m stablenode_policy.eval.bench_soak",
+        prog="python benchmarks/bench_soak.py",
         description=__doc__.split("\n\n")[0],
         formatter_class=HelpFormatter,
     )

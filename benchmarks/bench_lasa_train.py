@@ -9,7 +9,7 @@ StableNODE's):
 - ``--shapes A,B``: train every method on those shapes now, one after another in this process,
   and time them (the same code path as the records).
 
-Run: ``python -m stablenode_policy.eval.bench_lasa_train --records eval/results/lasa`` or
+Run: ``python benchmarks/bench_lasa_train.py --records eval/results/lasa`` or
 ``... --shapes Angle,Sine --methods stablenode,dsd,ef``.
 """
 
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.out:
             head = (
                 f"Training seconds on one torch thread, seed {args.seed}, one method after "
-                f"another in one process (`python -m stablenode_policy.eval.bench_lasa_train "
+                f"another in one process (`python benchmarks/bench_lasa_train.py "
                 f"--shapes ... --methods {','.join(methods)}`); {os.cpu_count()} CPUs, load "
                 f"average {load:.2f} at the start and {os.getloadavg()[0]:.2f} at the end.\n"
             )
