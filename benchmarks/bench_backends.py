@@ -1,7 +1,7 @@
 """Evaluation throughput of the two backends of ``stablenode evaluate`` on this machine.
 
 Run ``python benchmarks/bench_backends.py --checkpoint checkpoints/lift120.pt``.
-The same seeded trials run with ``--backend processes`` and ``--backend ray`` (a local Ray
+The same seeded trials run with ``--backend local`` and ``--backend ray`` (a local Ray
 instance on the loopback interface), with 1 and 2 workers each, into fresh folders. Prints
 trials/s for each, wall time from the call to the last record (start-up included: process
 spawn, or Ray's start plus its actors), and the ratio ray / processes at each worker count.
@@ -31,7 +31,7 @@ def measure(
     records: dict[tuple[str, int], list] = {}
     with tempfile.TemporaryDirectory() as root:
         for n in workers:
-            for backend in ("processes", "ray"):
+            for backend in ("local", "ray"):
                 t0 = time.perf_counter()
                 records[backend, n] = evaluate(
                     Path(root) / f"{backend}{n}",
@@ -60,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("| workers | processes trials/s | ray trials/s | ray / processes |")
     print("|---:|---:|---:|---:|")
     for n in args.workers:
-        proc, ray = rates["processes", n], rates["ray", n]
+        proc, ray = rates["local", n], rates["ray", n]
         print(f"| {n} | {proc:.3f} | {ray:.3f} | {ray / proc:.3f} |")
     return 0
 

@@ -62,7 +62,7 @@ __all__ = [
 POLICIES = ("checkpoint", "blind", "expert")
 #: The learned gripper's stall rule by default (``--stall-steps``).
 STALL_STEPS = TrackerConfig().stall_steps
-BACKENDS = ("processes", "ray")
+BACKENDS = ("local", "ray")
 
 
 # ---------------------------------------------------------------- the run (main side)
@@ -96,7 +96,7 @@ def evaluate(
     compile: bool = False,
     video: int = 0,
     progress: bool = True,
-    backend: str = "processes",
+    backend: str = "local",
     address: str | None = None,
     trials_per_task: int = 8,
     faults: Mapping[int, str] | None = None,
@@ -128,7 +128,7 @@ def evaluate(
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
         progress: Show a progress bar with the running success rate.
-        backend: ``"processes"`` (local worker processes) or ``"ray"`` (Ray tasks on
+        backend: ``"local"`` (local worker processes) or ``"ray"`` (Ray tasks on
             ``workers`` actors, each holding one simulator); the records are the same.
         address: The Ray cluster to join (``"auto"``, ``"HOST:PORT"``); ``None`` starts a
             local instance with ``workers`` CPUs on the loopback interface.
@@ -440,13 +440,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--video", type=int, default=0, metavar="N", help="mp4s of the first N trials")
     OPTIONS["out"].add(p, default=Path("runs/evaluate"), help="folder for records and tables")
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="processes",
-        help="local worker processes, or Ray tasks (pip install 'stablenode-policy[ray]')",
-    )
-    add_options(p, "address")
+    add_options(p, "backend", "address")
     p.add_argument("--trials-per-task", type=int, default=8, help="with --backend ray")
     add_options(p, "no_progress")
 

@@ -235,14 +235,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seeds", type=int, default=1, help="train every pair with seeds SEED .. SEED+N-1"
     )
-    p.add_argument(
-        "--backend",
-        choices=BACKENDS,
-        default="local",
-        help="one pair after another here, or one Ray task per (shape, method, seed) "
-        "(pip install 'stablenode-policy[ray]')",
-    )
-    add_options(p, "address")
+    add_options(p, "backend", "address")
     OPTIONS["workers"].add(p, help="CPUs of a local Ray instance")
     p.add_argument(
         "--variant",

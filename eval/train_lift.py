@@ -334,9 +334,6 @@ def train_lift(
     )
     if writer is not None:
         writer.close()
-    if start_step >= train_config.steps and rank == 0:  # nothing ran
-        save(start_step)
-        write_metrics(out, losses, final=True)
     # The last checkpoint is written before any rank returns its path.
     barrier()
     return path

@@ -299,7 +299,7 @@ class TrialRunner:
 
 
 def pool_worker(spec: dict[str, Any], tasks: Any, results: Any, worker_id: int) -> None:
-    """One worker process of the processes backend (spawned, so module level): runs the
+    """One worker process of the local backend (spawned, so module level): runs the
     ``(trial, seed)`` tasks it gets until ``None``, reporting ``("start" | "done", ...)``."""
     runner = TrialRunner(spec)
     parent = os.getppid()

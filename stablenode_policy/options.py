@@ -134,9 +134,11 @@ OPTIONS: dict[str, Option] = {
         ),
         _option(
             "--backend",
-            choices=("processes", "ray"),
-            default="processes",
-            help="local worker processes, or Ray tasks (pip install 'stablenode-policy[ray]')",
+            choices=("local", "ray"),
+            default="local",
+            help="where the jobs run: local, on this machine (evaluate: --workers processes; "
+            "lasa: one pair after another), or as Ray tasks (pip install "
+            "'stablenode-policy[ray]')",
         ),
         _option(
             "--address",
