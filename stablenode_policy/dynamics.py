@@ -64,6 +64,15 @@ class StableDynamics(nn.Module):
             :class:`ConvexLyapunov`'s hand-written gradient, built from differentiable
             operations: the same values to round-off, fewer and cheaper autograd nodes).
             Solves that do not train always use the hand-written gradient where there is one.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import MLP, ConvexLyapunov, StableDynamics
+        >>> dyn = StableDynamics(MLP(2, 2), ConvexLyapunov(2), alpha=1.0, eps=1e-4, s=10.0)
+        >>> x = torch.randn(64, 2)
+        >>> t = dyn.terms(x)  # V, grad V, f, L, u and f_hat = f + u at x
+        >>> bool(((t.grad_V * t.f_hat).sum(-1) <= 1e-5).all())  # V never increases along f_hat
+        True
     """
 
     def __init__(

@@ -37,6 +37,12 @@ def images_to_tensor(images: np.ndarray | Tensor, dtype: torch.dtype | None = No
 
     Returns:
         Tensor with shape ``(B, 3, H, W)``, values in ``[0, 1]``.
+
+    Example:
+        >>> import numpy as np
+        >>> from stablenode_policy import images_to_tensor
+        >>> images_to_tensor(np.zeros((5, 84, 84, 3), np.uint8)).shape  # HWC uint8 -> NCHW float
+        torch.Size([5, 3, 84, 84])
     """
     x = torch.as_tensor(np.asarray(images) if not isinstance(images, Tensor) else images)
     if x.dtype != torch.uint8:
@@ -64,6 +70,12 @@ class ConvEncoder(nn.Module):
             is a ``(3, H, W)`` buffer, zero until :meth:`set_input_mean` stores a mean image
             (saved with the weights). Subtracting the training frames' mean image leaves what
             differs between scenes (the cube, the arm's start pose) on a zero background.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import ConvEncoder
+        >>> ConvEncoder(latent_dim=7)(torch.zeros(2, 3, 84, 84)).shape
+        torch.Size([2, 7])
     """
 
     def __init__(

@@ -64,6 +64,14 @@ class AffineCoupling(nn.Module):
             first :math:`\lfloor d/2 \rfloor` are transformed (the "reversed order" layer).
         conditioner: factory ``(n_in, n_out) -> module``; the module returns
             :math:`[s_k, t_k]` concatenated, shape ``(B, 2 n_transformed)``.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import AffineCoupling
+        >>> layer = AffineCoupling(2)
+        >>> x = torch.randn(4, 2)
+        >>> torch.allclose(layer(x)[:, 0], x[:, 0])  # the first half passes through
+        True
     """
 
     def __init__(self, dim: int, swap: bool = False, conditioner: Conditioner | None = None):
@@ -114,6 +122,14 @@ class CouplingFlow(nn.Module):
         n_layers: number of coupling layers, alternating which half conditions.
         hidden: hidden widths of the default MLP conditioner.
         conditioner: a factory ``(n_in, n_out) -> module`` replacing the MLP.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import CouplingFlow
+        >>> psi = CouplingFlow(2, n_layers=3)
+        >>> x = torch.randn(10, 2)
+        >>> torch.allclose(psi.inverse(psi(x)), x, atol=1e-5)  # exactly invertible (eq. 6)
+        True
     """
 
     def __init__(

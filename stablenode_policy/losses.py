@@ -50,6 +50,13 @@ def average_hausdorff(
 
     Returns:
         :math:`L_H` per batch element, shape ``(B,)``; differentiable in both arguments.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import average_hausdorff
+        >>> a = torch.tensor([[[0.0, 0.0], [1.0, 0.0]]])
+        >>> float(average_hausdorff(a, a))  # eq. (8): zero between a set and itself
+        0.0
     """
     for name, x in (("pred", pred), ("target", target)):
         if not isinstance(x, Tensor) or x.ndim != 3:

@@ -145,6 +145,15 @@ class ConvexLyapunov(Lyapunov):
         center: the attractor :math:`c`, shape ``(d,)``.
         hidden: ICNN hidden widths.
         q: weight of the quadratic term, ``> 0``.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import ConvexLyapunov
+        >>> V = ConvexLyapunov(2, center=[0.5, -0.3])
+        >>> float(V(torch.tensor([[0.5, -0.3]])).detach())  # zero at its attractor
+        0.0
+        >>> bool((V(torch.randn(100, 2)) > 0).all())  # positive elsewhere
+        True
     """
 
     def __init__(
@@ -249,6 +258,14 @@ class SigmoidBlendLyapunov(Lyapunov):
         v2: candidate for the second attractor.
         gamma: sigmoid scale :math:`\gamma > 0` (in inverse units of ``x``).
         form: ``"harmonic"`` (exact zeros) or ``"convex"`` (the paper's formula).
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import ConvexLyapunov, SigmoidBlendLyapunov
+        >>> V1, V2 = ConvexLyapunov(2, center=[1.0, 0.0]), ConvexLyapunov(2, center=[-1.0, 0.0])
+        >>> V = SigmoidBlendLyapunov(V1, V2)
+        >>> V(torch.tensor([[1.0, 0.0], [-1.0, 0.0]])).abs().max().item() < 1e-6  # zero at both
+        True
     """
 
     def __init__(
@@ -308,6 +325,14 @@ class ProductLyapunov(Lyapunov):
     Arguments:
         vs: the single-attractor factors :math:`V_i`, all of one ``dim``.
         normalize: divide each factor by :math:`D_i`.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import ConvexLyapunov, ProductLyapunov
+        >>> V1, V2 = ConvexLyapunov(2, center=[1.0, 0.0]), ConvexLyapunov(2, center=[-1.0, 0.0])
+        >>> V = ProductLyapunov([V1, V2])
+        >>> V(torch.tensor([[1.0, 0.0], [-1.0, 0.0]])).abs().max().item() < 1e-6  # zero at both
+        True
     """
 
     def __init__(self, vs: Sequence[Lyapunov], normalize: bool = True) -> None:

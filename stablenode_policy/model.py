@@ -43,6 +43,11 @@ class SolverConfig:
         rtol, atol: tolerances of the adaptive solver.
         step_size: step of the fixed-step solvers; ``None`` steps on the output times ``t``.
         adjoint: gradients by the adjoint ODE instead of autodiff through the solver.
+
+    Example:
+        >>> from stablenode_policy import SolverConfig
+        >>> SolverConfig(method="euler", step_size=0.05).method
+        'euler'
     """
 
     method: str = "dopri5"
@@ -80,6 +85,15 @@ class StableNODE(nn.Module):
             them a bijective :math:`\psi` ties :math:`x_0` to the output's start
             :math:`z(t_0)`, so an image changes the path only by moving its start.
         solver: a :class:`SolverConfig`, or its fields as keyword arguments.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import MLP, ConvexLyapunov, CouplingFlow, StableDynamics
+        >>> from stablenode_policy import StableNODE
+        >>> dyn = StableDynamics(MLP(2, 2), ConvexLyapunov(2), alpha=1.0, eps=1e-4, s=10.0)
+        >>> model = StableNODE(dyn, flow=CouplingFlow(2), attractors=[[0.5, -0.3]])
+        >>> model(torch.randn(16, 2), torch.linspace(0, 5, 50)).shape  # (starts, times, outputs)
+        torch.Size([16, 50, 2])
     """
 
     def __init__(

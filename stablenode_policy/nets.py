@@ -32,6 +32,12 @@ class MLP(nn.Module):
         n_out: output width.
         hidden: hidden layer widths.
         activation: one of ``"tanh"``, ``"softplus"``, ``"silu"``, ``"elu"``.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import MLP
+        >>> MLP(2, 3, hidden=(16,))(torch.zeros(5, 2)).shape
+        torch.Size([5, 3])
     """
 
     def __init__(
@@ -74,6 +80,14 @@ class ICNN(nn.Module):
         hidden: widths of the hidden layers.
         affine_output: include the output skip :math:`W_K x + b_K`. An affine term cancels in
             a first-order anchored :class:`ConvexLyapunov`, which therefore leaves it out.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import ICNN
+        >>> g = ICNN(2, hidden=(8, 8))
+        >>> x, y = torch.randn(2, 100, 2)
+        >>> bool((g((x + y) / 2) <= (g(x) + g(y)) / 2 + 1e-6).all())  # convex
+        True
     """
 
     def __init__(
