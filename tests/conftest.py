@@ -29,7 +29,8 @@ def _seeded():
 def pytest_collection_modifyitems(config, items):
     """Tests that start a local Ray instance run one after another in one xdist worker
     (``make test`` runs ``pytest -n 2 --dist loadgroup``): two Ray heads on one machine contend
-    for its cores and ports."""
+    for its cores and ports. Starting Ray takes seconds, so they are ``slow`` too."""
     for item in items:
         if "ray" in item.name.split("[")[0].split("_"):
             item.add_marker(pytest.mark.xdist_group("ray"))
+            item.add_marker(pytest.mark.slow)

@@ -150,6 +150,7 @@ def test_ef_training_reduces_the_velocity_loss_on_a_lasa_shape():
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
 
 
+@pytest.mark.slow
 def test_ef_with_the_benchmark_recipe_does_not_diverge_on_snake():
     """Regression: with a squared-error loss EF's Snake loss jumped from 0.04 to 3e8 at step
     ~150 (a few points of a nearly singular J_psi own the gradient); the original's smooth L1
@@ -176,6 +177,7 @@ def test_ef_with_the_benchmark_recipe_does_not_diverge_on_snake():
         fit_ef(ef, torch.zeros(4, 2), torch.zeros(4, 2), steps=1, loss="l2")
 
 
+@pytest.mark.slow
 def test_ef_ends_with_the_weights_of_its_lowest_full_loss():
     """With the check every 5 steps, the model ends with the weights that had the lowest loss
     over all points among those after 5, 10, ..., 60 steps: the same as the lowest of 12 runs

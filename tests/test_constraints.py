@@ -148,6 +148,7 @@ class _Spiral(nn.Module):
         return x @ self.A.T
 
 
+@pytest.mark.slow
 @pytest.mark.usefixtures("float64")
 def test_random_starts_never_leave_the_region_and_converge():
     V = _region()
@@ -196,6 +197,7 @@ def _segment_distance(a, b, c):
     return np.linalg.norm(a + u[:, None] * ab - c, axis=-1)
 
 
+@pytest.mark.slow
 def test_random_starts_check_counts_the_free_paths_through_an_obstacle():
     """With a zero nominal field and V = q|x|^2, the field without walls is radial: each start
     runs straight to the origin, so the starts that enter an obstacle are those whose segment
