@@ -36,6 +36,7 @@ def test_the_readme_snippet_as_written_lifts_the_cube_on_seed_0(where, tmp_path)
     assert out.stdout.strip().splitlines()[-1] == "True"
 
 
+@pytest.mark.sim
 @pytest.mark.parametrize("seed", [0, 7])
 def test_the_readme_loop_lifts_the_cube_from_pixels_alone(seed):
     from stablenode_policy import StableNODEPolicy

@@ -391,6 +391,7 @@ def test_train_resumes_exactly(tmp_path):
     assert policy.plan(np.zeros((84, 84, 3), np.uint8)).shape[2] == 3
 
 
+@pytest.mark.sim
 def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_path):
     data = write_synthetic_file(tmp_path / "demos.hdf5", 5)
     out = tmp_path / "aug"
