@@ -1,8 +1,11 @@
 r"""Does this tree behave as another revision does? The check behind a behaviour-preserving change.
 
-    python eval/same_behaviour.py --baseline REV [--frames 200] [--trials 4] [--skip-compiled]
+    python eval/same_behaviour.py --baseline-tree DIR [--frames 200] [--trials 4] [--skip-compiled]
+    python eval/same_behaviour.py --baseline REV ...
 
-Checks out ``REV`` into a temporary git worktree and, for that tree and this one, each in its
+Compares this tree with another one: ``--baseline-tree DIR``, a copy of it on disk (an unpacked
+release, or ``git archive REV | tar -x -C DIR`` made beforehand), needs no git at run time;
+``--baseline REV`` checks ``REV`` out into a temporary git worktree first. For each tree, in its
 own process that imports the package from that tree alone:
 
 1. every shipped checkpoint (``checkpoints/*.pt`` of this tree) plans waypoints on the same
@@ -11,7 +14,7 @@ own process that imports the package from that tree alone:
 2. ``stablenode verify`` on ``checkpoints/lift120.pt`` (its verdict and counts);
 3. a 3-step ``stablenode lasa`` pair on Angle for every method (StableNODE's default and
    ``paper`` recipes, DSD, EF): the records;
-4. a ``--trials``-trial ``stablenode evaluate`` of ``checkpoints/lift120.pt``: the trial
+4. a ``--trials``-trial ``stablenode evaluate`` of ``checkpoints/lift120_image.pt``: the trial
    records.
 
 Records are compared field by field with timing fields (seconds, dates, the code revision,
@@ -153,7 +156,7 @@ def fingerprint(tree: Path, frames_path: Path, work: Path, trials: int, compiled
 
     with _quiet():
         rc = main(
-            ["evaluate", "--checkpoint", str(ROOT / "checkpoints/lift120.pt"), "--policy",
+            ["evaluate", "--checkpoint", str(ROOT / "checkpoints/lift120_image.pt"), "--policy",
              "checkpoint", "--trials", str(trials), "--workers", "1", "--seed", "0", "--out",
              str(work / "evaluate"), "--no-progress"]
         )  # fmt: skip
@@ -249,7 +252,8 @@ def render_frames(n: int, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--baseline", help="git revision to compare this tree with")
+    p.add_argument("--baseline", help="git revision to compare this tree with (needs git)")
+    p.add_argument("--baseline-tree", type=Path, help="a copy of the tree to compare with")
     p.add_argument("--frames", type=int, default=200, help="first frames planned on (default 200)")
     p.add_argument("--trials", type=int, default=4, help="Lift evaluation trials (default 4)")
     p.add_argument("--atol", type=float, default=1e-6, help="waypoint tolerance, m (default 1e-6)")
@@ -265,14 +269,16 @@ def main(argv: list[str] | None = None) -> int:
         # paths inside the work folder name the tree's own subfolder: compare them relative
         (work / "fingerprint.json").write_text(json.dumps(fp).replace(str(work), "<work>"))
         return 0
-    if not args.baseline:
-        p.error("--baseline is required")
+    if bool(args.baseline) == bool(args.baseline_tree):
+        p.error("give --baseline REV or --baseline-tree DIR")
+    if args.baseline_tree and not (args.baseline_tree / "stablenode_policy").is_dir():
+        p.error(f"--baseline-tree {args.baseline_tree} holds no stablenode_policy/")
     work = Path(args.work or tempfile.mkdtemp(prefix="same-behaviour-"))
     work.mkdir(parents=True, exist_ok=True)
     frames = work / "frames.npz"
     if not frames.exists():
         render_frames(args.frames, frames)
-    wt = work / "baseline-tree"
+    wt = args.baseline_tree or work / "baseline-tree"
     if not wt.exists():
         subprocess.run(
             ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(wt), args.baseline],
@@ -290,16 +296,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label}: {tree} ...", flush=True)
             subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": ""})
     finally:
-        subprocess.run(
-            ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)],
-            capture_output=True,
-        )
+        if not args.baseline_tree:
+            subprocess.run(
+                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)],
+                capture_output=True,
+            )
     rows = compare(work / "baseline", work / "this", args.atol)
     width = max(len(r[0]) for r in rows)
     for name, same, detail in rows:
         print(f"{'same' if same else 'DIFFERENT':9s} {name:{width}s}  {detail}")
     bad = sum(not r[1] for r in rows)
-    print(f"{len(rows) - bad} of {len(rows)} checks the same as {args.baseline}")
+    print(f"{len(rows) - bad} of {len(rows)} checks the same as {args.baseline or wt}")
     return 1 if bad else 0
 
 

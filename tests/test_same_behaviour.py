@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from stablenode_policy.eval.same_behaviour import differences
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,3 +50,16 @@ def test_use_tree_imports_the_package_from_the_given_tree(tmp_path):
         check=True,
     ).stdout.split()
     assert out == ["copy", str(pkg / "__init__.py"), "copy"]
+
+
+def test_a_baseline_is_a_revision_or_a_tree_on_disk_not_both(tmp_path, capsys):
+    from stablenode_policy.eval.same_behaviour import main
+
+    for argv in ([], ["--baseline", "HEAD", "--baseline-tree", str(tmp_path)]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+    assert "give --baseline REV or --baseline-tree DIR" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--baseline-tree", str(tmp_path)])  # no package there
+    assert "holds no stablenode_policy/" in capsys.readouterr().err
