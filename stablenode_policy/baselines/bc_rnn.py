@@ -230,10 +230,6 @@ def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[s
     return records
 
 
-def _write_json(path: Path, value: Any) -> None:
-    write_json(path, value, indent=1, newline=True)
-
-
 def train_bc_rnn(
     dataset: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -345,14 +341,15 @@ def train_bc_rnn(
     else:
         out.mkdir(parents=True, exist_ok=True)
         (out / "models").mkdir(exist_ok=True)
-        _write_json(out / "meta.json", meta)
-        _write_json(out / "config.json", json.loads(config.dump()))
+        write_json(out / "meta.json", meta, indent=1, newline=True)
+        write_json(out / "config.json", json.loads(config.dump()), indent=1, newline=True)
     trainset = TrainUtils.dataset_factory(config, obs_keys=shape_meta["all_obs_keys"])
+    sampler = trainset.get_dataset_sampler()
     loader = torch.utils.data.DataLoader(
         trainset,
-        sampler=trainset.get_dataset_sampler(),
+        sampler=sampler,
         batch_size=config.train.batch_size,
-        shuffle=trainset.get_dataset_sampler() is None,
+        shuffle=sampler is None,
         num_workers=0,
         drop_last=True,
     )
@@ -372,9 +369,11 @@ def train_bc_rnn(
             shape_meta=shape_meta,
             ckpt_path=str(out / "models" / f"{name}.pth"),
         )
-        _write_json(
+        write_json(
             out / "models" / f"{name}.json",
             {"step": step, "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1), **meta},
+            indent=1,
+            newline=True,
         )
         state = {
             "meta": meta,
