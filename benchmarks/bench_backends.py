@@ -24,7 +24,7 @@ def measure(
 ) -> dict[tuple[str, int], float]:
     """Trials/s of every (backend, workers); see the module docstring. Without a checkpoint
     the blind scripted policy runs (simulator cost only)."""
-    from stablenode_policy.eval.evaluate import evaluate
+    from stablenode_policy.eval.success.evaluate import evaluate
 
     policy = "blind" if checkpoint is None else "checkpoint"
     rates: dict[tuple[str, int], float] = {}

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stablenode_policy.eval.lasa_records import RECORD_METHODS, load_records
-from stablenode_policy.eval.lasa_train import train_lasa
+from stablenode_policy.eval.lasa.records import RECORD_METHODS, load_records
+from stablenode_policy.eval.lasa.training import train_lasa
 
 __all__ = ["main", "time_training", "train_seconds_table"]
 

@@ -29,8 +29,8 @@ def measure(checkpoint: str, trials: int = 20, repeats: int = 50) -> dict[str, f
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
-    from stablenode_policy.eval.train_support import dataset_rectangle
-    from stablenode_policy.eval.trials import LearnedPolicy, run_trial
+    from stablenode_policy.eval.success.trials import LearnedPolicy, run_trial
+    from stablenode_policy.lift.training import dataset_rectangle
 
     torch.set_num_threads(1)
     policy = LearnedPolicy(checkpoint, None)

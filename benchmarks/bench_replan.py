@@ -48,8 +48,8 @@ def measure(
 
     import stablenode_policy.envs.lift as lift
     from stablenode_policy.envs.lift import LiftEnv
-    from stablenode_policy.eval.scene import scene_of
-    from stablenode_policy.eval.trials import LearnedPolicy, run_trial
+    from stablenode_policy.eval.success.scene import scene_of
+    from stablenode_policy.eval.success.trials import LearnedPolicy, run_trial
 
     torch.set_num_threads(1)
     scene = scene_of(Path(checkpoint), "checkpoint", None, None)

@@ -2,12 +2,12 @@
 
 Run ``python benchmarks/bench_soak.py --out eval/results/soak``. One process runs
 the trials of ``stablenode evaluate`` one after another through the same
-:class:`~stablenode_policy.eval.trials.TrialRunner` a worker uses (the checkpoint's policy, its
-simulator, trial ``i`` with seed ``i``): ``--soft`` trials with soft resets, then ``--hard``
-trials with hard resets (a new MuJoCo model and render context each episode, where offscreen
-renderers are known to leak). Every ``--every`` trials it samples the process's resident memory
-(RSS), open file descriptors and threads. It writes ``OUT/soak.jsonl`` (one sample per line, as
-they come), ``OUT/soak.json`` (the verdict) and ``OUT/soak.png`` (the curves), and prints, per
+:class:`~stablenode_policy.eval.success.trials.TrialRunner` a worker uses (the checkpoint's
+policy, its simulator, trial ``i`` with seed ``i``): ``--soft`` trials with soft resets, then
+``--hard`` trials with hard resets (a new MuJoCo model and render context each episode, where
+offscreen renderers are known to leak). Every ``--every`` trials it samples the process's resident
+memory (RSS), open file descriptors and threads. It writes ``OUT/soak.jsonl`` (one sample per line,
+as they come), ``OUT/soak.json`` (the verdict) and ``OUT/soak.png`` (the curves), and prints, per
 phase, the RSS growth from trial ``--settle`` to the end against the 50 MB target and the
 change in descriptors and threads (target: none).
 """
@@ -52,8 +52,8 @@ def soak(
     import torch
     from tqdm.auto import tqdm
 
-    from stablenode_policy.eval.scene import scene_of
-    from stablenode_policy.eval.trials import TrialRunner
+    from stablenode_policy.eval.success.scene import scene_of
+    from stablenode_policy.eval.success.trials import TrialRunner
 
     torch.set_num_threads(1)
     out = Path(out)

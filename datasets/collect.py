@@ -15,6 +15,9 @@ Example::
 
     stablenode collect --demos 120 --out datasets/lift_scripted.hdf5 --seed 0
     stablenode collect --demos 120 --out datasets/lift_wide.hdf5 --rect 0.08 0.08
+
+Why one module: the command end to end, from one seeded attempt to the file (styles, pushes,
+workers, replaying frames, writing), each step small and used only here.
 """
 
 from __future__ import annotations

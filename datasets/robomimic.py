@@ -12,6 +12,9 @@ The schema (robomimic v0.1+, as in its released ``lift/ph/image.hdf5``)::
     mask/train, mask/valid      demo names (bytes)
 
 Image observations are uint8 ``(T, H, W, 3)``, upright.
+
+Why one module: the schema's writer and its reader, side by side, so that neither changes
+without the other (the round-trip tests hold them together).
 """
 
 from __future__ import annotations

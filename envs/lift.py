@@ -28,6 +28,9 @@ References:
     Zhu et al., "robosuite: A Modular Simulation Framework and Benchmark for Robot Learning",
     2020. Mandlekar et al., "What Matters in Learning from Offline Human Demonstrations for
     Robot Manipulation" (robomimic), 2021.
+
+Why one module: the env and its scene in one place (configuration, reset, stepping, rendering,
+the camera's projection, pushes): the only code that touches robosuite's Lift.
 """
 
 from __future__ import annotations

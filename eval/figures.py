@@ -15,14 +15,14 @@ import numpy as np
 import torch
 
 from stablenode_policy.dynamics import StableDynamics
-from stablenode_policy.eval.verify_subjects import Subject, output_attractors
+from stablenode_policy.eval.certificate.subjects import Subject, output_attractors
 from stablenode_policy.lyapunov import Lyapunov
 from stablenode_policy.model import StableNODE
+from stablenode_policy.records import save_figure
 from stablenode_policy.solvers import integrate_each
 from stablenode_policy.theorem1 import CriticalPoint, SettleResult
 
 __all__ = [
-    "save_figure",
     "draw_lyapunov",
     "draw_streamlines",
     "draw_verify",
@@ -32,17 +32,6 @@ __all__ = [
 
 _PLOTTED = 32  # box starts drawn in the verify figure
 _PLOTTED_GRID = 49  # grid starts drawn
-
-
-def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
-    """Write ``fig`` to ``path`` (its folder made if missing), close it, return the path."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
-    return path
 
 
 def _grid_terms(
@@ -196,8 +185,8 @@ def draw_verify(
 
     Arguments:
         subject: the verified model and how to read its spaces.
-        detail: the per-start arrays of :func:`~stablenode_policy.eval.verify.verify` with
-            ``details=True``.
+        detail: the per-start arrays of
+            :func:`~stablenode_policy.eval.certificate.verify.verify` with ``details=True``.
         report: its report (``box`` and ``verdict`` are drawn).
         path: output image file (``.png``).
     """

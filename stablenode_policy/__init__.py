@@ -55,7 +55,7 @@ _PUBLIC: dict[str, str] = {
     "LiftEnv": ".envs.lift",
     "LiftConfig": ".envs.lift",
     "load_demos": ".datasets.robomimic",
-    "RobomimicAgent": ".eval.robomimic_agent",
+    "RobomimicAgent": ".eval.peers.robomimic_agent",
 }
 
 __all__ = sorted(_PUBLIC)

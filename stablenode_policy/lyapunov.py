@@ -8,6 +8,10 @@ The attractors can be reassigned (``lyap.attractors = x_star``) with a tensor th
 graph: :class:`~stablenode_policy.model.StableNODE` does so before every solve with
 :math:`x^*_i = \psi_\theta^{-1}(z^*_i)`, so the loss also trains the output map through them.
 
+Why one module: the three candidates are one family built on one base class (its attractor
+handling, the ICNN anchoring), tested as one by the conformance suite; apart, each would
+import the others' pieces.
+
 References:
     Amos, Xu and Kolter. Input Convex Neural Networks. ICML 2017.
     Kolter and Manek. Learning Stable Deep Dynamics Models. NeurIPS 2019.

@@ -125,6 +125,7 @@ OPTIONS: dict[str, Option] = {
         _option("--threads", type=integer(1), help="torch CPU threads (default: torch's)"),
         _option("--force", action="store_true", help="start over, replacing what OUT holds"),
         _option("--trials", type=integer(1), default=1000, help="trials to run"),
+        _option("--checkpoint", type=Path, help="a checkpoint (model.pt of stablenode train)"),
         _option(
             "--rect",
             type=number(0, strict=True),

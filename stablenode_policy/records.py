@@ -4,7 +4,7 @@ A JSON record is written to a temporary file beside its destination and renamed 
 reader (or a run killed mid-write) sees the old file or the new one, never half of one. A JSONL
 log is appended one line at a time and flushed (and ``fsync``-ed) per line; a writer killed mid-line
 leaves a torn last line, which :func:`read_jsonl` ignores and :func:`open_jsonl` cuts before
-appending after it. Standard library only.
+appending after it. Standard library only (:func:`save_figure` takes a matplotlib figure).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["append_jsonl", "open_jsonl", "read_jsonl", "write_json"]
+__all__ = ["append_jsonl", "open_jsonl", "read_jsonl", "save_figure", "write_json"]
 
 
 def write_json(
@@ -66,3 +66,14 @@ def append_jsonl(log: IO[str], record: dict[str, Any], *, fsync: bool = True) ->
     log.flush()
     if fsync:
         os.fsync(log.fileno())
+
+
+def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """Writes ``fig`` to ``path`` (its folder made if missing), closes it, returns the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path

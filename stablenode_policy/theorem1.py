@@ -25,6 +25,9 @@ than the attractors. This module holds what a certificate of that is made of:
 
 ``stablenode verify`` loads a checkpoint, runs these and draws the result.
 
+Why one module: each function is one part of the same certificate, sharing its tolerances, and
+``stablenode verify`` uses them together; a reader checks them against the theorem at once.
+
 References:
     Sochopoulos, Gienger and Vijayakumar. Learning Deep Dynamical Systems using Stable Neural
     ODEs, Theorem 1 and its proof (Appendix A), Fig. 3.

@@ -13,9 +13,13 @@ and the steps equal those of one process up to float round-off.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -29,10 +33,13 @@ __all__ = [
     "LOSSES",
     "TrainConfig",
     "at_shares",
+    "barrier",
     "fit",
     "learning_rate",
+    "process_group",
     "rank_and_world",
     "shooting_windows",
+    "tensorboard_writer",
 ]
 
 LOSSES = ("ahd", "mse")
@@ -285,6 +292,64 @@ def rank_and_world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
+
+
+def barrier() -> None:
+    """Waits for every rank of the ``torch.distributed`` group (nothing outside one)."""
+    if rank_and_world()[1] > 1:
+        torch.distributed.barrier()
+
+
+@contextlib.contextmanager
+def process_group(device: str) -> Iterator[torch.device]:
+    """Joins the ``torchrun`` job that launched this process, if any (``WORLD_SIZE`` > 1),
+    for the duration; yields the device this process trains on."""
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "--device cuda, but torch.cuda.is_available() is False: no usable GPU, or a "
+            f"CPU-only torch build ({torch.__version__}); use --device cpu"
+        )
+    try:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    except ValueError:
+        raise ValueError(
+            f"WORLD_SIZE and LOCAL_RANK must be ints (torchrun sets them), got "
+            f"{os.environ.get('WORLD_SIZE')!r} and {os.environ.get('LOCAL_RANK')!r}"
+        ) from None
+    dist = torch.distributed
+    if world <= 1 or (dist.is_available() and dist.is_initialized()):  # one process, or joined
+        yield torch.device(device)
+        return
+    if not dist.is_available():
+        raise ValueError(f"WORLD_SIZE {world}, but this torch build has no torch.distributed")
+    if device == "cuda":
+        if local_rank >= torch.cuda.device_count():
+            raise ValueError(
+                f"LOCAL_RANK {local_rank}, but this machine has {torch.cuda.device_count()} "
+                "GPUs: run at most one process per GPU (--nproc-per-node)"
+            )
+        torch.cuda.set_device(local_rank)
+    torch.distributed.init_process_group("nccl" if device == "cuda" else "gloo")
+    try:
+        yield torch.device("cuda", local_rank) if device == "cuda" else torch.device("cpu")
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def tensorboard_writer(out: Path) -> Any:
+    """A TensorBoard ``SummaryWriter`` logging to ``out/tensorboard`` (torch's, else
+    tensorboardX's)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            raise ValueError(
+                "--tensorboard needs the tensorboard (or tensorboardX) package installed"
+            ) from None
+    return SummaryWriter(str(out / "tensorboard"))
 
 
 def _data_parallel(model: StableNODE) -> torch.nn.parallel.DistributedDataParallel:

@@ -14,7 +14,7 @@ from test_envs import red_mask
 from test_lift_pipeline import trained  # noqa: F401 (the module's fixture)
 
 from stablenode_policy.envs.lift import LiftEnv, render_frame
-from stablenode_policy.eval.animate import _nearest_demo, _View, animate_rollout
+from stablenode_policy.eval.success.animate import _nearest_demo, _View, animate_rollout
 
 pytestmark = pytest.mark.sim
 

@@ -156,7 +156,7 @@ def test_ef_with_the_benchmark_recipe_does_not_diverge_on_snake():
     ~150 (a few points of a nearly singular J_psi own the gradient); the original's smooth L1
     loss bounds each point's pull."""
     from stablenode_policy.datasets.lasa import load_shape
-    from stablenode_policy.eval.lasa_train import EF_BATCH, EF_SAMPLES, EF_SMOOTH
+    from stablenode_policy.eval.lasa.training import EF_BATCH, EF_SAMPLES, EF_SMOOTH
 
     shape = load_shape("Snake")
     times = shape.times - shape.times[:, :1]

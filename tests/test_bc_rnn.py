@@ -192,7 +192,7 @@ def test_evaluate_runs_a_robomimic_checkpoint_on_seeded_trials(image_run, tmp_pa
 
 def test_the_agent_reads_what_robomimics_env_would_give(image_run):
     from stablenode_policy.envs.lift import LiftEnv
-    from stablenode_policy.eval.robomimic_agent import RobomimicAgent
+    from stablenode_policy.eval.peers.robomimic_agent import RobomimicAgent
 
     agent = RobomimicAgent(sorted(image_run.glob("models/*.pth"))[-1])
     env = LiftEnv(horizon=5)

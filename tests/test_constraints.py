@@ -9,7 +9,7 @@ from torch import nn
 from stablenode_policy import ConvexLyapunov, StableDynamics, StableNODE
 from stablenode_policy.cli import main
 from stablenode_policy.constraints import RegionLyapunov
-from stablenode_policy.eval.lasa_region import sample_region
+from stablenode_policy.eval.lasa.region import sample_region
 from stablenode_policy.theorem1 import critical_points, level_of_E
 
 OUTER = ([0.3, 0.0], 1.0)
@@ -202,7 +202,7 @@ def test_random_starts_check_counts_the_free_paths_through_an_obstacle():
     """With a zero nominal field and V = q|x|^2, the field without walls is radial: each start
     runs straight to the origin, so the starts that enter an obstacle are those whose segment
     to the origin crosses it. With the walls, none do."""
-    from stablenode_policy.eval.lasa_region import random_starts_check
+    from stablenode_policy.eval.lasa.region import random_starts_check
 
     torch.manual_seed(0)
     base = ConvexLyapunov(2, torch.zeros(2), hidden=(8, 8), q=1.0)

@@ -15,7 +15,7 @@ from test_robomimic_layout import _env_args as released_env_args
 from stablenode_policy.cli import main as cli_main
 from stablenode_policy.envs.env_args import env_args, lift_config_from_env_args
 from stablenode_policy.envs.lift import LiftConfig
-from stablenode_policy.eval.scene import ROBOSUITE_EPISODES, scene_of
+from stablenode_policy.eval.success.scene import ROBOSUITE_EPISODES, scene_of
 
 SHIPPED = str(Path(__file__).resolve().parents[1] / "checkpoints" / "lift120.pt")
 

@@ -18,7 +18,7 @@ import stablenode_policy.records as records_module
 from stablenode_policy.checkpoint import load_checkpoint, save_checkpoint
 from stablenode_policy.cli import main as cli_main
 from stablenode_policy.datasets import RobomimicWriter, load_demos
-from stablenode_policy.eval.evaluate import evaluate, load_records
+from stablenode_policy.eval.success.evaluate import evaluate, load_records
 
 FULL = OSError(errno.ENOSPC, "No space left on device")
 

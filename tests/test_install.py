@@ -74,7 +74,12 @@ def test_the_wheel_admits_only_mujoco_releases_that_build_the_scene(wheel):
     # envs/, datasets/ and eval/ travel inside the package.
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
-    for module in ("envs/lift.py", "datasets/robomimic.py", "eval/evaluate.py", "lift/recipes.py"):
+    for module in (
+        "envs/lift.py",
+        "datasets/robomimic.py",
+        "eval/success/evaluate.py",
+        "lift/recipes.py",
+    ):
         assert f"stablenode_policy/{module}" in names, module
 
 
@@ -87,7 +92,8 @@ def test_a_checkout_on_sys_path_imports_the_same_package_an_install_does(tmp_pat
     code = (
         f"import sys; sys.path[:0] = [{str(ROOT)!r}]; sys.path.append({libraries!r}); "
         "import stablenode_policy.envs.lift as m, stablenode_policy.datasets.robomimic as d; "
-        "import stablenode_policy.eval.scene as e; print(m.__file__, d.__file__, e.__file__)"
+        "import stablenode_policy.eval.success.scene as e; "
+        "print(m.__file__, d.__file__, e.__file__)"
     )
     # -S: no site hooks, so no editable-install finder; only the checkout and the libraries.
     out = subprocess.run(
@@ -95,7 +101,11 @@ def test_a_checkout_on_sys_path_imports_the_same_package_an_install_does(tmp_pat
     )
     assert out.returncode == 0, out.stderr
     files = [Path(p) for p in out.stdout.split()]
-    assert files == [ROOT / "envs/lift.py", ROOT / "datasets/robomimic.py", ROOT / "eval/scene.py"]
+    assert files == [
+        ROOT / "envs/lift.py",
+        ROOT / "datasets/robomimic.py",
+        ROOT / "eval/success/scene.py",
+    ]
 
 
 def test_importing_the_package_imports_no_simulator_no_gymnasium_no_torch():
@@ -155,14 +165,14 @@ def test_an_unbuildable_simulator_is_named_with_the_versions(monkeypatch):
 @pytest.mark.sim
 def test_evaluate_stops_at_the_first_trial_of_an_unbuildable_simulator(tmp_path):
     from stablenode_policy.checks import SetupError
-    from stablenode_policy.eval.evaluate import evaluate
+    from stablenode_policy.eval.success.evaluate import evaluate
 
     with pytest.raises(SetupError, match="trial 0: SimulatorBuildError: robosuite"):
         evaluate(tmp_path, "expert", 50, workers=1, progress=False, faults={0: "simulator"})
     log = tmp_path / "expert" / "trials.jsonl"
     assert not log.exists() or log.read_text() == ""  # no trial recorded as an error
     # The command line prints the one line and exits 2.
-    from stablenode_policy.eval import evaluate as module
+    from stablenode_policy.eval.success import evaluate as module
 
     assert json.loads((tmp_path / "expert" / "run.json").read_text())["policy"] == "expert"
     assert module.FAULTS[-1] == "simulator"

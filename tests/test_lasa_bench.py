@@ -6,8 +6,8 @@ import pytest
 
 from stablenode_policy.cli import main
 from stablenode_policy.datasets.lasa import downsample
-from stablenode_policy.eval.lasa_records import parse_names
-from stablenode_policy.eval.lasa_train import METHODS
+from stablenode_policy.eval.lasa.records import parse_names
+from stablenode_policy.eval.lasa.training import METHODS
 
 SHAPES = ("Angle", "Sine")
 
@@ -55,7 +55,7 @@ def _scores_match_the_checkpoint(path, record):
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.datasets.lasa import load_shape
-    from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
+    from stablenode_policy.eval.lasa.metrics import dtw_distance, frechet_distance
     from stablenode_policy.lasa_model import build_lasa_model
 
     ckpt = load_checkpoint(path, "lasa")
@@ -163,7 +163,7 @@ def test_a_solver_underflow_keeps_the_last_weights_that_solved(monkeypatch):
     import torch
 
     import stablenode_policy.train
-    from stablenode_policy.eval.lasa_train import _fit_until_stiff
+    from stablenode_policy.eval.lasa.training import _fit_until_stiff
 
     model = torch.nn.Linear(1, 1)
     torch.nn.init.zeros_(model.weight)
@@ -224,7 +224,7 @@ def test_sampling_runs_every_method_on_n_samples_and_compares_them(tmp_path, cap
 
 
 def test_certify_verifies_each_checkpoint_once_and_tabulates_the_certificate(bench):
-    from stablenode_policy.eval.lasa_certify import certificate_table, certify
+    from stablenode_policy.eval.lasa.certify import certificate_table, certify
 
     out, _ = bench
     written = certify(out, samples=200, progress=False)
@@ -243,7 +243,7 @@ def test_certify_verifies_each_checkpoint_once_and_tabulates_the_certificate(ben
 
 
 def test_per_shape_table_bolds_the_best_of_each_row(bench):
-    from stablenode_policy.eval.lasa_report import per_shape_table
+    from stablenode_policy.eval.lasa.report import per_shape_table
 
     out, _ = bench
     table = per_shape_table(out)
@@ -278,7 +278,7 @@ def test_training_time_table_reads_the_records(bench, capsys):
 def test_common_summary_pools_only_the_pairs_every_method_has(bench, tmp_path):
     import shutil
 
-    from stablenode_policy.eval.lasa_report import common_summary
+    from stablenode_policy.eval.lasa.report import common_summary
 
     out, _ = bench
     partial = tmp_path / "partial"

@@ -6,7 +6,7 @@ import torch
 
 from stablenode_policy.cli import main
 from stablenode_policy.datasets.lasa import load_shape
-from stablenode_policy.eval.lasa_two import ATTRACTORS, demo_geometry, segment_starts, translated
+from stablenode_policy.eval.lasa.two import ATTRACTORS, demo_geometry, segment_starts, translated
 from stablenode_policy.lyapunov import Lyapunov, SigmoidBlendLyapunov
 from stablenode_policy.theorem1 import critical_points
 
@@ -120,8 +120,8 @@ def test_needs_two_shapes(tmp_path, capsys):
 def test_candidates_follow_the_recipe(variant):
     """Both models in the data plane build their nominal field and candidates from the
     recipe's model config: the recipe's q, and the weights of the one-shape model's seed."""
-    from stablenode_policy.eval.lasa_region import default_region, train_region
-    from stablenode_policy.eval.lasa_two import _train
+    from stablenode_policy.eval.lasa.region import default_region, train_region
+    from stablenode_policy.eval.lasa.two import _train
     from stablenode_policy.lasa_model import LASA_RECIPES, LasaModelConfig, build_lasa_model
 
     shapes = [load_shape("Angle"), translated(load_shape("Khamesh"), ATTRACTORS[1])]

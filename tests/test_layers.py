@@ -56,7 +56,7 @@ MODULES = list(_modules())
 def test_every_module_of_the_package_is_read():
     names = {name for name, _ in MODULES}
     assert {"stablenode_policy.dynamics", "stablenode_policy.lift.policy"} <= names
-    assert {"stablenode_policy.envs.lift", "stablenode_policy.eval.verify"} <= names
+    assert {"stablenode_policy.envs.lift", "stablenode_policy.eval.certificate.verify"} <= names
     assert len(names) > 50
 
 
@@ -72,3 +72,20 @@ def test_no_module_imports_a_layer_above_its_own(name, path):
             assert LAYERS.index(layer) <= rank, f"{name} ({own}) imports {target} ({layer})"
         if rank < LAYERS.index("envs"):
             assert target.split(".")[0] not in SIMULATORS, f"{name} ({own}) imports {target}"
+
+
+#: Lines past which a module must say in its docstring why it is one module ("Why one module:").
+LONG_MODULE = 420
+
+
+def test_a_long_module_says_why_it_is_one():
+    """No module of the package (nor a benchmark) runs past ~400 lines without its reason."""
+    paths = [path for _, path in MODULES] + sorted((ROOT / "benchmarks").glob("*.py"))
+    long = [p for p in paths if len(p.read_text().splitlines()) > LONG_MODULE]
+    assert long, "no long module found: the scan is broken (envs/lift.py is over the mark)"
+    unexplained = [
+        str(p.relative_to(ROOT))
+        for p in long
+        if "Why one module:" not in (ast.get_docstring(ast.parse(p.read_text())) or "")
+    ]
+    assert not unexplained, f"modules over {LONG_MODULE} lines without their reason: {unexplained}"

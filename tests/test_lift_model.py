@@ -483,7 +483,7 @@ def test_a_killed_training_resumes_from_its_last_checkpoint(tmp_path):
 
 
 def test_evaluate_hands_the_stall_rule_to_the_learned_tracker(capsys):
-    from stablenode_policy.eval.trials import _make_policy
+    from stablenode_policy.eval.success.trials import _make_policy
 
     spec = {"policy": "checkpoint", "checkpoint": str(ROOT / "checkpoints" / "lift120_learned.pt")}
     spec |= {"gripper": None, "stall_steps": 10}

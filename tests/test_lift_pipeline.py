@@ -15,8 +15,8 @@ import pytest
 
 from stablenode_policy.checkpoint import load_checkpoint
 from stablenode_policy.cli import main as cli_main
-from stablenode_policy.eval.evaluate import evaluate, load_records
-from stablenode_policy.eval.lift_report import wilson_interval
+from stablenode_policy.eval.success.evaluate import evaluate, load_records
+from stablenode_policy.eval.success.report import wilson_interval
 
 pytestmark = pytest.mark.sim
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import similaritymeasures
 
-from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
+from stablenode_policy.eval.lasa.metrics import dtw_distance, frechet_distance
 
 SIZES = [(1, 1, 2), (1, 6, 2), (6, 1, 3), (3, 3, 1), (7, 13, 2), (13, 7, 3), (40, 25, 3)]
 SIZES += [(64, 64, 2), (120, 90, 2)]

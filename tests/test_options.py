@@ -183,7 +183,7 @@ def test_every_option_of_every_command_has_help_and_its_default_shown():
 def test_train_defaults_are_the_default_recipe_on_the_lift_training_config():
     """`stablenode train` with no tuning flags trains what `make run` trains: the default
     recipe's settings, and LIFT_TRAIN's and LiftModelConfig's for the rest."""
-    from stablenode_policy.eval.train_lift import apply_recipe
+    from stablenode_policy.cli.train import apply_recipe
     from stablenode_policy.lift.recipes import DEFAULT_RECIPE, LIFT_RECIPES
 
     args = build_parser().parse_args(["train"])

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from stablenode_policy.cli import main as cli_main
-from stablenode_policy.eval import peer_curve
+from stablenode_policy.eval.peers import curve as peer_curve
 
 
 def fake_run(root, cpu_seconds):

@@ -25,8 +25,8 @@ HEADLINE_FLAGS = [
 
 @pytest.fixture
 def captured(monkeypatch):
-    """What `stablenode train` passes to train_lift, without training."""
-    from stablenode_policy.eval import train_lift
+    """What `stablenode train` passes to train_lift_from_file, without training."""
+    from stablenode_policy.datasets import training_data
 
     calls = []
 
@@ -35,7 +35,7 @@ def captured(monkeypatch):
         calls.append({"n_demos": n_demos, "overrides": overrides, "config": config, **kwargs})
         return Path(out) / "model.pt"
 
-    monkeypatch.setattr(train_lift, "train_lift", fake)
+    monkeypatch.setattr(training_data, "train_lift_from_file", fake)
     monkeypatch.setattr("stablenode_policy.checkpoint.load_checkpoint", lambda *a, **k: {
         "losses": [], "step": 0, "train_seconds": 0.0})  # fmt: skip
     return calls
@@ -81,7 +81,7 @@ def test_every_recipe_prints_as_flags_that_parse_back_to_it(capsys):
         assert line == f"{name}: " + " ".join(recipe.flags())
         # The printed flags under any other recipe give this recipe's settings.
         args = build_parser().parse_args(["train", "--recipe", "paper", *recipe.flags()])
-        from stablenode_policy.eval.train_lift import apply_recipe
+        from stablenode_policy.cli.train import apply_recipe
 
         assert apply_recipe(args) == recipe.resolved()
     with pytest.raises(ValueError, match="unknown options"):

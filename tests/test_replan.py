@@ -190,7 +190,7 @@ def test_evaluate_replans_from_live_frames(tmp_path):
 
 
 def test_closing_points_are_each_plans_first_closing_waypoint():
-    from stablenode_policy.eval.plan_errors import closing_points
+    from stablenode_policy.eval.success.plan_errors import closing_points
 
     plans = np.zeros((2, 5, 7))
     plans[..., :3] = np.arange(5)[None, :, None]
@@ -208,7 +208,7 @@ def test_mess_masks_hold_equal_numbers_of_demos_without_each_kind(tmp_path):
 
     from stablenode_policy.datasets import RobomimicWriter
     from stablenode_policy.datasets.scripted import MESS, OPERATORS, sample_operator
-    from stablenode_policy.eval.mess_costs import demo_mess, write_masks
+    from stablenode_policy.eval.success.mess_costs import demo_mess, write_masks
 
     rng = np.random.default_rng(0)
     styles = [sample_operator(rng, list(OPERATORS)[i % 3]) for i in range(30)]
@@ -273,7 +273,7 @@ def test_a_hand_waiting_at_its_closing_step_keeps_its_plan(tmp_path, close_at, r
 
 
 def test_the_success_map_puts_a_pushed_cube_where_it_was_grasped():
-    from stablenode_policy.eval.lift_report import _cube_xy
+    from stablenode_policy.eval.success.report import _cube_xy
 
     assert _cube_xy({"cube": [0.01, 0.02, 0.83], "push": [0.03, -0.01]}) == pytest.approx(
         [0.04, 0.01]
@@ -282,9 +282,11 @@ def test_the_success_map_puts_a_pushed_cube_where_it_was_grasped():
 
 
 def test_mess_costs_trains_the_default_recipe_as_train_would(monkeypatch, tmp_path):
-    """mess_costs calls train_lift with what `stablenode train` with no recipe flags passes."""
+    """mess_costs calls train_lift_from_file with what `stablenode train` with no recipe flags
+    passes."""
     from stablenode_policy.cli import main as cli_main
-    from stablenode_policy.eval import mess_costs, train_lift
+    from stablenode_policy.datasets import training_data
+    from stablenode_policy.eval.success import mess_costs
 
     calls = []
 
@@ -292,7 +294,7 @@ def test_mess_costs_trains_the_default_recipe_as_train_would(monkeypatch, tmp_pa
         calls.append((overrides, config, kwargs))
         raise StopIteration  # what was asked is all this test needs
 
-    monkeypatch.setattr(train_lift, "train_lift", fake_train_lift)
+    monkeypatch.setattr(training_data, "train_lift_from_file", fake_train_lift)
     with pytest.raises(StopIteration):
         cli_main(["train", "--dataset", str(tmp_path / "d.hdf5"), "--out", str(tmp_path / "x")])
     with pytest.raises(StopIteration):

@@ -14,7 +14,7 @@ from test_lift_model import synthetic_demos, train_argv
 from stablenode_policy.checkpoint import load_checkpoint
 from stablenode_policy.cli import main as cli_main
 from stablenode_policy.datasets import load_demos
-from stablenode_policy.eval.train_support import ROBOSUITE_RECTANGLE, training_rectangle
+from stablenode_policy.lift.training import ROBOSUITE_RECTANGLE, training_rectangle
 
 # robomimic's demo names in the order its files list them (h5py sorts them as strings).
 NAMES = ["demo_0", "demo_1", "demo_10", "demo_11", "demo_2", "demo_3", "demo_4", "demo_5"]

@@ -1,5 +1,5 @@
-"""The behaviour comparison of eval/same_behaviour.py: what counts as a difference, and that a
-tree's package is imported from that tree."""
+"""The behaviour comparison of eval/regression/same_behaviour.py: what counts as a difference,
+and that a tree's package is imported from that tree."""
 
 import subprocess
 import sys
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from stablenode_policy.eval.same_behaviour import differences
+from stablenode_policy.eval.regression.same_behaviour import differences
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,7 +44,7 @@ def test_use_tree_imports_the_package_from_the_given_tree(tmp_path):
         "'import stablenode_policy; print(stablenode_policy.MARK)'], check=True)"
     )
     out = subprocess.run(
-        [sys.executable, "-c", code, str(ROOT / "eval"), str(tree)],
+        [sys.executable, "-c", code, str(ROOT / "eval" / "regression"), str(tree)],
         capture_output=True,
         text=True,
         check=True,
@@ -53,7 +53,7 @@ def test_use_tree_imports_the_package_from_the_given_tree(tmp_path):
 
 
 def test_a_baseline_is_a_revision_or_a_tree_on_disk_not_both(tmp_path, capsys):
-    from stablenode_policy.eval.same_behaviour import main
+    from stablenode_policy.eval.regression.same_behaviour import main
 
     for argv in ([], ["--baseline", "HEAD", "--baseline-tree", str(tmp_path)]):
         with pytest.raises(SystemExit) as e:

@@ -12,7 +12,7 @@ import torch
 from stablenode_policy import Lyapunov, StableDynamics, StableNODE
 from stablenode_policy.checkpoint import save_checkpoint
 from stablenode_policy.cli import main
-from stablenode_policy.eval.verify import verify
+from stablenode_policy.eval.certificate.verify import verify
 from stablenode_policy.lasa_model import LasaModelConfig, build_lasa_model
 from stablenode_policy.lift.model import LiftModelConfig, OutputNormalization, build_lift_model
 from stablenode_policy.solvers import integrate_each

@@ -29,6 +29,10 @@ Example::
 
     stablenode baseline bc-rnn --dataset runs/datasets/lift_scripted.hdf5 \\
         --kind image --cpu-hours 3 --out runs/bc_rnn_image --resume
+
+Why one module: the whole peer (robomimic's config, data, loop and checkpoint format) in one
+place, to be read beside robomimic's own ``train.py``; it is the only code that drives
+robomimic's training.
 """
 
 from __future__ import annotations

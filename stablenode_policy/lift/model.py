@@ -31,7 +31,7 @@ they stay where the paper puts them. ``steps_per_time`` converts ODE time to con
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -59,6 +59,7 @@ __all__ = [
     "build_lift_model",
     "fit_normalization",
     "prepare_targets",
+    "restore_lift_model",
     "replan_starts",
 ]
 
@@ -277,6 +278,28 @@ def build_lift_model(config: LiftModelConfig, norm: OutputNormalization) -> Stab
         atol=config.atol,
         step_size=config.step_size,
     )
+
+
+def restore_lift_model(
+    ckpt: Mapping[str, Any], *, encoder: bool = True
+) -> tuple[StableNODE, LiftModelConfig, OutputNormalization]:
+    """The trained model a ``lift`` checkpoint holds, with its configuration and normalization.
+
+    ``encoder=False`` loads every weight but the image encoder's, which plays no part in the
+    certificate (a checkpoint from an older encoder layout still verifies).
+
+    Raises:
+        KeyError, TypeError, ValueError: a bad ``model_config`` or ``normalization``.
+        RuntimeError: the weights do not fit the model.
+    """
+    config = LiftModelConfig.from_dict(ckpt["model_config"])
+    norm = OutputNormalization.from_dict(ckpt["normalization"])
+    model = build_lift_model(config, norm)
+    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=encoder)
+    bad = [k for k in (*missing, *unexpected) if not k.startswith("encoder.")]
+    if bad:
+        raise RuntimeError(f"missing or unexpected weights {bad}")
+    return model, config, norm
 
 
 def approach_end(gripper: np.ndarray, height: np.ndarray | None = None) -> int:

@@ -37,7 +37,7 @@ from ..checkpoint import load_checkpoint
 from ..checks import check_int, check_number
 from ..encoders import images_to_tensor
 from ..model import StableNODE
-from .model import LiftModelConfig, OutputNormalization, build_lift_model
+from .model import LiftModelConfig, OutputNormalization, restore_lift_model
 from .tracker import WaypointTracker
 
 __all__ = ["PLAN_HORIZON", "REPLAN_DISTANCE", "StableNODEPolicy", "closing_points"]
@@ -150,11 +150,12 @@ class StableNODEPolicy:
         ckpt = load_checkpoint(path, kind="lift", require=("normalization",))
         what = "bad model_config or normalization"
         try:
-            config = LiftModelConfig.from_dict(ckpt["model_config"])
-            norm = OutputNormalization.from_dict(ckpt["normalization"])
+            try:
+                model, config, norm = restore_lift_model(ckpt)
+            except RuntimeError:  # the weights (the rest is read before they are loaded)
+                what = "weights do not fit the model"
+                raise
             what = "weights do not fit the model"
-            model = build_lift_model(config, norm)
-            model.load_state_dict(ckpt["state_dict"])
             policy = cls(
                 model,
                 config,

@@ -62,13 +62,12 @@ def fit_stablenode(
     Returns:
         ``(model, losses, train_seconds)``.
     """
-    import dataclasses
 
     from stablenode_policy import ConvexLyapunov, StableDynamics, StableNODE
     from stablenode_policy.datasets.lasa import resample
-    from stablenode_policy.eval.lasa_train import TRAIN_HORIZON
+    from stablenode_policy.eval.lasa.training import TRAIN_HORIZON, fit_recipe
     from stablenode_policy.lasa_model import LASA_RECIPES, lasa_nominal
-    from stablenode_policy.train import TrainConfig, fit, shooting_windows
+    from stablenode_policy.train import TrainConfig
 
     recipe = LASA_RECIPES[variant]
     if recipe.flow_layers:
@@ -88,10 +87,7 @@ def fit_stablenode(
     )
     t0 = time.perf_counter()
     if recipe.objective == "ahd":
-        train_pos, _ = downsample(demos_n, times, points)
-        demos_t = torch.as_tensor(train_pos, dtype=torch.float32)
-        t = torch.linspace(0.0, horizon, points)
-        losses = fit(model, demos_t[:, 0], demos_t, t, config, progress=progress)
+        demos, _ = downsample(demos_n, times, points)
     else:
         # every demo on one grid of spacing T / (points - 1), shorter ones resting at the end
         dt = duration / (points - 1)
@@ -100,13 +96,9 @@ def fit_stablenode(
             resample(p[None], tk[None], nk)[0] for p, tk, nk in zip(demos_n, times, n, strict=True)
         ]
         width = max(n)
-        grid = np.stack([np.concatenate([g, g[-1:].repeat(width - len(g), 0)]) for g in grids])
-        starts, targets = shooting_windows(
-            torch.as_tensor(grid, dtype=torch.float32), recipe.window, recipe.stride, recipe.hold
-        )
-        t = model.solver.step_size * torch.arange(recipe.window + 1, dtype=torch.float32)
-        config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
-        losses = fit(model, starts, targets, t, config, progress=progress)
+        demos = np.stack([np.concatenate([g, g[-1:].repeat(width - len(g), 0)]) for g in grids])
+    # a solve that grows stiff keeps its last good weights (the losses say how far it got)
+    losses, _ = fit_recipe(model, recipe, demos, horizon, config, progress)
     seconds = time.perf_counter() - t0
     # reproductions solve as the recipe says
     model.solver = c.solver_config()

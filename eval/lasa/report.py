@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.eval.figures import save_figure
-from stablenode_policy.eval.lasa_records import RECORD_METHODS, load_records, sampling_folder
-from stablenode_policy.eval.lasa_train import METHODS
+from stablenode_policy.eval.lasa.records import RECORD_METHODS, load_records, sampling_folder
+from stablenode_policy.eval.lasa.training import METHODS
+from stablenode_policy.records import save_figure
 
 __all__ = [
     "common_summary",
@@ -163,9 +163,9 @@ def plot_shapes(out: str | Path, shapes: Sequence[str], path: str | Path, seed: 
     import torch
 
     from stablenode_policy.datasets.lasa import load_shape
-    from stablenode_policy.eval.lasa_records import checkpoint_path
-    from stablenode_policy.eval.lasa_train import evaluate_lasa, train_lasa
-    from stablenode_policy.eval.verify_subjects import load_subject
+    from stablenode_policy.eval.certificate.subjects import load_subject
+    from stablenode_policy.eval.lasa.records import checkpoint_path
+    from stablenode_policy.eval.lasa.training import evaluate_lasa, train_lasa
 
     out = Path(out)
     table = _by_method_shape(out)

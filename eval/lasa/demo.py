@@ -3,7 +3,7 @@
 ``--variant default`` (the package's LASA recipe) or ``--variant paper`` (the paper's LASA
 settings: identity maps, average Hausdorff loss, dopri5, ``eps = 1e-5, alpha = 1e-3,
 s = 20``); :data:`stablenode_policy.lasa_model.LASA_RECIPES` holds both. Training and scoring
-are those of ``stablenode lasa`` (:func:`stablenode_policy.eval.lasa_train.train_lasa`), so the
+are those of ``stablenode lasa`` (:func:`stablenode_policy.eval.lasa.training.train_lasa`), so the
 two commands agree; reproductions are scored against the full 1000-sample demos in
 millimetres.
 
@@ -54,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from stablenode_policy.datasets.lasa import load_shape
     from stablenode_policy.eval.figures import plot_vector_fields
-    from stablenode_policy.eval.lasa_train import evaluate_lasa, save_lasa_checkpoint, train_lasa
+    from stablenode_policy.eval.lasa.training import evaluate_lasa, save_lasa_checkpoint, train_lasa
 
     if args.steps is not None and args.steps < 0:
         raise ValueError(f"--steps must be >= 0, got {args.steps}")

@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from stablenode_policy.model import StableNODE
 
@@ -111,15 +110,6 @@ def _latent_range(ckpt: dict[str, Any], d: int) -> tuple[np.ndarray, np.ndarray]
     return low, high
 
 
-def _load_without_encoder(model: StableNODE, state: dict[str, Tensor]) -> None:
-    """Load every weight but the image encoder's, which plays no part in the certificate (a
-    checkpoint from an older encoder layout still verifies)."""
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    bad = [k for k in (*missing, *unexpected) if not k.startswith("encoder.")]
-    if bad:
-        raise RuntimeError(f"missing or unexpected weights {bad}")
-
-
 def _lasa_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
     from stablenode_policy.lasa_model import build_lasa_model
 
@@ -157,16 +147,11 @@ def output_attractors(model: StableNODE) -> np.ndarray:
 def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
     from stablenode_policy.lift.model import (
         GRASP_HEIGHT,
-        LiftModelConfig,
-        OutputNormalization,
         attractor_positions,
-        build_lift_model,
+        restore_lift_model,
     )
 
-    config = LiftModelConfig.from_dict(ckpt["model_config"])
-    norm = OutputNormalization.from_dict(ckpt["normalization"])
-    model = build_lift_model(config, norm)
-    _load_without_encoder(model, ckpt["state_dict"])
+    model, config, norm = restore_lift_model(ckpt, encoder=False)
     d = config.dim
     attractors = attractor_positions(config)
     height = GRASP_HEIGHT + (config.lift_height if config.gripper == "learned" else 0.0)

@@ -21,31 +21,34 @@ __all__ = ["main", "COMMANDS"]
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("stablenode_policy.eval.demo", "train a StableNODE on one LASA shape and draw it"),
+    "demo": (
+        "stablenode_policy.eval.lasa.demo",
+        "train a StableNODE on one LASA shape and draw it",
+    ),
     "lasa": (
-        "stablenode_policy.eval.lasa_bench",
+        "stablenode_policy.eval.lasa.bench",
         "compare StableNODE, Deep Stable Dynamics and Euclideanizing Flows on LASA shapes",
     ),
-    "lasa-region": ("stablenode_policy.eval.lasa_region", "a LASA StableNODE kept inside walls"),
-    "lasa-two": ("stablenode_policy.eval.lasa_two", "two LASA shapes, two attractors (Fig. 6)"),
+    "lasa-region": ("stablenode_policy.eval.lasa.region", "a LASA StableNODE kept inside walls"),
+    "lasa-two": ("stablenode_policy.eval.lasa.two", "two LASA shapes, two attractors (Fig. 6)"),
     "collect": (
         "stablenode_policy.datasets.collect",
         "record scripted Lift demonstrations in robomimic's HDF5 schema",
     ),
     "train": (
-        "stablenode_policy.eval.train_lift",
+        "stablenode_policy.cli.train",
         "train the image-to-trajectory StableNODE on Lift demonstrations",
     ),
     "evaluate": (
-        "stablenode_policy.eval.evaluate",
+        "stablenode_policy.eval.success.evaluate",
         "headless Lift success-rate evaluation of a policy over many trials",
     ),
     "baseline": (
-        "stablenode_policy.eval.baseline",
+        "stablenode_policy.eval.peers.baseline",
         "train a peer agent (robomimic's BC-RNN) on the same demonstrations",
     ),
     "verify": (
-        "stablenode_policy.eval.verify",
+        "stablenode_policy.eval.certificate.verify",
         "check a trained model's stability certificate (Theorem 1) on sampled starts",
     ),
 }
@@ -83,7 +86,3 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"stablenode {args.command}: error: {e}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

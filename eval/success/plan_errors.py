@@ -1,9 +1,9 @@
 """Where an image-only plan closes the gripper, against where the cube is: a fast proxy for the
 success rate of ``--gripper learned`` checkpoints.
 
-Run ``python -m stablenode_policy.eval.plan_errors --checkpoint checkpoints/NAME.pt``. It
+Run ``python -m stablenode_policy.eval.success.plan_errors --checkpoint checkpoints/NAME.pt``. It
 resets the evaluation's scenes (trial ``i`` with seed ``--seed + i``, the scene from
-:func:`~stablenode_policy.eval.scene.scene_of`, so the same cubes as ``stablenode evaluate``
+:func:`~stablenode_policy.eval.success.scene.scene_of`, so the same cubes as ``stablenode evaluate``
 with the same options), plans from each first frame and takes the plan's closing point (its
 first waypoint whose gripper channel is positive, the tracker's ``learned`` rule). It prints
 the closing point's distance from the cube's centre in the table plane (lateral) and its
@@ -47,7 +47,7 @@ def plan_errors(
     from tqdm.auto import tqdm
 
     from stablenode_policy.envs.lift import LiftEnv
-    from stablenode_policy.eval.scene import scene_of
+    from stablenode_policy.eval.success.scene import scene_of
     from stablenode_policy.lift.policy import StableNODEPolicy
 
     torch.set_num_threads(1)
@@ -124,12 +124,14 @@ def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) ->
 
 
 def main(argv: list[str] | None = None) -> int:
+    from stablenode_policy.eval.success.scene import add_scene_options
+    from stablenode_policy.options import OPTIONS
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, type=Path)
-    p.add_argument("--trials", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--distribution", choices=("checkpoint", "robosuite"), default="checkpoint")
-    p.add_argument("--rect", type=float, nargs=2, metavar=("HX", "HY"), default=None)
+    OPTIONS["checkpoint"].add(p, required=True, help="a Lift checkpoint")
+    OPTIONS["trials"].add(p, help="scenes planned from")
+    OPTIONS["seed"].add(p, help="trial i resets with seed SEED + i")
+    add_scene_options(p)
     p.add_argument(
         "--trials-file",
         type=Path,
@@ -138,8 +140,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", type=Path, default=None, help="write the records here (JSONL)")
     args = p.parse_args(argv)
-    if args.trials < 1:
-        p.error(f"--trials must be >= 1, got {args.trials}")
     records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
     outcomes = None
     if args.trials_file is not None:

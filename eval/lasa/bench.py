@@ -24,7 +24,7 @@ from stablenode_policy.datasets.lasa import (
     SINGLE_SHAPES,
     load_shape,
 )
-from stablenode_policy.eval.lasa_records import (
+from stablenode_policy.eval.lasa.records import (
     checkpoint_path,
     load_records,
     method_label,
@@ -34,8 +34,8 @@ from stablenode_policy.eval.lasa_records import (
     sampling_folder,
     write_record,
 )
-from stablenode_policy.eval.lasa_report import summarize, summarize_sampling
-from stablenode_policy.eval.lasa_train import (
+from stablenode_policy.eval.lasa.report import summarize, summarize_sampling
+from stablenode_policy.eval.lasa.training import (
     DEFAULT_STEPS,
     EVAL_HORIZON,
     EVAL_SAMPLES,
@@ -277,8 +277,8 @@ def write_tables(
         for sampling in samplings:
             summarize(sampling_folder(out, sampling))
         return summarize_sampling(out, samplings)[0]
-    from stablenode_policy.eval.lasa_certify import certificate_table, certify
-    from stablenode_policy.eval.lasa_report import (
+    from stablenode_policy.eval.lasa.certify import certificate_table, certify
+    from stablenode_policy.eval.lasa.report import (
         common_summary,
         per_shape_table,
         plot_seed_boxplots,

@@ -1,6 +1,6 @@
 """A short animated rollout: a demonstration, the plan a checkpoint makes, and its execution.
 
-``python -m stablenode_policy.eval.animate --checkpoint checkpoints/lift120.pt --dataset
+``python -m stablenode_policy.eval.success.animate --checkpoint checkpoints/lift120.pt --dataset
 datasets/lift_scripted.hdf5 --seed 3 --out docs/lift120_rollout.webp`` writes one animation
 (WebP, or GIF by the extension) in three parts, each seen through the ``agentview`` camera the
 model plans from (left) and robosuite's ``sideview`` closer in (right):
@@ -121,7 +121,7 @@ def animate_rollout(
     import imageio.v2 as imageio
 
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
-    from stablenode_policy.eval.scene import scene_of
+    from stablenode_policy.eval.success.scene import scene_of
     from stablenode_policy.lift.policy import StableNODEPolicy
 
     policy = StableNODEPolicy.load(checkpoint)
@@ -183,11 +183,11 @@ def animate_rollout(
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m stablenode_policy.eval.animate",
+        prog="python -m stablenode_policy.eval.success.animate",
         description=__doc__.split("\n\n")[0],
         formatter_class=HelpFormatter,
     )
-    p.add_argument("--checkpoint", type=Path, required=True, help="a Lift checkpoint")
+    OPTIONS["checkpoint"].add(p, required=True, help="a Lift checkpoint")
     p.add_argument("--dataset", type=Path, required=True, help="the demos it was trained on")
     OPTIONS["seed"].add(p, help="the trial's reset seed")
     p.add_argument("--size", type=integer(32, 1024), default=192, help="each view's side, pixels")

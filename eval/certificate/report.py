@@ -1,6 +1,7 @@
 """``stablenode verify``'s report: the verdict, the violations and every count, from the
 per-start outcomes of :func:`~stablenode_policy.theorem1.settle_each` and the pointwise check of
-:func:`~stablenode_policy.theorem1.check_decrease` (see :mod:`stablenode_policy.eval.verify`).
+:func:`~stablenode_policy.theorem1.check_decrease` (see
+:mod:`stablenode_policy.eval.certificate.verify`).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def build_report(
     rise_tol: float,
     decrease_tol: float,
 ) -> dict[str, Any]:
-    """The report of :func:`~stablenode_policy.eval.verify.verify` (without its wall time):
+    """The report of :func:`~stablenode_policy.eval.certificate.verify.verify` (without its
+    wall time):
     ``pass``, the one-line ``verdict``, ``violations``, counts, fractions, extremes and
     settings. ``settings`` holds ``samples``, ``box``, ``seed``, ``rtol`` and ``atol``."""
     dyn = model.dynamics

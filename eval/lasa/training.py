@@ -56,6 +56,7 @@ __all__ = [
     "TRAIN_HORIZON",
     "TrainedLasa",
     "evaluate_lasa",
+    "fit_recipe",
     "mean_duration",
     "save_lasa_checkpoint",
     "train_lasa",
@@ -137,7 +138,7 @@ def train_lasa(
         fit_ef,
     )
     from stablenode_policy.lasa_model import build_lasa_model
-    from stablenode_policy.train import TrainConfig, fit, shooting_windows
+    from stablenode_policy.train import TrainConfig
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
@@ -173,21 +174,15 @@ def train_lasa(
         solver, model.solver = model.solver, recipe.train_solver(duration)
         settings["train_step_size"] = model.solver.step_size
         if recipe.objective == "ahd":
-            demos_t = torch.as_tensor(data_pos, dtype=f32)
-            # Train past the demos' end: the extra points must stay at the attractor, so the
-            # loss also penalizes overshoot (the demos stop there; AHD ignores timing otherwise).
-            t = torch.linspace(0.0, TRAIN_HORIZON * duration, points)
-            losses, stopped = _fit_until_stiff(model, demos_t, t, config, progress)
-            if stopped is not None:
-                settings["stopped_early"] = stopped
-        else:
-            # Demos laid on one grid of spacing T / (points - 1); short Euler solves of
-            # `window` steps from every sample (and from the end point, where the demo rests).
-            grid = torch.as_tensor(resample(data_pos, data_t, points), dtype=f32)
-            starts, targets = shooting_windows(grid, recipe.window, recipe.stride, recipe.hold)
-            t = model.solver.step_size * torch.arange(recipe.window + 1, dtype=f32)
-            config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
-            losses = fit(model, starts, targets, t, config, progress=progress)
+            demos = data_pos
+        else:  # demos laid on one grid of spacing T / (points - 1)
+            demos = resample(data_pos, data_t, points)
+        losses, stopped = fit_recipe(
+            model, recipe, demos, TRAIN_HORIZON * duration, config, progress
+        )
+        if stopped is not None:
+            settings["stopped_early"] = stopped
+        if recipe.objective != "ahd":
             # the recipe's other fields (its steps and lr are the ones run, set above)
             settings.update({k: v for k, v in recipe.to_dict().items() if k not in settings})
         model.solver = solver  # reproductions solve as the recipe says
@@ -245,6 +240,39 @@ def train_lasa(
         return out.numpy().astype(np.float64)
 
     return TrainedLasa(method, shape, model, reproduce, train_s, losses, settings)
+
+
+def fit_recipe(
+    model: nn.Module,
+    recipe: Any,
+    demos: np.ndarray,
+    horizon: float,
+    config: Any,
+    progress: bool = True,
+) -> tuple[list[float], dict[str, Any] | None]:
+    """Trains a LASA StableNODE by its recipe's objective; returns the losses and, if the
+    solve grew stiff, what :func:`_fit_until_stiff` kept (else ``None``).
+
+    ``recipe.objective == "ahd"``: the average Hausdorff loss between the demos ``(K, T, 2)``
+    and solves from their first points over ``T`` times spread on ``[0, horizon]``; past the
+    demos' end (``horizon`` beyond their duration) the extra points must stay at the
+    attractor, so the loss also penalizes overshoot (the demos stop there; AHD ignores timing
+    otherwise). Otherwise: the demos lie on the solver's grid, and short Euler solves of
+    ``recipe.window`` steps start from every sample (and from the end point, where a demo
+    rests), scored by mean squared error (:func:`~stablenode_policy.train.shooting_windows`).
+    """
+    from stablenode_policy.train import fit, shooting_windows
+
+    f32 = torch.float32
+    if recipe.objective == "ahd":
+        demos_t = torch.as_tensor(demos, dtype=f32)
+        t = torch.linspace(0.0, horizon, demos_t.shape[1])
+        return _fit_until_stiff(model, demos_t, t, config, progress)
+    grid = torch.as_tensor(demos, dtype=f32)
+    starts, targets = shooting_windows(grid, recipe.window, recipe.stride, recipe.hold)
+    t = model.solver.step_size * torch.arange(recipe.window + 1, dtype=f32)
+    config = dataclasses.replace(config, loss="mse", batch_size=recipe.batch_size)
+    return fit(model, starts, targets, t, config, progress=progress), None
 
 
 def _on_common_times(
@@ -348,7 +376,7 @@ def evaluate_lasa(trained: TrainedLasa) -> tuple[np.ndarray, list[float], list[f
         the mean demo duration, and DTWD and discrete Frechet distance (mm) per demo against
         the full 1000-sample demos.
     """
-    from stablenode_policy.eval.metrics import dtw_distance, frechet_distance
+    from stablenode_policy.eval.lasa.metrics import dtw_distance, frechet_distance
 
     shape = trained.shape
     t_eval = np.linspace(0.0, EVAL_HORIZON * mean_duration(shape), EVAL_SAMPLES)

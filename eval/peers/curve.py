@@ -4,8 +4,8 @@ checkpoints, evaluated on the same seeded trials, in one figure.
 ``stablenode baseline curve --run runs/bc_rnn_image --stablenode checkpoints/lift120_image.pt``
 picks, from each BC-RNN run (:mod:`stablenode_policy.baselines.bc_rnn`), the checkpoint nearest
 after every ``--every-cpu-hours`` of training and the last one, runs ``--trials`` seeded trials
-of each through :func:`~stablenode_policy.eval.evaluate.evaluate` (resumable: a stopped curve
-picks up where it was), runs the same trials of each StableNODE checkpoint, and writes
+of each through :func:`~stablenode_policy.eval.success.evaluate.evaluate` (resumable: a
+stopped curve picks up where it was), runs the same trials of each StableNODE checkpoint, and writes
 ``OUT/curve.json`` (one point per checkpoint: training CPU-seconds, successes, Wilson interval,
 ms per control step), ``OUT/curve.md`` and ``OUT/curve.png``.
 
@@ -61,9 +61,9 @@ def stablenode_cost(checkpoint: Path) -> float | None:
 
 
 def _point(out: Path, name: str, checkpoint: Path, trials: int, workers: int) -> dict[str, Any]:
-    from stablenode_policy.eval.evaluate import evaluate
-    from stablenode_policy.eval.lift_report import wilson_interval
-    from stablenode_policy.eval.scene import scene_of
+    from stablenode_policy.eval.success.evaluate import evaluate
+    from stablenode_policy.eval.success.report import wilson_interval
+    from stablenode_policy.eval.success.scene import scene_of
 
     records = evaluate(
         out / name,
@@ -148,7 +148,7 @@ def _figure(curve: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from stablenode_policy.eval.figures import save_figure
+    from stablenode_policy.records import save_figure
 
     def bars(points: list[dict[str, Any]]) -> tuple[list[float], list[float], list[list[float]]]:
         x = [p["cpu_s"] / 3600 for p in points]

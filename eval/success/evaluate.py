@@ -21,8 +21,12 @@ Wilson interval, steps to success); ``OUT/success_map.png`` shows outcomes over 
 rectangle and ``OUT/paths.png`` planned against executed end-effector paths.
 
 The worker side (the policies, one trial, the worker processes and the Ray actors' class) is in
-:mod:`stablenode_policy.eval.trials`, the reports in :mod:`stablenode_policy.eval.lift_report`
+:mod:`stablenode_policy.eval.success.trials`, the reports in
+:mod:`stablenode_policy.eval.success.report`
 (imported when the command line runs, since it reads the records through :func:`load_records`).
+
+Why one module: the command end to end (its options, the resumable run over workers or Ray,
+reading its records back); the worker side and the reports are their own modules.
 """
 
 from __future__ import annotations
@@ -37,9 +41,9 @@ from typing import Any
 
 from stablenode_policy.checks import SetupError, check_int, check_number
 from stablenode_policy.envs.gl import require_headless_gl
-from stablenode_policy.eval.robomimic_agent import RobomimicAgent, is_robomimic_checkpoint
-from stablenode_policy.eval.scene import DISTRIBUTIONS, scene_of
-from stablenode_policy.eval.trials import (
+from stablenode_policy.eval.peers.robomimic_agent import RobomimicAgent, is_robomimic_checkpoint
+from stablenode_policy.eval.success.scene import add_scene_options, scene_of
+from stablenode_policy.eval.success.trials import (
     FAULTS,
     LearnedPolicy,
     TrialRunner,
@@ -117,7 +121,7 @@ def evaluate(
             run's settings only when on and the gripper is learned (records made before the
             rule existed resume as off).
         push: Push the cube mid-episode, ``{"step": k, "distance": [lo, hi]}`` (metres;
-            :func:`~stablenode_policy.eval.trials.run_trial`); ``None``, never.
+            :func:`~stablenode_policy.eval.success.trials.run_trial`); ``None``, never.
         replan: The checkpoint policy re-plans from a live frame every ``replan`` steps
             until its gripper closes (``StableNODEPolicy(replan_every=...)``; the scene
             renders a frame every ``replan`` steps); ``None``: it plans once. Other policies
@@ -367,9 +371,8 @@ def _run_ray(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.lift.model import GRIPPER_MODES
 
-    p.add_argument(
-        "--checkpoint",
-        type=Path,
+    OPTIONS["checkpoint"].add(
+        p,
         help="a `stablenode train` checkpoint, or any robomimic checkpoint (.pth, e.g. from "
         "`stablenode baseline bc-rnn`), run closed-loop on live frames",
     )
@@ -413,25 +416,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="learned gripper: close where the hand has come no closer (1 mm) to the plan's "
         "closing point in this many steps; 0: wait until within 2 cm, however long",
     )
-    OPTIONS["rect"].add(
-        p,
-        help="cube rectangle half-widths (default: the rectangle the checkpoint was trained "
-        "for, else the paper's 0.03 0.02; robosuite's 0.03 0.03 with --distribution robosuite)",
-    )
     p.add_argument(
         "--compile",
         action="store_true",
         help="plan through a torch.compile'd Euler step (needs a C++ compiler; each worker "
         "compiles once, seconds)",
     )
-    p.add_argument(
-        "--distribution",
-        choices=DISTRIBUTIONS,
-        default="checkpoint",
-        help="checkpoint: the scene the checkpoint's env_args describe, the cube in the "
-        "rectangle the model was trained for; robosuite: robosuite's own Lift episodes, a hard "
-        "reset (a new cube size) every episode and the cube uniform in +-3 cm on both axes",
-    )
+    add_scene_options(p)
     p.add_argument(
         "--horizon",
         type=int,
@@ -446,7 +437,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stablenode_policy.eval.lift_report import summarize
+    from stablenode_policy.eval.success.report import summarize
 
     names = args.policy or ("checkpoint,blind,expert" if args.checkpoint else "blind,expert")
     policies = [name.strip() for name in names.split(",") if name.strip()]

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from stablenode_policy.eval.lasa_records import checkpoint_path, load_records, record_path
+from stablenode_policy.eval.lasa.records import checkpoint_path, load_records, record_path
 from stablenode_policy.records import write_json
 
 __all__ = ["RADIUS_FRACTION", "END_MM", "certificate_table", "certify"]
@@ -50,8 +50,8 @@ def certify(out: str | Path, samples: int = 10_000, progress: bool = True) -> li
     records updated."""
     from tqdm.auto import tqdm
 
-    from stablenode_policy.eval.verify import verify
-    from stablenode_policy.eval.verify_subjects import load_subject
+    from stablenode_policy.eval.certificate.subjects import load_subject
+    from stablenode_policy.eval.certificate.verify import verify
 
     out = Path(out)
     todo = []

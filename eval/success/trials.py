@@ -6,7 +6,7 @@ optional mp4), :class:`TrialRunner` (trials one after another, a failure recorde
 rebuilt; the Ray actors' class), :func:`pool_worker` (one worker process of the processes
 backend) and the injected faults (:data:`FAULTS`) that tests use. Imports only numpy at module
 level; torch, the env, the policy and OpenCV are imported where they are first needed, in the
-worker. :mod:`stablenode_policy.eval.evaluate` runs these; nothing here imports it.
+worker. :mod:`stablenode_policy.eval.success.evaluate` runs these; nothing here imports it.
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ class LearnedPolicy:
 
 def _make_policy(spec: dict[str, Any]) -> Any:
     if spec["policy"] == "checkpoint" and spec.get("agent") == "robomimic":
-        from stablenode_policy.eval.robomimic_agent import RobomimicAgent
+        from stablenode_policy.eval.peers.robomimic_agent import RobomimicAgent
 
         return RobomimicAgent(spec["checkpoint"])
     if spec["policy"] == "checkpoint":

@@ -28,7 +28,7 @@ set beyond tolerance, a pointwise violation, or a start that reached neither the
 nor a critical point. Ending at a critical point is allowed by Theorem 1 and reported.
 
 Models: ``lift`` and ``lasa`` checkpoints, restored by
-:func:`~stablenode_policy.eval.verify_subjects.load_subject` (see its module for their latent
+:func:`~stablenode_policy.eval.certificate.subjects.load_subject` (see its module for their latent
 boxes and workspace grids).
 
 Writes ``OUT/verify.json`` and ``OUT/verify.png`` (sampled trajectories in output space, drawn by
@@ -57,9 +57,9 @@ import torch
 from torch import Tensor
 
 from stablenode_policy.checks import check_int, check_number
+from stablenode_policy.eval.certificate.report import build_report
+from stablenode_policy.eval.certificate.subjects import load_subject
 from stablenode_policy.eval.figures import draw_verify
-from stablenode_policy.eval.verify_report import build_report
-from stablenode_policy.eval.verify_subjects import load_subject
 from stablenode_policy.model import StableNODE
 from stablenode_policy.options import OPTIONS, add_options
 from stablenode_policy.theorem1 import SettleResult, check_decrease, level_of_E, settle_each
@@ -76,7 +76,7 @@ RISE_TOL = 1e-3
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, help="model.pt of stablenode train or demo")
+    OPTIONS["checkpoint"].add(p, required=True, help="model.pt of stablenode train or demo")
     p.add_argument("--samples", type=int, default=10_000, help="random latent starts")
     p.add_argument(
         "--box", type=float, default=10.0, help="sampling box, in multiples of the training range"

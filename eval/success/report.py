@@ -4,8 +4,8 @@ Holds :func:`wilson_interval` (the 95% interval of a success rate) and :func:`su
 writes ``OUT/summary.json``, ``OUT/summary.md``, ``OUT/success_map.png`` (outcomes over the
 cube rectangle, or over where pushed cubes ended up) and ``OUT/paths.png`` (planned against
 executed end-effector paths). Reads the records with
-:func:`~stablenode_policy.eval.evaluate.load_records` and takes
-:data:`~stablenode_policy.eval.trials.PATH_TRIALS` from the worker side; matplotlib is
+:func:`~stablenode_policy.eval.success.evaluate.load_records` and takes
+:data:`~stablenode_policy.eval.success.trials.PATH_TRIALS` from the worker side; matplotlib is
 imported only when the figures are drawn.
 """
 
@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.eval.evaluate import load_records
-from stablenode_policy.eval.figures import save_figure
-from stablenode_policy.eval.trials import PATH_TRIALS
+from stablenode_policy.eval.success.evaluate import load_records
+from stablenode_policy.eval.success.trials import PATH_TRIALS
+from stablenode_policy.records import save_figure
 
 __all__ = ["summarize", "wilson_interval"]
 

@@ -6,24 +6,45 @@ the evaluation, the soak benchmark and the animated rollout all build their env 
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 from typing import Any
 
 from stablenode_policy.checks import check_int
+from stablenode_policy.lift.training import ROBOSUITE_RECTANGLE
 
-__all__ = ["DISTRIBUTIONS", "ROBOSUITE_EPISODES", "scene_of"]
+__all__ = ["DISTRIBUTIONS", "ROBOSUITE_EPISODES", "add_scene_options", "scene_of"]
 
 #: Where the trials' scenes come from (``--distribution``).
 DISTRIBUTIONS = ("checkpoint", "robosuite")
 #: robosuite's own Lift episodes: its default placement (uniform in +-3 cm on both axes, any
 #: yaw) and a hard reset, with a new cube size, every episode.
 ROBOSUITE_EPISODES = {
-    "x_range": [-0.03, 0.03],
-    "y_range": [-0.03, 0.03],
+    **{key: list(span) for key, span in ROBOSUITE_RECTANGLE.items()},
     "yaw_range": None,
     "hard_reset": True,
 }
+
+
+def add_scene_options(p: argparse.ArgumentParser) -> None:
+    """``--distribution`` and ``--rect``, the arguments of :func:`scene_of` (one definition for
+    ``stablenode evaluate`` and the plan-error proxy)."""
+    from stablenode_policy.options import OPTIONS
+
+    p.add_argument(
+        "--distribution",
+        choices=DISTRIBUTIONS,
+        default="checkpoint",
+        help="checkpoint: the scene the checkpoint's env_args describe, the cube in the "
+        "rectangle the model was trained for; robosuite: robosuite's own Lift episodes, a hard "
+        "reset (a new cube size) every episode and the cube uniform in +-3 cm on both axes",
+    )
+    OPTIONS["rect"].add(
+        p,
+        help="cube rectangle half-widths (default: the rectangle the checkpoint was trained "
+        "for, else the paper's 0.03 0.02; robosuite's 0.03 0.03 with --distribution robosuite)",
+    )
 
 
 def scene_of(
@@ -45,7 +66,7 @@ def scene_of(
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.env_args import lift_config_from_env_args
     from stablenode_policy.envs.lift import LiftConfig
-    from stablenode_policy.eval.robomimic_agent import read_robomimic_checkpoint
+    from stablenode_policy.eval.peers.robomimic_agent import read_robomimic_checkpoint
 
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"--distribution must be one of {DISTRIBUTIONS}, got {distribution!r}")

@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _curve(args: argparse.Namespace) -> int:
-    from stablenode_policy.eval.peer_curve import training_curve
+    from stablenode_policy.eval.peers.curve import training_curve
 
     if not args.run and not args.stablenode:
         raise ValueError("give at least one --run or --stablenode")

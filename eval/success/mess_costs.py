@@ -1,14 +1,15 @@
 """What each kind of mess in multi-operator demos costs an image-only policy: one model trained
 without each kind, against one trained on demos drawn from all of them.
 
-Run ``python -m stablenode_policy.eval.mess_costs --dataset datasets/lift_mh.hdf5`` on a file of
+Run ``python -m stablenode_policy.eval.success.mess_costs --dataset datasets/lift_mh.hdf5`` on a
+file of
 ``stablenode collect --operators better,okay,worse`` demos. Each demo's style
 (``attrs["stablenode_style"]``) names its kinds of mess (:attr:`DemoStyle.mess
 <stablenode_policy.datasets.scripted.DemoStyle.mess>`). For each kind the script writes a
 robomimic filter key ``mess_without_<kind>`` of ``--demos`` demos drawn (seeded) from those
 without it, and ``mess_any`` of as many drawn from all demos; it trains the same recipe on each
 (``stablenode train --filter-key``, resumable) and measures the plans with
-:mod:`~stablenode_policy.eval.plan_errors` (closing point against the cube, and the plan's
+:mod:`~stablenode_policy.eval.success.plan_errors` (closing point against the cube, and the plan's
 closing step: its pace). A kind costs what its absence gains. Every model sees the same number
 of real demos, so the comparison is of what is in them, not of how many there are.
 Records: ``OUT/<mask>.json`` per model and ``OUT/summary.md``.
@@ -90,8 +91,8 @@ def _measure(
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.datasets.scripted import MESS
-    from stablenode_policy.eval.plan_errors import plan_errors
-    from stablenode_policy.eval.train_lift import train_lift
+    from stablenode_policy.datasets.training_data import train_lift_from_file
+    from stablenode_policy.eval.success.plan_errors import plan_errors
     from stablenode_policy.lift.model import LIFT_TRAIN
     from stablenode_policy.lift.recipes import LIFT_RECIPES
 
@@ -100,7 +101,7 @@ def _measure(
         return json.loads(record_path.read_text())
     recipe = LIFT_RECIPES[RECIPE_NAME].resolved()
     config = dataclasses.replace(LIFT_TRAIN, steps=recipe["steps"], lr_end=recipe["lr_end"])
-    checkpoint = train_lift(
+    checkpoint = train_lift_from_file(
         dataset,
         runs / key,
         len(chosen),
@@ -112,7 +113,7 @@ def _measure(
         augment_map=recipe["augment_map"],
         filter_key=key,
         progress=False,
-        command=f"python -m stablenode_policy.eval.mess_costs (filter key {key})",
+        command=f"python -m stablenode_policy.eval.success.mess_costs (filter key {key})",
     )
     ckpt = load_checkpoint(checkpoint, kind="lift")
     records = plan_errors(checkpoint, trials, progress=False)
@@ -158,14 +159,14 @@ def main(argv: list[str] | None = None) -> int:
     from stablenode_policy.options import OPTIONS, HelpFormatter, integer
 
     p = argparse.ArgumentParser(
-        prog="python -m stablenode_policy.eval.mess_costs",
+        prog="python -m stablenode_policy.eval.success.mess_costs",
         description=__doc__.split("\n\n")[0],
         formatter_class=HelpFormatter,
     )
     p.add_argument("--dataset", type=Path, default=Path("runs/datasets/lift_mh.hdf5"))
     p.add_argument("--demos", type=integer(2), default=50, help="real demos per model")
-    p.add_argument("--trials", type=integer(1), default=1000, help="plans measured per model")
-    p.add_argument("--seed", type=integer(0), default=0, help="seeds the draws of the demos")
+    OPTIONS["trials"].add(p, help="plans measured per model")
+    OPTIONS["seed"].add(p, help="seeds the draws of the demos")
     p.add_argument("--only", default=None, help="comma-separated masks to run (default: all)")
     p.add_argument("--runs", type=Path, default=Path("runs/mess"), help="training folders")
     OPTIONS["out"].add(p, default=Path("runs/mess_costs"), help="folder for the records")

@@ -7,8 +7,8 @@ beside them, every wall at ``V = level``. Everything else is a LASA recipe witho
 map (the walls are drawn in the data plane), ``--variant no-flow`` (the default recipe's rates
 and multiple-shooting Euler windows) or ``paper`` (average Hausdorff loss, dopri5,
 ``eps = 1e-5, alpha = 1e-3, s = 20``), see
-:func:`~stablenode_policy.eval.lasa_plane.fit_stablenode`; demos normalized, attractor at the
-origin. Reproductions are scored as in :mod:`stablenode_policy.eval.lasa_train` (DTWD
+:func:`~stablenode_policy.eval.lasa.plane.fit_stablenode`; demos normalized, attractor at the
+origin. Reproductions are scored as in :mod:`stablenode_policy.eval.lasa.training` (DTWD
 and discrete Frechet distance in mm, over twice the mean duration).
 
 Then 1000 random starts, uniform in the region, are integrated (by the model's own solver,
@@ -39,10 +39,9 @@ import torch
 from torch import Tensor
 
 from stablenode_policy.datasets.lasa import LasaShape, load_shape
-from stablenode_policy.eval.figures import save_figure
-from stablenode_policy.eval.lasa_plane import add_recipe_arguments, fit_stablenode
+from stablenode_policy.eval.lasa.plane import add_recipe_arguments, fit_stablenode
 from stablenode_policy.options import OPTIONS, add_options, integer, number
-from stablenode_policy.records import write_json
+from stablenode_policy.records import save_figure, write_json
 
 __all__ = [
     "Region",
@@ -133,9 +132,9 @@ def train_region(
     variant: str = "no-flow",
 ) -> Any:
     """Train the region-constrained StableNODE on one shape; returns a
-    :class:`~stablenode_policy.eval.lasa_train.TrainedLasa` (for ``evaluate_lasa``)."""
+    :class:`~stablenode_policy.eval.lasa.training.TrainedLasa` (for ``evaluate_lasa``)."""
     from stablenode_policy.constraints import RegionLyapunov
-    from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, TrainedLasa, mean_duration
+    from stablenode_policy.eval.lasa.training import TRAIN_HORIZON, TrainedLasa, mean_duration
     from stablenode_policy.lasa_model import lasa_candidate
 
     demos_n = shape.normalized()
@@ -299,7 +298,7 @@ def run_region(
     variant: str = "no-flow",
 ) -> tuple[Path, Path, dict[str, Any]]:
     """Train, score, check the random starts and write ``OUT/SHAPE.json`` and ``.png``."""
-    from stablenode_policy.eval.lasa_train import (
+    from stablenode_policy.eval.lasa.training import (
         EVAL_HORIZON,
         EVAL_SAMPLES,
         evaluate_lasa,

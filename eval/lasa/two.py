@@ -9,7 +9,7 @@ normalized units). The Lyapunov function is the sigmoid blend of two convex ICNN
 library's exact-zero ``"harmonic"`` form by default; ``--form convex`` is the paper's formula).
 Everything else is a LASA recipe with identity maps (``--variant no-flow``, the default
 recipe's rates and multiple-shooting Euler windows, or ``paper``;
-:func:`~stablenode_policy.eval.lasa_plane.fit_stablenode`), trained on the 14 demos together
+:func:`~stablenode_policy.eval.lasa.plane.fit_stablenode`), trained on the 14 demos together
 (times in units of the longer mean demo duration).
 
 Reported per demo: DTWD and discrete Frechet distance in mm against its own shape's demo (over
@@ -41,10 +41,9 @@ import numpy as np
 import torch
 
 from stablenode_policy.datasets.lasa import LasaShape, Normalization, load_shape
-from stablenode_policy.eval.figures import save_figure
-from stablenode_policy.eval.lasa_plane import add_recipe_arguments
+from stablenode_policy.eval.lasa.plane import add_recipe_arguments
 from stablenode_policy.options import OPTIONS, add_options
-from stablenode_policy.records import write_json
+from stablenode_policy.records import save_figure, write_json
 
 __all__ = [
     "ATTRACTORS",
@@ -121,8 +120,8 @@ def _train(
     variant: str,
 ) -> tuple[Any, list[float], float]:
     from stablenode_policy import SigmoidBlendLyapunov
-    from stablenode_policy.eval.lasa_plane import fit_stablenode
-    from stablenode_policy.eval.lasa_train import TRAIN_HORIZON, mean_duration
+    from stablenode_policy.eval.lasa.plane import fit_stablenode
+    from stablenode_policy.eval.lasa.training import TRAIN_HORIZON, mean_duration
     from stablenode_policy.lasa_model import lasa_candidate
 
     def make_lyapunov(config: Any) -> Any:
@@ -178,7 +177,7 @@ def run_two(
 ) -> tuple[Path, dict[str, Any]]:
     """Train, score and draw; writes the three files of the module docstring."""
     from stablenode_policy.eval.figures import plot_vector_fields
-    from stablenode_policy.eval.lasa_train import TrainedLasa, evaluate_lasa, mean_duration
+    from stablenode_policy.eval.lasa.training import TrainedLasa, evaluate_lasa, mean_duration
     from stablenode_policy.theorem1 import critical_points
 
     wall0 = time.perf_counter()
@@ -299,7 +298,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from stablenode_policy.datasets.lasa import SHAPES
-    from stablenode_policy.eval.lasa_records import parse_names
+    from stablenode_policy.eval.lasa.records import parse_names
 
     names = parse_names(args.shapes, SHAPES, "shape(s)")
     if len(names) != 2:

@@ -1,7 +1,8 @@
 r"""Does this tree behave as another revision does? The check behind a behaviour-preserving change.
 
-    python eval/same_behaviour.py --baseline-tree DIR [--frames 200] [--trials 4] [--skip-compiled]
-    python eval/same_behaviour.py --baseline REV ...
+    python eval/regression/same_behaviour.py --baseline-tree DIR [--frames 200] [--trials 4] \
+        [--skip-compiled]
+    python eval/regression/same_behaviour.py --baseline REV ...
 
 Compares this tree with another one: ``--baseline-tree DIR``, a copy of it on disk (an unpacked
 release, or ``git archive REV | tar -x -C DIR`` made beforehand), needs no git at run time;
@@ -36,7 +37,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: Record fields that differ between any two runs.
 TIMING = {
     "train_seconds",

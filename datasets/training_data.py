@@ -1,0 +1,222 @@
+"""What ``stablenode train`` trains a Lift model on, read from robomimic HDF5 files: the demos,
+synthetic ones made from them (``--augment``) and, for a re-planning policy, pairs of a later
+frame and the rest of its demo (``--replan-every``, ``--replan-data``).
+
+:func:`lift_training_data` returns a :class:`~stablenode_policy.lift.training.LiftTrainingData`
+for :func:`~stablenode_policy.lift.training.train_lift`.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stablenode_policy.checks import check_int, check_number
+from stablenode_policy.lift.training import LiftTrainingData, training_rectangle
+
+__all__ = ["AUGMENT_MAPS", "lift_training_data", "train_lift_from_file"]
+
+#: ``--augment-map`` choices.
+AUGMENT_MAPS = ("fitted", "camera", "camera-mean")
+
+
+def lift_training_data(
+    dataset: str | Path,
+    n_demos: int | None = None,
+    *,
+    filter_key: str | None = None,
+    rect: tuple[float, float] | None = None,
+    augment: int = 0,
+    augment_rect: tuple[float, float] | None = None,
+    augment_map: str = "fitted",
+    seed: int = 0,
+    replan_every: int = 0,
+    replan_data: str | Path | None = None,
+    warn: bool = True,
+) -> LiftTrainingData:
+    """Reads the training set of a Lift model.
+
+    Args:
+        dataset: robomimic HDF5 file.
+        n_demos: Demos to train on (the first ``n_demos`` of the file or of its mask);
+            ``None``: all of them.
+        filter_key: Train on the demos of robomimic's ``mask/<filter_key>`` (e.g.
+            ``"train"``); ``None``: every demo in ``data/``.
+        rect: Cube rectangle half-widths for a dataset that does not record its own
+            (:func:`~stablenode_policy.lift.training.training_rectangle`).
+        augment: Synthetic demos to add, the cube moved in real demos' first frames
+            (:func:`~stablenode_policy.datasets.augment.augment_demos`, seeded by ``seed``).
+        augment_rect: Half-widths of the rectangle the synthetic demos' cubes are drawn from;
+            ``None``: the training rectangle. The model's rectangle (its attractors, and the
+            evaluation's default scene) stays the training rectangle.
+        augment_map: Where a synthetic demo's cube is drawn: ``"fitted"``, an affine map
+            fitted from the demos' grasp points to their cubes' pixels; ``"camera"``, the
+            scene's calibrated camera (:func:`~stablenode_policy.envs.lift.camera_projection`
+            of the scene the demos' ``env_args`` describe); ``"camera-mean"``, the camera with
+            the demos' mean grasp offset.
+        seed: Seed of the synthetic demos (the training seed).
+        replan_every: For a policy that re-plans from live frames
+            (``StableNODEPolicy(replan_every=...)``): also train on pairs of a later frame and
+            the rest of its demo, from every ``replan_every``-th step of each real demo while
+            its gripper is open (:func:`~stablenode_policy.lift.model.replan_starts`); each
+            rest spans its share of the demo's ODE time, so plans keep the demos' pace.
+        replan_data: A second robomimic file whose demos give such pairs only, from the step
+            each demo's cube was pushed on (``stablenode collect --push``) and every
+            ``replan_every`` steps after: frames that show the cube moved while the arm heads
+            for where it was, paired with the expert's re-planned rest.
+        warn: Print the rectangle's warning (a dataset that does not record its own) to stderr.
+    """
+    from stablenode_policy.datasets import load_demos, load_frames, push_steps
+    from stablenode_policy.lift.model import replan_starts
+
+    n_demos = None if n_demos is None else check_int("--demos", n_demos, 1)
+    augment = check_int("--augment", augment, 0)
+    replan_every = check_int("--replan-every", replan_every, 0)
+    if replan_data is not None and not replan_every:
+        raise ValueError("--replan-data needs --replan-every N")
+    demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
+    if n_demos is not None and len(demos) < n_demos:
+        which = "" if filter_key is None else f" in mask/{filter_key}"
+        raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos{which}")
+    real_names, real = list(demos.names), demos
+    rect, warning = training_rectangle(demos.env_args, rect)
+    if warning is not None and warn:
+        print(f"stablenode train: warning: {warning}", file=sys.stderr)
+    if augment_rect is not None:
+        if not augment:
+            raise ValueError("--augment-rect needs --augment N")
+        hx, hy = (check_number("--augment-rect", v, 0, 0.2, strict=True) for v in augment_rect)
+        augment_rect = (hx, hy)
+    if augment_map not in AUGMENT_MAPS:
+        raise ValueError(f"--augment-map must be one of {AUGMENT_MAPS}, got {augment_map!r}")
+    if augment_map != "fitted" and not augment:
+        raise ValueError("--augment-map needs --augment N")
+    if augment:
+        from stablenode_policy.datasets.augment import augment_demos
+
+        where = rect
+        if augment_rect is not None:
+            where = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
+        project = None
+        if augment_map in ("camera", "camera-mean"):
+            from stablenode_policy.envs.env_args import lift_config_from_env_args
+            from stablenode_policy.envs.lift import LiftConfig, camera_projection
+
+            fields, _ = lift_config_from_env_args(demos.env_args) if demos.env_args else ({}, [])
+            project = camera_projection(LiftConfig(**fields))
+        shared = augment_map == "camera-mean"
+        demos = augment_demos(demos, augment, where, seed, project, shared)
+    frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
+    whole = len(eef_pos)
+    shares = None
+    replan_names: list[str] = []
+    if replan_every:
+        sources = [(dataset, real, [replan_every] * len(real))]
+        if replan_data is not None:
+            extra = load_demos(replan_data)
+            replan_names = list(extra.names)
+            sources.append((replan_data, extra, push_steps(replan_data, extra.names)))
+        later, shares = [frames], [1.0] * len(frames)
+        for source, some, firsts in sources:
+            picks = []
+            for name, pos, grip, first in zip(
+                some.names, some.eef_pos, some.gripper, firsts, strict=True
+            ):
+                for k in replan_starts(grip, replan_every, first):
+                    picks.append((name, k))
+                    eef_pos.append(pos[k:])
+                    gripper.append(grip[k:])
+                    shares.append((len(pos) - 1 - k) / (len(pos) - 1))
+            if picks:
+                later.append(load_frames(source, picks))
+        frames = np.concatenate(later)
+    info = {
+        "path": str(dataset),
+        "names": real_names,
+        "demos": len(real_names),
+        "filter_key": filter_key,
+        "augment": augment,
+    }
+    if augment_rect is not None:  # recorded only when set, so earlier runs resume unchanged
+        info["augment_rect"] = list(augment_rect)
+    if augment_map != "fitted":
+        info["augment_map"] = augment_map
+    if replan_every:
+        info["replan_every"] = replan_every
+        info["pairs"] = len(frames)
+    if replan_data is not None:
+        info["replan_data"] = {"path": str(replan_data), "names": replan_names}
+    return LiftTrainingData(
+        frames=frames,
+        eef_pos=eef_pos,
+        gripper=gripper,
+        whole=whole,
+        shares=shares,
+        rect=rect,
+        env_args=demos.env_args,
+        info=info,
+    )
+
+
+def train_lift_from_file(
+    dataset: str | Path,
+    out: str | Path,
+    n_demos: int | None = None,
+    model_overrides: dict[str, Any] | None = None,
+    train_config: Any = None,
+    *,
+    resume: bool = False,
+    force: bool = False,
+    checkpoint_every: int = 50,
+    augment: int = 0,
+    tensorboard: bool = False,
+    progress: bool = True,
+    command: str = "",
+    device: str | Any = "cpu",
+    filter_key: str | None = None,
+    rect: tuple[float, float] | None = None,
+    augment_rect: tuple[float, float] | None = None,
+    augment_map: str = "fitted",
+    replan_every: int = 0,
+    replan_data: str | Path | None = None,
+) -> Path:
+    """What ``stablenode train`` does: reads ``dataset``'s training set
+    (:func:`lift_training_data`) and trains on it
+    (:func:`~stablenode_policy.lift.training.train_lift`); returns the checkpoint path.
+
+    The arguments are those two functions'; ``train_config``'s seed seeds the synthetic demos.
+    """
+    from stablenode_policy.lift.model import LIFT_TRAIN
+    from stablenode_policy.lift.training import check_out, train_lift
+    from stablenode_policy.train import rank_and_world
+
+    check_out(out, resume, force)  # before the data is read
+    data = lift_training_data(
+        dataset,
+        n_demos,
+        filter_key=filter_key,
+        rect=rect,
+        augment=augment,
+        augment_rect=augment_rect,
+        augment_map=augment_map,
+        seed=(train_config or LIFT_TRAIN).seed,
+        replan_every=replan_every,
+        replan_data=replan_data,
+        warn=rank_and_world()[0] == 0,
+    )
+    return train_lift(
+        data,
+        out,
+        model_overrides,
+        train_config,
+        resume=resume,
+        force=force,
+        checkpoint_every=checkpoint_every,
+        tensorboard=tensorboard,
+        progress=progress,
+        command=command,
+        device=device,
+    )

@@ -1,0 +1,1 @@
+"""The certificate check: Theorem 1 verified on a trained model's sampled starts."""

@@ -1,0 +1,2 @@
+"""Behaviour unchanged, shown: a tree's plans, certificates and records compared with
+another tree's."""

@@ -1,0 +1,1 @@
+"""Success-rate evaluation of a Lift policy: trials, scenes, records, reports."""

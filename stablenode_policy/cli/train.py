@@ -1,0 +1,271 @@
+"""``stablenode train``: fit the image-to-trajectory StableNODE to Lift demonstrations.
+
+The command's flags and named recipes (:mod:`stablenode_policy.lift.recipes`: a flag given
+beside ``--recipe`` overrides that one setting); the work is
+:func:`~stablenode_policy.datasets.training_data.train_lift_from_file`, which reads the
+training set from a robomimic HDF5 file (ours or robomimic's; of its ``mask/<--filter-key>``
+if given) and trains it with :func:`~stablenode_policy.lift.training.train_lift`, writing
+``OUT/model.pt`` every ``--checkpoint-every`` steps and at the end, ``OUT/metrics.jsonl`` and
+``OUT/loss.png``; ``--resume`` continues a stopped run exactly as if it had not stopped. The
+cube rectangle the attractors are placed in is read from the dataset
+(``env_args["stablenode"]``), else taken from ``--rect``, else robosuite's default placement
+with a warning (:func:`~stablenode_policy.lift.training.training_rectangle`).
+
+``--device cuda`` trains on the GPU; checkpoints always hold CPU tensors, so a run resumes on
+either device. Launched by ``torchrun --nproc-per-node N`` (``WORLD_SIZE`` > 1), the command
+trains data-parallel (:func:`~stablenode_policy.train.fit`): the ``N`` processes split every
+batch, with ``gloo`` on the CPU and ``nccl`` on the GPU (rank ``r`` on ``cuda:LOCAL_RANK``),
+and only rank 0 writes the checkpoint and the TensorBoard log and prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stablenode_policy.train import process_group, rank_and_world
+
+__all__ = ["add_arguments", "apply_recipe", "run"]
+
+# The flags that set TrainConfig and LiftModelConfig fields (the rest are
+# train_lift_from_file's own).
+_TRAIN_FIELDS = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
+_MODEL_FIELDS = (
+    "gripper",
+    "samples",
+    "eps",
+    "s",
+    "alpha",
+    "encoder_head",
+    "channels",
+    "nominal_hidden",
+    "icnn_hidden",
+    "flow_hidden",
+    "context_dims",
+)
+_MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from stablenode_policy.datasets import training_data
+    from stablenode_policy.encoders import ENCODER_HEADS
+    from stablenode_policy.lift.model import GRIPPER_MODES, LIFT_TRAIN, LiftModelConfig
+    from stablenode_policy.options import OPTIONS, add_config_options, add_options, integer, number
+
+    p.add_argument(
+        "--dataset",
+        type=Path,
+        default=Path("runs/datasets/lift_scripted.hdf5"),
+        help="robomimic HDF5 file of Lift demos (ours or robomimic's)",
+    )
+    from stablenode_policy.lift.recipes import DEFAULT_RECIPE, LIFT_RECIPES
+
+    p.add_argument(
+        "--recipe",
+        choices=tuple(LIFT_RECIPES),
+        default=DEFAULT_RECIPE,
+        help="the named settings to train with; a flag given beside it overrides that one "
+        "setting. "
+        + "; ".join(f"{r.name}: {r.summary}" for r in LIFT_RECIPES.values())
+        + f" (default: {DEFAULT_RECIPE})",
+    )
+    p.add_argument(
+        "--show-recipe",
+        action="store_true",
+        help="print the recipe's settings as flags, with the overrides given, and exit",
+    )
+    p.add_argument(
+        "--demos",
+        type=integer(1),
+        help="demos to train on, the first of the file or of --filter-key's split (default: "
+        "the recipe's, else all of them)",
+    )
+    p.add_argument(
+        "--filter-key",
+        help="train on the demos of robomimic's mask/<KEY> (e.g. train); default: all of data/",
+    )
+    OPTIONS["rect"].add(
+        p,
+        help="cube rectangle half-widths for a dataset that does not record its own (robomimic's "
+        "do not; default then: robosuite's +-0.03 +-0.03, with a warning)",
+    )
+    add_options(p, "out", out=Path("runs/lift120"))
+    train_help = {
+        "steps": "Adam steps",
+        "lr_end": "the learning rate falls to this along a half cosine (default: --lr throughout)",
+        "batch_size": "demos per step (N_B)",
+        "k": "initial-point weight of eq. (10)",
+        "k_end": "weight of an end-point term |z(t_N) - z_d(t_N)|^2 (not in the paper)",
+        "seed": "seed of the weights and of the batch sampler",
+    }
+    add_config_options(p, LIFT_TRAIN, _TRAIN_FIELDS, help=train_help)
+    model_help = {
+        "encoder_head": "linear: the paper's plain CNN, stride 2, channels 32,32,64,64; "
+        "keypoints: a spatial soft-argmax head, strides 2,2,1,1, 16 channels",
+        "nominal_hidden": "hidden widths of the nominal MLP f_theta",
+        "icnn_hidden": "hidden widths of each ICNN of the Lyapunov function",
+        "flow_hidden": "hidden widths of each coupling layer's conditioner",
+        "context_dims": "latent coordinates beyond the outputs, for what the image shows "
+        "(0: the paper's model, whose latent start the flow ties to the path's start)",
+        "channels": "the encoder's conv widths (default: 32 32 64 64, or 16 16 16 16 with "
+        "--encoder keypoints)",
+    }
+    add_config_options(
+        p,
+        LiftModelConfig(),
+        _MODEL_FIELDS,
+        flags=_MODEL_FLAGS,
+        help=model_help,
+        choices={"gripper": GRIPPER_MODES, "encoder_head": ENCODER_HEADS},
+        unset=("channels",),
+    )
+    add_options(p, "threads")
+    p.add_argument(
+        "--device",
+        choices=("cpu", "cuda"),
+        default="cpu",
+        help="where to train; under torchrun with cuda, each process uses cuda:LOCAL_RANK",
+    )
+    p.add_argument(
+        "--replan-every",
+        type=integer(0),
+        default=0,
+        metavar="N",
+        help="also train on later frames paired with the rest of their demo, every N steps "
+        "while the gripper is open, for a policy that re-plans every N steps (evaluate "
+        "--replan N); 0: first frames only",
+    )
+    p.add_argument(
+        "--replan-data",
+        type=Path,
+        help="a file of pushed demos (collect --push) whose frames from the push on, every "
+        "--replan-every steps, train re-planning too",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=integer(1),
+        default=50,
+        help="steps between checkpoints of OUT/model.pt",
+    )
+    p.add_argument(
+        "--augment",
+        type=integer(0),
+        default=0,
+        metavar="N",
+        help="add N synthetic demos: the cube moved in real demos' first frames, their paths "
+        "bent to reach it (for few-shot training)",
+    )
+    p.add_argument(
+        "--augment-rect",
+        type=number(0, strict=True),
+        nargs=2,
+        metavar=("HALF_X", "HALF_Y"),
+        help="half-widths (m) of the rectangle the synthetic demos' cubes are drawn from "
+        "(default: the training rectangle, which the model keeps either way)",
+    )
+    p.add_argument(
+        "--augment-map",
+        choices=training_data.AUGMENT_MAPS,
+        default="fitted",
+        help="where a synthetic demo's cube is drawn: fitted, an affine map from the demos' "
+        "grasp points to their cubes' pixels; camera, the scene's calibrated camera, each "
+        "demo's copies keeping its own grasp offset from the cube; camera-mean, the camera with "
+        "the demos' mean grasp offset, so one cube image means one grasp point",
+    )
+    p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
+    add_options(p, "force")
+    p.add_argument("--tensorboard", action="store_true", help="log the loss to OUT/tensorboard")
+    add_options(p, "no_progress")
+    _defer_to_recipe(p)
+
+
+def _defer_to_recipe(p: argparse.ArgumentParser) -> None:
+    """Makes the options a recipe may set default to ``None`` (given, or the recipe's)."""
+    from stablenode_policy.lift.recipes import BASE
+
+    for action in p._actions:
+        if action.dest in BASE:
+            action.default = None
+            if action.help and "(default" not in action.help:
+                action.help += " (default: the recipe's)"
+
+
+def apply_recipe(args: argparse.Namespace) -> dict[str, Any]:
+    """Fills the recipe-covered options left unset with ``--recipe``'s values (in place);
+    returns the effective settings."""
+    from stablenode_policy.lift.recipes import LIFT_RECIPES
+
+    settings = LIFT_RECIPES[args.recipe].resolved()
+    for key in settings:
+        value = getattr(args, key)
+        if value is None:  # as argparse gives a multi-value flag: a list
+            value = settings[key]
+            setattr(args, key, list(value) if isinstance(value, tuple) else value)
+        else:
+            settings[key] = tuple(value) if isinstance(value, list) else value
+    return settings
+
+
+def run(args: argparse.Namespace) -> int:
+    from stablenode_policy.lift.model import LIFT_TRAIN, LiftModelConfig
+    from stablenode_policy.lift.recipes import LIFT_RECIPES, LiftRecipe
+    from stablenode_policy.options import config_from_args
+
+    settings = apply_recipe(args)
+    if args.show_recipe:
+        recipe = LIFT_RECIPES[args.recipe]
+        base = recipe.resolved()
+        changed = {k: v for k, v in settings.items() if v != base[k]}
+        shown = LiftRecipe(args.recipe, "", {**recipe.settings, **changed})
+        print(f"{args.recipe}: {shlex.join(shown.flags())}")
+        return 0
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    config = config_from_args(args, LIFT_TRAIN, _TRAIN_FIELDS)
+    base = LiftModelConfig()
+    if args.encoder_head == "keypoints":
+        base = dataclasses.replace(base, channels=(16, 16, 16, 16), strides=(2, 2, 1, 1))
+    model = config_from_args(args, base, _MODEL_FIELDS, flags=_MODEL_FLAGS)
+    overrides = {name: getattr(model, name) for name in (*_MODEL_FIELDS, "strides")}
+    from stablenode_policy.datasets import training_data
+
+    with process_group(args.device) as device:
+        path = training_data.train_lift_from_file(
+            args.dataset,
+            args.out,
+            args.demos,
+            overrides,
+            config,
+            resume=args.resume,
+            force=args.force,
+            checkpoint_every=args.checkpoint_every,
+            augment=args.augment,
+            tensorboard=args.tensorboard,
+            progress=not args.no_progress,
+            command=shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
+            device=device,
+            filter_key=args.filter_key,
+            rect=args.rect,
+            augment_rect=args.augment_rect,
+            augment_map=args.augment_map,
+            replan_every=args.replan_every,
+            replan_data=args.replan_data,
+        )
+        if rank_and_world()[0] != 0:
+            return 0
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path, kind="lift")
+    last = np.mean(ckpt["losses"][-20:]) if ckpt["losses"] else float("nan")
+    print(
+        f"wrote {path}: {ckpt['step']} steps in {ckpt['train_seconds']:.0f} s, "
+        f"final loss {last:.4f}"
+    )
+    return 0
