@@ -4,6 +4,7 @@ its checkpoints loaded by robomimic and run by `stablenode evaluate` on the real
 from __future__ import annotations
 
 import json
+import re
 import sys
 
 import h5py
@@ -152,14 +153,20 @@ def test_checkpoints_load_through_robomimics_own_loader(image_run):
     ]
 
 
-def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tmp_path):
+def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tmp_path, capsys):
     from stablenode_policy.baselines.bc_rnn import train_bc_rnn
 
     out = tmp_path / "broken"
     train_bc_rnn(wrist_demo, out, "image", steps=2, log_steps=2, save_minutes=1e-9)
+    bar = re.compile(r"\d+/\d+ \[")  # tqdm's "2/2 [00:01<00:00, ...]"
+    assert bar.search(capsys.readouterr().out)  # robomimic's own progress bar, on stdout
     with pytest.raises(ValueError, match="already holds a run"):
         train_bc_rnn(wrist_demo, out, "image", steps=4)
-    train_bc_rnn(wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9, resume=True)
+    train_bc_rnn(
+        wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9, resume=True,
+        progress=False,
+    )  # fmt: skip
+    assert not bar.search(capsys.readouterr().out)  # without progress, no bar (--no-progress)
     a = torch.load(image_run / "resume.pt", weights_only=False)
     b = torch.load(out / "resume.pt", weights_only=False)
     assert a["step"] == b["step"] == 4

@@ -37,6 +37,7 @@ robomimic's training.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -90,13 +91,14 @@ def robomimic_modules() -> dict[str, Any]:
 
     Returns:
         ``{"config_factory", "algo_factory", "ObsUtils", "FileUtils", "TrainUtils",
-        "TorchUtils", "torchvision": bool}`` (whether the real torchvision loaded).
+        "TorchUtils", "LogUtils", "torchvision": bool}`` (whether the real torchvision loaded).
     """
     from .torchvision_standin import install
 
     real = install()
     try:
         import robomimic.utils.file_utils as FileUtils
+        import robomimic.utils.log_utils as LogUtils
         import robomimic.utils.obs_utils as ObsUtils
         import robomimic.utils.torch_utils as TorchUtils
         import robomimic.utils.train_utils as TrainUtils
@@ -115,6 +117,7 @@ def robomimic_modules() -> dict[str, Any]:
         "FileUtils": FileUtils,
         "TrainUtils": TrainUtils,
         "TorchUtils": TorchUtils,
+        "LogUtils": LogUtils,
         "torchvision": real,
     }
 
@@ -299,6 +302,7 @@ def train_bc_rnn(
     )
     _check_dataset(dataset, list(config.all_obs_keys))
     ObsUtils, FileUtils, TrainUtils = rm["ObsUtils"], rm["FileUtils"], rm["TrainUtils"]
+    LogUtils = rm["LogUtils"]
     torch.set_num_threads(threads)
     # robomimic draws from the global generators, which its own train.py seeds so.
     np.random.seed(seed)  # noqa: NPY002
@@ -347,7 +351,8 @@ def train_bc_rnn(
         (out / "models").mkdir(exist_ok=True)
         write_json(out / "meta.json", meta, indent=1, newline=True)
         write_json(out / "config.json", json.loads(config.dump()), indent=1, newline=True)
-    trainset = TrainUtils.dataset_factory(config, obs_keys=shape_meta["all_obs_keys"])
+    with contextlib.nullcontext() if progress else LogUtils.silence_stdout():  # its load bar
+        trainset = TrainUtils.dataset_factory(config, obs_keys=shape_meta["all_obs_keys"])
     sampler = trainset.get_dataset_sampler()
     loader = torch.utils.data.DataLoader(
         trainset,
@@ -406,7 +411,11 @@ def train_bc_rnn(
             n = min(n, epoch_steps - step % epoch_steps)  # chunks end on epoch boundaries
             epoch = step // epoch_steps + 1  # robomimic's epochs count from 1
             c0, w0 = time.process_time(), time.perf_counter()
-            info = TrainUtils.run_epoch(model=model, data_loader=loader, epoch=epoch, num_steps=n)
+            # robomimic's progress bars go to stdout; without progress they are silenced
+            with contextlib.nullcontext() if progress else LogUtils.silence_stdout():
+                info = TrainUtils.run_epoch(
+                    model=model, data_loader=loader, epoch=epoch, num_steps=n
+                )
             cpu_s += time.process_time() - c0
             wall_s += time.perf_counter() - w0
             step += n
