@@ -102,6 +102,21 @@ def load_demos(
         DemoFileError: The file is not HDF5 or is truncated, lacks a group or key, holds a
             frame of the wrong size, an empty demo or a non-finite value; the message names
             file, demo and key.
+
+    Example:
+        A file with one demo of 5 steps and only the keys read here:
+
+        >>> import tempfile, h5py, numpy as np
+        >>> from stablenode_policy import load_demos
+        >>> tmp = tempfile.NamedTemporaryFile(suffix=".hdf5")
+        >>> with h5py.File(tmp.name, "w") as f:
+        ...     f["data/demo_0/obs/agentview_image"] = np.zeros((5, 84, 84, 3), np.uint8)
+        ...     f["data/demo_0/obs/robot0_eef_pos"] = np.zeros((5, 3))
+        ...     f["data/demo_0/actions"] = np.zeros((5, 7))  # the last column: the gripper
+        >>> demos = load_demos(tmp.name)
+        >>> demos.names, demos.first_frames.shape, demos.eef_pos[0].shape, demos.gripper[0].shape
+        (('demo_0',), (1, 84, 84, 3), (5, 3), (5,))
+        >>> tmp.close()
     """
     import h5py
 

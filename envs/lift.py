@@ -29,27 +29,39 @@ References:
     2020. Mandlekar et al., "What Matters in Learning from Offline Human Demonstrations for
     Robot Manipulation" (robomimic), 2021.
 
-Why one module: the env and its scene in one place (configuration, reset, stepping, rendering,
-the camera's projection, pushes): the only code that touches robosuite's Lift.
+What every scene shares (building, seeding, rendering, the env contract) is in :mod:`.scene`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import gymnasium as gym
 import numpy as np
 
-from stablenode_policy.checks import SetupError, check_int, check_number
+from stablenode_policy.checks import check_number
+
+from .scene import (
+    LATER_FRAMES,
+    TESTED_SIMULATOR,
+    FrameEnv,
+    SimulatorBuildError,
+    check_scene_fields,
+    close_sim_env,
+    render_frame,
+    replace_fields,
+    robosuite_kwargs,
+    seed_episode_rng,
+    simulator_error,
+)
 
 __all__ = [
     "SimulatorBuildError",
     "TESTED_SIMULATOR",
     "LiftConfig",
+    "FrameEnv",
     "LiftEnv",
     "make_lift_env",
     "close_sim_env",
@@ -63,34 +75,10 @@ __all__ = [
     "TABLE_HEIGHT",
 ]
 
-#: The simulator versions the package is tested with (constraints.txt) and the mujoco range
-#: robosuite 1.5.2 was measured to work with (pyproject.toml says which failed and how).
-TESTED_SIMULATOR = {"robosuite": "1.5.2", "mujoco": "3.3.7", "mujoco range": ">=3.3,<3.10"}
-
-
-class SimulatorBuildError(SetupError):
-    """robosuite could not build the scene with the simulator versions installed here: a
-    pairing nobody tested. The message names the versions found and the tested ones."""
-
-
-def _simulator_error(error: BaseException) -> SimulatorBuildError:
-    import mujoco
-    import robosuite
-
-    tested = ", ".join(f"{k} {v}" for k, v in TESTED_SIMULATOR.items())
-    return SimulatorBuildError(
-        f"robosuite {robosuite.__version__} could not build Lift with mujoco "
-        f"{mujoco.__version__} ({type(error).__name__}: {str(error)[:200] or 'no message'}); "
-        f"tested: {tested}. Install a tested pairing, e.g. pip install 'mujoco>=3.3,<3.10'"
-    )
-
-
 #: World-frame height of the table top (robosuite's ``Lift.table_offset``), metres.
 TABLE_HEIGHT = 0.8
 
 #: Low-dimensional observation keys, all float64, with their shapes.
-#: What :class:`LiftEnv` puts in ``agentview_image`` after the reset step.
-LATER_FRAMES = ("repeat", "zeros", "live")
 STATE_KEYS: dict[str, tuple[int, ...]] = {
     "robot0_eef_pos": (3,),
     "robot0_eef_quat": (4,),
@@ -128,6 +116,15 @@ class LiftConfig:
             instead of robosuite's soft reset.
         scene_seed: Seeds the scene built at construction (the cube's size); ``None`` draws
             it from fresh entropy. Episode randomness is seeded by ``reset(seed=...)``.
+
+    Example:
+        >>> from stablenode_policy import LiftConfig
+        >>> config = LiftConfig(x_range=(-0.08, 0.08))  # a wider cube rectangle
+        >>> config.replace(horizon=300).horizon, config.y_range  # the rest keep their defaults
+        (300, (-0.02, 0.02))
+        >>> config.replace(horizn=300)
+        Traceback (most recent call last):
+        TypeError: unknown LiftConfig option(s) ['horizn']; expected some of: x_range, ...
     """
 
     x_range: tuple[float, float] = (-0.03, 0.03)
@@ -156,26 +153,11 @@ class LiftConfig:
             if lo > hi:
                 raise ValueError(f"yaw_range must have low <= high, got {self.yaw_range!r}")
             object.__setattr__(self, "yaw_range", (lo, hi))
-        # Stored as Python ints, NumPy ones too: collect writes the config into JSON env_args.
-        object.__setattr__(self, "horizon", check_int("horizon", self.horizon, 1))
-        object.__setattr__(self, "image_size", check_int("image_size", self.image_size, 8, 1024))
-        check_number("control_freq", self.control_freq, 0, strict=True)
-        if self.later_frames not in LATER_FRAMES:
-            raise ValueError(
-                f"later_frames must be one of {LATER_FRAMES}, got {self.later_frames!r}"
-            )
-        object.__setattr__(self, "frame_every", check_int("frame_every", self.frame_every, 1))
-        if self.scene_seed is not None:
-            seed = check_int("scene_seed", self.scene_seed, what="an int or None")
-            object.__setattr__(self, "scene_seed", seed)
+        check_scene_fields(self)
 
     def replace(self, **changes: Any) -> LiftConfig:
         """A copy with ``changes`` applied; an unknown field is a ``TypeError`` naming it."""
-        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
-        if unknown:
-            fields = ", ".join(f.name for f in dataclasses.fields(self))
-            raise TypeError(f"unknown LiftConfig option(s) {unknown}; expected some of: {fields}")
-        return dataclasses.replace(self, **changes)
+        return replace_fields(self, changes)
 
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``robosuite.make("Lift", ...)`` for this scene, JSON-safe.
@@ -183,29 +165,7 @@ class LiftConfig:
         The cube rectangle is not among them (robosuite takes it as a sampler object, which
         has no JSON form); :func:`make_lift_env` installs it.
         """
-        from robosuite import load_composite_controller_config
-
-        return {
-            "robots": ["Panda"],
-            # robosuite's default composite controller for the Panda: BASIC with an OSC_POSE arm.
-            "controller_configs": load_composite_controller_config(robot="Panda"),
-            "control_freq": self.control_freq,
-            "horizon": self.horizon,
-            "ignore_done": True,
-            "hard_reset": self.hard_reset,
-            "has_renderer": False,
-            "has_offscreen_renderer": True,
-            # Frames are rendered on demand (render_frame), never as per-step observations.
-            "use_camera_obs": False,
-            "use_object_obs": True,
-            "reward_shaping": False,
-            "camera_names": [self.camera],
-            "camera_heights": self.image_size,
-            "camera_widths": self.image_size,
-            "camera_depths": False,
-            # "mujoco" lets a hard reset free the old simulation and its GL context.
-            "renderer": "mujoco",
-        }
+        return robosuite_kwargs(self)
 
 
 def _float_pair(name: str, value: Any) -> tuple[float, float]:
@@ -264,39 +224,12 @@ def make_lift_env(config: LiftConfig | None = None, **changes: Any) -> Any:
             "Lift", placement_initializer=sampler, seed=config.scene_seed, **config.env_kwargs()
         )
     except (AssertionError, AttributeError, TypeError) as e:  # what untested pairings raised
-        raise _simulator_error(e) from e
+        raise simulator_error(e) from e
     seed_episode_rng(env, rng)
     # robosuite hides its debugging sites (the gripper's green aiming line) only in reset();
     # hide them now so that a frame rendered before the first reset is a clean one too.
     env.visualize(vis_settings={vis: False for vis in env._visualizations})
     return env
-
-
-def seed_episode_rng(sim_env: Any, rng: np.random.Generator) -> None:
-    """Makes ``rng`` the one generator behind robosuite's per-reset randomness.
-
-    robosuite draws the arm's start-pose noise (and, on hard resets, the cube's size) from
-    ``env.rng`` but the cube placement from the sampler's own generator; sharing one makes a
-    seeded reset reproducible.
-    """
-    sim_env.rng = rng
-    sim_env.placement_initializer.rng = rng
-
-
-def _make_gl_current(sim_env: Any) -> None:
-    # robosuite renders into, and frees GL resources of, whichever GL context is current; with
-    # several envs in one process (a second env, Gymnasium's check_env) that is the last one
-    # built, and frames come out as noise. Every render and free goes through here first.
-    sim = getattr(sim_env, "sim", None)
-    context = None if sim is None else sim._render_context_offscreen
-    if context is not None:
-        context.gl_ctx.make_current()
-
-
-def close_sim_env(sim_env: Any) -> None:
-    """Closes a robosuite env without corrupting other envs' renderers in this process."""
-    _make_gl_current(sim_env)
-    sim_env.close()
 
 
 def camera_projection(config: LiftConfig | None = None) -> Callable[[np.ndarray], np.ndarray]:
@@ -329,24 +262,7 @@ def camera_projection(config: LiftConfig | None = None) -> Callable[[np.ndarray]
     return project
 
 
-def render_frame(sim_env: Any, camera: str = "agentview", size: int = 84) -> np.ndarray:
-    """Renders the current scene of a robosuite env, upright.
-
-    Args:
-        sim_env: A robosuite env with an offscreen renderer (:func:`make_lift_env`).
-        camera: Camera name.
-        size: Side of the square frame, pixels.
-
-    Returns:
-        uint8 RGB frame with shape ``(size, size, 3)``, row 0 at the top (robomimic's
-        orientation).
-    """
-    _make_gl_current(sim_env)
-    frame = sim_env.sim.render(camera_name=camera, width=size, height=size)
-    return np.ascontiguousarray(frame[::-1])
-
-
-class LiftEnv(gym.Env):
+class LiftEnv(FrameEnv):
     r"""robosuite Lift as a Gymnasium env with one RGB frame per episode.
 
     Registered as ``StableNODE/Lift-v0``:
@@ -377,9 +293,21 @@ class LiftEnv(gym.Env):
     ``gymnasium.make`` adds its ``TimeLimit``; with another ``horizon``, pass the same
     ``max_episode_steps`` too (``gymnasium.make(..., horizon=300, max_episode_steps=300)``):
     episodes end at the smaller of the two.
+
+    Example:
+        >>> import numpy as np
+        >>> from stablenode_policy import LiftEnv
+        >>> env = LiftEnv(horizon=1)  # builds the simulator: a few seconds
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["agentview_image"].shape, obs["cube_pos"].shape
+        ((84, 84, 3), (3,))
+        >>> obs, reward, terminated, truncated, info = env.step(np.zeros(7))  # stay still
+        >>> reward, terminated, truncated  # no lift; the horizon is reached
+        (0.0, False, True)
+        >>> env.close()
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    state_keys = STATE_KEYS
 
     def __init__(
         self,
@@ -388,70 +316,10 @@ class LiftEnv(gym.Env):
         render_size: int | None = None,
         **changes: Any,
     ) -> None:
-        self.config = (config or LiftConfig()).replace(**changes)
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
-        self.render_size = self.config.image_size
-        if render_size is not None:
-            self.render_size = check_int("render_size", render_size, 8, 4096)
-        self.metadata = {**self.metadata, "render_fps": self.config.control_freq}
-        size = self.config.image_size
-        self.observation_space = gym.spaces.Dict(
-            {
-                "agentview_image": gym.spaces.Box(0, 255, (size, size, 3), np.uint8),
-                **{
-                    key: gym.spaces.Box(-np.inf, np.inf, shape, np.float64)
-                    for key, shape in STATE_KEYS.items()
-                },
-            }
-        )
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
-        self.sim_env = make_lift_env(self.config)
-        self._frame = np.zeros((size, size, 3), np.uint8)
-        self._live = self._frame
-        self._steps = 0
+        super().__init__((config or LiftConfig()).replace(**changes), render_mode, render_size)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        super().reset(seed=seed)
-        if options:
-            raise ValueError(f"LiftEnv.reset takes no options, got {options!r}")
-        seed_episode_rng(self.sim_env, self.np_random)
-        if self.config.hard_reset:
-            _make_gl_current(self.sim_env)  # a hard reset frees this env's GL resources
-        raw = self.sim_env.reset()
-        self._steps = 0
-        self._frame = render_frame(self.sim_env, self.config.camera, self.config.image_size)
-        self._live = self._frame
-        return self._observation(raw, self._frame.copy()), {"is_success": False}
-
-    def step(
-        self, action: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (7,) or not np.isfinite(action).all():
-            raise ValueError(f"action must be a finite array of shape (7,), got {action!r}")
-        raw, reward, _, _ = self.sim_env.step(action)
-        self._steps += 1
-        success = bool(self.sim_env._check_success())
-        later = self.config.later_frames
-        if later == "live" and self._steps % self.config.frame_every == 0:
-            self._live = render_frame(self.sim_env, self.config.camera, self.config.image_size)
-            frame = self._live.copy()
-        elif later != "zeros":
-            frame = self._live.copy()  # the reset frame, or the last live one
-        else:
-            frame = np.zeros_like(self._frame)
-        truncated = self._steps >= self.config.horizon
-        return (
-            self._observation(raw, frame),
-            float(reward),
-            success,
-            truncated,
-            {"is_success": success},
-        )
+    def _build(self, config: LiftConfig) -> Any:
+        return make_lift_env(config)
 
     def push_cube(self, dx: float, dy: float) -> np.ndarray:
         """Moves the cube by ``(dx, dy)`` metres on the table (:func:`push_cube`); returns its
@@ -459,30 +327,6 @@ class LiftEnv(gym.Env):
         (``later_frames`` decides that); ``cube_pos`` shows the new position from the next
         step on."""
         return push_cube(self.sim_env, dx, dy)
-
-    def render(self) -> np.ndarray | None:
-        """The current scene as an upright uint8 ``(R, R, 3)`` frame (``R = render_size``), in
-        ``"rgb_array"`` mode."""
-        if self.render_mode != "rgb_array":
-            return None
-        return render_frame(self.sim_env, self.config.camera, self.render_size)
-
-    def close(self) -> None:
-        if getattr(self, "sim_env", None) is not None:
-            close_sim_env(self.sim_env)
-            self.sim_env = None
-
-    @property
-    def first_frame(self) -> np.ndarray:
-        """The frame rendered at the last reset, uint8 ``(S, S, 3)`` (a copy)."""
-        return self._frame.copy()
-
-    @staticmethod
-    def _observation(raw: dict[str, np.ndarray], frame: np.ndarray) -> dict[str, np.ndarray]:
-        obs = {"agentview_image": frame}
-        for key in STATE_KEYS:
-            obs[key] = np.array(raw[key], dtype=np.float64)
-        return obs
 
 
 def push_cube(sim_env: Any, dx: float, dy: float) -> np.ndarray:

@@ -122,6 +122,17 @@ class RegionLyapunov(Lyapunov):
         obstacles: ``(c_j, r_j)`` pairs: centre ``(d,)`` and radius ``> 0`` of each obstacle.
         level: :math:`c > 0`, the value of ``V`` on the boundary.
         width: :math:`\kappa > 0`, the wall layer's width in :math:`H` per unit of :math:`V_0`.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import ConvexLyapunov, RegionLyapunov
+        >>> V = RegionLyapunov(ConvexLyapunov(2), outer_center=[0.0, 0.0], outer_radius=2.0,
+        ...                    obstacles=[([1.0, 0.0], 0.3)], level=10.0)  # a disc with a hole
+        >>> x = torch.tensor([[0.0, 1.0], [1.0, 0.0]])  # in the region; in the hole
+        >>> V.contains(x), V(x) < V.level  # the region is exactly {V < level}
+        (tensor([ True, False]), tensor([ True, False]))
+        >>> V.guarantees_invariance(1 / (10.0 * 1.0))  # 1/(s alpha) < level: no exit
+        True
     """
 
     def __init__(

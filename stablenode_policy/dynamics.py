@@ -35,7 +35,18 @@ GRAD_V = ("autograd", "analytic")
 
 
 class DynamicsTerms(NamedTuple):
-    """Every quantity of eq. (4) at a batch of states, each with batch dimension ``B`` first."""
+    """Every quantity of eq. (4) at a batch of states, each with batch dimension ``B`` first.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import MLP, ConvexLyapunov, DynamicsTerms, StableDynamics
+        >>> dyn = StableDynamics(MLP(2, 2), ConvexLyapunov(2), alpha=1.0, eps=1e-4, s=10.0)
+        >>> t = dyn.terms(torch.randn(8, 2))
+        >>> isinstance(t, DynamicsTerms), t._fields
+        (True, ('V', 'grad_V', 'f', 'L', 'u', 'f_hat'))
+        >>> t.V.shape, t.f_hat.shape, torch.allclose(t.f_hat, t.f + t.u)  # f_hat: f corrected by u
+        (torch.Size([8]), torch.Size([8, 2]), True)
+    """
 
     V: Tensor  # (B,)
     grad_V: Tensor  # (B, d)

@@ -40,6 +40,17 @@ def mlp_conditioner(hidden: Sequence[int] = (64, 64)) -> Conditioner:
 
     The last layer starts at zero, so a new flow is exactly the identity; tanh keeps
     :math:`s_k, t_k` bounded, so the flow stays bi-Lipschitz far from the data.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import AffineCoupling, mlp_conditioner
+        >>> make = mlp_conditioner(hidden=(16, 16))
+        >>> make(2, 4)(torch.randn(5, 2)).shape  # a conditioner: (B, n_in) -> (B, n_out)
+        torch.Size([5, 4])
+        >>> layer = AffineCoupling(4, conditioner=make)  # 2 coordinates give [s, t] for 2
+        >>> x = torch.randn(5, 4)
+        >>> torch.equal(layer(x), x)  # its last layer starts at zero: a new layer is the identity
+        True
     """
     widths = check_widths("hidden", hidden)
 

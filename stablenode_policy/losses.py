@@ -89,7 +89,15 @@ def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
 
 
 def initial_point_loss(z0: Tensor, z0_demo: Tensor) -> Tensor:
-    r""":math:`|z(t_0) - z^d(t_0)|^2` per batch element; ``(B, d)`` and ``(B, d)`` -> ``(B,)``."""
+    r""":math:`|z(t_0) - z^d(t_0)|^2` per batch element; ``(B, d)`` and ``(B, d)`` -> ``(B,)``.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import initial_point_loss
+        >>> z0, z0_demo = torch.tensor([[1.0, 2.0], [0.0, 0.0]]), torch.zeros(2, 2)
+        >>> initial_point_loss(z0, z0_demo)  # squared distance of each generated start
+        tensor([5., 0.])
+    """
     if z0.shape != z0_demo.shape or z0.ndim != 2:
         raise ValueError(
             f"z0 and z0_demo must both have shape (B, d), got {tuple(z0.shape)} and "
@@ -117,6 +125,18 @@ def trajectory_loss(
         k_end: weight of an end-point term :math:`k_e |z(t_N) - z^d(t_N)|^2` (not in the
             paper; 0 leaves eq. (10) as it is): the generated trajectory's last sample against
             the demo's last valid one.
+
+    Returns:
+        A scalar.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import trajectory_loss
+        >>> z = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])  # one path, 3 samples
+        >>> float(trajectory_loss(z, z.flip(1)))  # the same points, traced backwards: no cost
+        0.0
+        >>> float(trajectory_loss(z, z.flip(1), k=1.0))  # the starts are 2 apart: k * 2**2
+        4.0
     """
     loss = average_hausdorff(z, z_demo, target_mask=demo_mask)
     if k:
@@ -148,6 +168,15 @@ def mse_trajectory_loss(z: Tensor, z_demo: Tensor, demo_mask: Tensor | None = No
 
     Returns:
         A scalar.
+
+    Example:
+        >>> import torch
+        >>> from stablenode_policy import mse_trajectory_loss
+        >>> z = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]])  # one path, 3 samples
+        >>> float(mse_trajectory_loss(z, z))
+        0.0
+        >>> round(float(mse_trajectory_loss(z, z.flip(1))), 4)  # backwards: (4 + 0 + 4) / 3
+        2.6667
     """
     if not isinstance(z, Tensor) or not isinstance(z_demo, Tensor) or z.ndim != 3:
         raise ValueError("z and z_demo must be tensors with shape (B, T, d)")

@@ -50,6 +50,20 @@ class Lyapunov(nn.Module):
     Terms that depend only on the parameters and the attractors (``g(c)``, ``grad g(c)``, the
     product's scales) are recomputed at every call, unless inside :meth:`cached`, which an ODE
     solve uses: within one solve the parameters do not change.
+
+    Example:
+        A subclass gives ``dim``, ``attractors`` and ``forward``; the base class's
+        :meth:`value_and_grad` takes the gradient by autograd.
+
+        >>> import torch
+        >>> from stablenode_policy import Lyapunov
+        >>> class Quadratic(Lyapunov):  # V(x) = |x|^2: zero at its one attractor, the origin
+        ...     dim = 2
+        ...     attractors = property(lambda self: torch.zeros(1, 2))
+        ...     def forward(self, x):
+        ...         return (x**2).sum(-1)
+        >>> Quadratic().value_and_grad(torch.tensor([[1.0, 2.0]]))  # V and grad V = 2x
+        (tensor([5.]), tensor([[2., 4.]]))
     """
 
     dim: int

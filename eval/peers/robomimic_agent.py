@@ -67,6 +67,22 @@ class RobomimicAgent:
         rgb_keys: Those rendered from a camera.
         algo_name: robomimic's algorithm name (``"bc"`` for BC-RNN).
         env_args: The ``env_args`` of the dataset it was trained on.
+
+    Example:
+        A rollout needs a trained robomimic checkpoint (the module docstring shows one);
+        any other file is refused:
+
+        >>> import tempfile, torch
+        >>> from stablenode_policy import RobomimicAgent
+        >>> from stablenode_policy.eval.peers.robomimic_agent import is_robomimic_checkpoint
+        >>> tmp = tempfile.NamedTemporaryFile(suffix=".pt")
+        >>> torch.save({"state_dict": {}}, tmp.name)  # a torch file, not one robomimic wrote
+        >>> is_robomimic_checkpoint(tmp.name)
+        False
+        >>> RobomimicAgent(tmp.name)
+        Traceback (most recent call last):
+        ValueError: ...: not a robomimic checkpoint
+        >>> tmp.close()
     """
 
     def __init__(self, checkpoint: str | os.PathLike[str]) -> None:

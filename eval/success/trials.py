@@ -258,9 +258,9 @@ class TrialRunner:
         spec = self.spec
         try:
             if self.faults.get(trial) == "simulator":  # see FAULTS
-                from stablenode_policy.envs.lift import _simulator_error
+                from stablenode_policy.envs.scene import simulator_error
 
-                raise _simulator_error(AssertionError("injected: the model does not load"))
+                raise simulator_error(AssertionError("injected: the model does not load"))
             if self.env is None:
                 self.env = _make_env(spec)
             if self.policy is None:

@@ -122,6 +122,14 @@ class LiftModelConfig(ConfigDict):
             small value lets position, which decides the grasp, dominate the match, so that a
             generated path that pauses at the hover point (zero velocity, like the demos'
             pause there) is not nearly as good as one that descends to the cube.
+
+    Example:
+        >>> from stablenode_policy import LiftModelConfig
+        >>> config = LiftModelConfig(gripper="learned", context_dims=4)
+        >>> config.dim, config.latent_dim  # 6 outputs and the gripper's; 4 context coordinates
+        (7, 11)
+        >>> LiftModelConfig.from_dict(config.to_dict()) == config  # as a checkpoint stores it
+        True
     """
 
     gripper: str = "privileged"

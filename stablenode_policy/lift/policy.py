@@ -93,6 +93,17 @@ class StableNODEPolicy:
             many metres from the current plan's: a moved cube is followed, while an unmoved
             scene keeps the plan and its clock (each plan starts from rest, as the demos do,
             so replacing it every few steps would keep the hand slow).
+
+    Example:
+        A trained policy comes from :meth:`load`; an untrained model shows the shapes:
+
+        >>> import numpy as np
+        >>> from stablenode_policy import LiftModelConfig, StableNODEPolicy
+        >>> from stablenode_policy.lift.model import OutputNormalization, build_lift_model
+        >>> config, norm = LiftModelConfig(), OutputNormalization((0, 0, 0.82), 0.1, 1.0, 50.0)
+        >>> policy = StableNODEPolicy(build_lift_model(config, norm), config, norm)
+        >>> policy.plan(np.zeros((84, 84, 3), np.uint8)).shape  # (frames, waypoints, xyz)
+        (1, 101, 3)
     """
 
     def __init__(

@@ -41,6 +41,18 @@ class LiftRecipe:
         summary: One line for ``--help``.
         settings: ``stablenode train`` option dests and their values.
         checkpoint: The shipped checkpoint this recipe trained, or ``""``.
+
+    Example:
+        :data:`LIFT_RECIPES` holds them by name:
+
+        >>> from stablenode_policy import LIFT_RECIPES
+        >>> list(LIFT_RECIPES)
+        ['image', 'wide', 'six-demo', 'reactive', 'paper']
+        >>> paper = LIFT_RECIPES["paper"]
+        >>> paper.checkpoint, paper.resolved()["augment"]  # augment: BASE's, as paper sets none
+        ('lift120.pt', 0)
+        >>> paper.flags()  # stablenode train --recipe paper, spelled out
+        ['--gripper', 'privileged', '--context-dims', '0', '--steps', '1000']
     """
 
     name: str

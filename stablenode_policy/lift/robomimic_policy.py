@@ -93,6 +93,21 @@ class RobomimicPolicy:
     Args:
         policy: The policy to run.
         image_key: The observation key of the frame the model plans from.
+
+    Example:
+        An untrained model, fed one observation as robomimic's rollout loop makes it:
+
+        >>> import numpy as np
+        >>> from stablenode_policy import LiftModelConfig, RobomimicPolicy, StableNODEPolicy
+        >>> from stablenode_policy.lift.model import OutputNormalization, build_lift_model
+        >>> config, norm = LiftModelConfig(), OutputNormalization((0, 0, 0.82), 0.1, 1.0, 50.0)
+        >>> policy = RobomimicPolicy(StableNODEPolicy(build_lift_model(config, norm), config, norm))
+        >>> policy.start_episode()
+        >>> ob = {"agentview_image": np.zeros((3, 84, 84), np.float32),  # float CHW in [0, 1]
+        ...       "object": np.zeros(10), "robot0_eef_pos": np.array([0, 0, 1.0]),
+        ...       "robot0_eef_quat": np.array([0, 0, 0, 1.0])}
+        >>> policy(ob, goal=None).shape  # an OSC_POSE action
+        (7,)
     """
 
     def __init__(self, policy: StableNODEPolicy, image_key: str = "agentview_image") -> None:

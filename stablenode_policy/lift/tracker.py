@@ -66,6 +66,20 @@ class TrackerConfig:
             within ``grasp_distance``, however long that takes (a plan that closes inside the
             table then never closes).
         stall_distance: Metres of progress that count as coming closer.
+
+    Example:
+        A target 1 cm ahead of the hand in x (the orientation on target) asks for
+        ``gain * 0.01 / 0.05`` of the x action; 5 cm ahead asks for 2, saturated at
+        ``max_action``.
+
+        >>> import numpy as np
+        >>> from stablenode_policy import TrackerConfig
+        >>> from stablenode_policy.lift.tracker import tracking_action
+        >>> q, config = np.array([0, 0, 0, 1.0]), TrackerConfig(gain=2.0, max_action=0.5)
+        >>> tracking_action(np.zeros(3), q, np.array([0.01, 0, 0]), q, -1.0, config)
+        array([ 0.4,  0. ,  0. ,  0. ,  0. ,  0. , -1. ], dtype=float32)
+        >>> float(tracking_action(np.zeros(3), q, np.array([0.05, 0, 0]), q, -1.0, config)[0])
+        0.5
     """
 
     gain: float = 3.0
