@@ -23,13 +23,10 @@ workers, replaying frames, writing), each step small and used only here.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
-import multiprocessing as mp
 import os
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,59 +40,22 @@ from stablenode_policy.envs.lift import (
     close_sim_env,
     draw_push_vector,
     push_cube,
-    render_frame,
     seed_episode_rng,
 )
 from stablenode_policy.options import OPTIONS, add_options
 
+from .recording import (
+    WRIST_CAMERA,
+    CollectSummary,
+    attempt_results,
+    low_dim,
+    replay_frames,
+    write_record,
+)
 from .robomimic import RobomimicWriter
 from .scripted import OPERATORS, DemoStyle, ScriptedLiftExpert, sample_operator
 
 __all__ = ["CollectSummary", "add_arguments", "collect_demos", "draw_push", "run"]
-
-#: robosuite's wrist camera on the Panda's hand (robomimic's ``robot0_eye_in_hand_image``).
-WRIST_CAMERA = "robot0_eye_in_hand"
-
-#: Low-dimensional observation keys stored per step, as robomimic names them.
-LOW_DIM_KEYS = (
-    "object",
-    "robot0_eef_pos",
-    "robot0_eef_quat",
-    "robot0_gripper_qpos",
-    "robot0_gripper_qvel",
-    "robot0_joint_pos",
-    "robot0_joint_pos_cos",
-    "robot0_joint_pos_sin",
-    "robot0_joint_vel",
-)
-
-
-@dataclass(frozen=True)
-class CollectSummary:
-    """What :func:`collect_demos` wrote.
-
-    Attributes:
-        path: The HDF5 file.
-        demos: Demos written.
-        attempts: Episodes run, failures included.
-        total_samples: Steps over all demos (``data.attrs["total"]``).
-    """
-
-    path: Path
-    demos: int
-    attempts: int
-    total_samples: int
-
-    @property
-    def success_rate(self) -> float:
-        """Share of attempts that lifted the cube."""
-        return self.demos / self.attempts
-
-
-def _low_dim(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    obs = {key: np.array(raw[key], dtype=np.float64) for key in LOW_DIM_KEYS if key != "object"}
-    obs["object"] = np.array(raw["object-state"], dtype=np.float64)
-    return obs
 
 
 def draw_push(seed: int, push: Sequence[float]) -> tuple[int, float, float]:
@@ -126,20 +86,20 @@ def _run_attempt(
     seed_episode_rng(sim_env, np.random.default_rng(seed))
     raw = sim_env.reset()
     expert.reset(raw["cube_pos"], style)
-    states, actions, rewards, obs = [], [], [], [_low_dim(raw)]
+    states, actions, rewards, obs = [], [], [], [low_dim(raw)]
     pushed = None if push is None else draw_push(seed, push)
     for step in range(horizon):
         if pushed is not None and step == pushed[0]:
             push_cube(sim_env, pushed[1], pushed[2])
             # The step's observation is the pushed scene's, as its state and frame are.
             raw = sim_env._get_observations(force_update=True)
-            obs[-1] = _low_dim(raw)
+            obs[-1] = low_dim(raw)
         states.append(sim_env.sim.get_state().flatten())
         action = expert(raw)
         raw, reward, _, _ = sim_env.step(action)
         actions.append(action)
         rewards.append(reward)
-        obs.append(_low_dim(raw))
+        obs.append(low_dim(raw))
         lifting = through_lift and expert.tracker.step_count < len(expert.plan[0])
         if sim_env._check_success() and not lifting:
             final_state = sim_env.sim.get_state().flatten()
@@ -152,21 +112,6 @@ def _run_attempt(
                 **({} if pushed is None else {"push": [pushed[0], *pushed[1:]]}),
             }
     return None
-
-
-def _replay_frames(
-    sim_env: Any, states: np.ndarray, config: LiftConfig, cameras: Sequence[str]
-) -> dict[str, np.ndarray]:
-    """Upright frames of the given flattened MuJoCo states from each camera:
-    ``{"<camera>_image": uint8 (len(states), S, S, 3)}``."""
-    size = config.image_size
-    frames = {f"{c}_image": np.empty((len(states), size, size, 3), np.uint8) for c in cameras}
-    for i, state in enumerate(states):
-        sim_env.sim.set_state_from_flattened(state)
-        sim_env.sim.forward()
-        for camera in cameras:
-            frames[f"{camera}_image"][i] = render_frame(sim_env, camera, size)
-    return frames
 
 
 class _Attempts:
@@ -202,57 +147,11 @@ class _Attempts:
         # Read per demo: a hard-resetting config rebuilds the model every episode.
         record["model_file"] = self.sim_env.sim.model.get_xml()
         states = np.vstack([record["states"], record["final_state"]])
-        record["frames"] = _replay_frames(self.sim_env, states, self.config, self.cameras)
+        record["frames"] = replay_frames(self.sim_env, states, self.config, self.cameras)
         return record
 
     def close(self) -> None:
         close_sim_env(self.sim_env)
-
-
-_WORKER_ATTEMPTS: _Attempts | None = None
-
-
-def _worker_init(
-    config: LiftConfig,
-    through_lift: bool,
-    push: Sequence[float] | None,
-    cameras: Sequence[str],
-) -> None:
-    global _WORKER_ATTEMPTS
-    _WORKER_ATTEMPTS = _Attempts(config, through_lift, push, cameras)
-
-
-def _worker_attempt(attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
-    assert _WORKER_ATTEMPTS is not None
-    return _WORKER_ATTEMPTS(attempt)
-
-
-@contextlib.contextmanager
-def _attempt_results(
-    attempts: list[tuple[int, DemoStyle]],
-    config: LiftConfig,
-    through_lift: bool,
-    workers: int,
-    push: Sequence[float] | None = None,
-    cameras: Sequence[str] = ("agentview",),
-) -> Iterator[Iterator[dict[str, Any] | None]]:
-    """Each attempt's result, in attempt order, from one simulator or ``workers`` processes."""
-    if workers == 1:
-        runner = _Attempts(config, through_lift, push, cameras)
-        try:
-            yield map(runner, attempts)
-        finally:
-            runner.close()
-        return
-    ctx = mp.get_context("spawn")
-    pool = ctx.Pool(
-        workers, initializer=_worker_init, initargs=(config, through_lift, push, cameras)
-    )
-    try:
-        yield pool.imap(_worker_attempt, attempts)
-    finally:
-        pool.terminate()
-        pool.join()
 
 
 def collect_demos(
@@ -347,7 +246,9 @@ def collect_demos(
     try:
         with (
             RobomimicWriter(out, args) as w,
-            _attempt_results(plan, config, through_lift, workers, push, cameras) as results,
+            attempt_results(
+                plan, workers, _Attempts, (config, through_lift, push, cameras)
+            ) as results,
         ):
             for record in results:
                 attempts += 1
@@ -360,25 +261,7 @@ def collect_demos(
                     attrs["stablenode_operator"] = operators[(attempts - 1) % len(operators)]
                 if "push" in record:
                     attrs["stablenode_push"] = json.dumps(record["push"])
-                T = len(record["actions"])
-                frames = record["frames"]
-                steps = record["obs"]
-                obs = {k: np.stack([o[k] for o in steps[:-1]]) for k in steps[0]}
-                next_obs = {k: np.stack([o[k] for o in steps[1:]]) for k in steps[0]}
-                for key, images in frames.items():
-                    obs[key], next_obs[key] = images[:-1], images[1:]
-                dones = np.zeros(T, dtype=np.int64)
-                dones[-1] = 1
-                w.add_demo(
-                    actions=record["actions"],
-                    states=record["states"],
-                    rewards=record["rewards"],
-                    dones=dones,
-                    obs=obs,
-                    next_obs=next_obs,
-                    model_file=record["model_file"],
-                    attrs=attrs,
-                )
+                write_record(w, record, attrs)
                 bar.update(1)
                 if len(w.names) == n_demos:
                     break
@@ -397,10 +280,15 @@ def collect_demos(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``stablenode collect`` options."""
-    parser.add_argument("--demos", type=int, default=120, help="successful demos to keep")
-    OPTIONS["out"].add(
-        parser, default=Path("runs/datasets/lift_scripted.hdf5"), help="output .hdf5"
+    parser.add_argument(
+        "--task",
+        choices=("lift", "can", "square"),
+        default="lift",
+        help="lift (the options below all apply), or robomimic's next tasks: can "
+        "(PickPlaceCan), square (NutAssemblySquare), with robosuite's own placement",
     )
+    parser.add_argument("--demos", type=int, default=120, help="successful demos to keep")
+    OPTIONS["out"].add(parser, help="output .hdf5 (default: runs/datasets/TASK_scripted.hdf5)")
     OPTIONS["seed"].add(parser, help="seeds episodes, styles and split")
     OPTIONS["rect"].add(
         parser,
@@ -457,6 +345,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Runs ``stablenode collect``; bad options raise ``ValueError``."""
+    if args.out is None:
+        args.out = Path(f"runs/datasets/{args.task}_scripted.hdf5")
+    if args.out.exists() and not args.force:
+        raise ValueError(f"--out {args.out} exists; pass --force to replace it")
+    if args.out.suffix not in (".hdf5", ".h5"):
+        raise ValueError(f"--out must end in .hdf5 or .h5, got {args.out}")
+    if args.task != "lift":
+        return _run_task(args)
     operators = tuple(name.strip() for name in args.operators.split(",") if name.strip())
     horizon = args.horizon if args.horizon is not None else 500 if operators else 200
     changes: dict[str, Any] = {"horizon": horizon}
@@ -472,10 +368,6 @@ def run(args: argparse.Namespace) -> int:
     if args.y_range is not None:
         changes["y_range"] = tuple(args.y_range)
     config = LiftConfig().replace(**changes)
-    if args.out.exists() and not args.force:
-        raise ValueError(f"--out {args.out} exists; pass --force to replace it")
-    if args.out.suffix not in (".hdf5", ".h5"):
-        raise ValueError(f"--out must end in .hdf5 or .h5, got {args.out}")
     summary = collect_demos(
         args.out,
         args.demos,
@@ -492,5 +384,45 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "
         f"scripted success {summary.demos}/{summary.attempts} = {summary.success_rate:.1%}"
+    )
+    return 0
+
+
+#: The options that shape Lift's scene or demonstrator alone, with their defaults.
+_LIFT_ONLY = {
+    "rect": None,
+    "x_range": None,
+    "y_range": None,
+    "operators": "",
+    "stop_at_success": False,
+    "push": None,
+}
+
+
+def _run_task(args: argparse.Namespace) -> int:
+    from stablenode_policy.envs.tasks import TaskConfig
+
+    from .collect_tasks import collect_task_demos
+
+    given = [k for k, default in _LIFT_ONLY.items() if getattr(args, k) != default]
+    if given:
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise ValueError(f"{flags}: Lift's options, not {args.task}'s")
+    config = TaskConfig(args.task, horizon=args.horizon)
+    summary = collect_task_demos(
+        args.out,
+        args.demos,
+        args.task,
+        seed=args.seed,
+        config=config,
+        valid_fraction=args.valid_fraction,
+        progress=not args.no_progress,
+        workers=args.workers,
+        wrist_camera=args.wrist_camera,
+    )
+    print(
+        f"wrote {summary.demos} {args.task} demos ({summary.total_samples} steps) to "
+        f"{summary.path}; scripted success {summary.demos}/{summary.attempts} = "
+        f"{summary.success_rate:.1%}"
     )
     return 0

@@ -54,6 +54,8 @@ _PUBLIC: dict[str, str] = {
     # layer 3: env, data, peers (each imports its own heavy dependencies when used)
     "LiftEnv": ".envs.lift",
     "LiftConfig": ".envs.lift",
+    "TaskEnv": ".envs.tasks",
+    "TaskConfig": ".envs.tasks",
     "load_demos": ".datasets.robomimic",
     "RobomimicAgent": ".eval.peers.robomimic_agent",
 }

@@ -9,6 +9,9 @@ __all__ = ["ENV_IDS", "register_envs"]
 ENV_IDS = {
     # LiftConfig().horizon (tests/test_envs.py checks they agree)
     "StableNODE/Lift-v0": ("stablenode_policy.envs.lift:LiftEnv", 200),
+    # TASKS[...].horizon (tests/test_tasks.py checks they agree)
+    "StableNODE/PickPlaceCan-v0": ("stablenode_policy.envs.tasks:CanEnv", 400),
+    "StableNODE/NutAssemblySquare-v0": ("stablenode_policy.envs.tasks:SquareEnv", 400),
 }
 
 

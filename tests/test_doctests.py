@@ -12,7 +12,7 @@ import pytest
 import stablenode_policy
 
 #: Public names whose example builds the robosuite simulator: ``-m "not sim"`` skips them.
-NEEDS_SIM = {"LiftEnv"}
+NEEDS_SIM = {"LiftEnv", "TaskEnv"}
 NAMES = [
     pytest.param(n, marks=pytest.mark.sim) if n in NEEDS_SIM else n
     for n in stablenode_policy.__all__

@@ -20,7 +20,7 @@ from stablenode_policy.envs.lift import render_frame
 from stablenode_policy.lift.tracker import (
     TrackerConfig,
     WaypointTracker,
-    _quat_multiply,
+    quat_multiply,
     rotation_error,
     tracking_action,
 )
@@ -105,12 +105,12 @@ def test_rotation_error_composes_to_target():
         )
 
 
-def test_quat_multiply_matches_matrix_product():
+def testquat_multiply_matches_matrix_product():
     rng = np.random.default_rng(1)
     a, b = rng.normal(size=4), rng.normal(size=4)
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
     np.testing.assert_allclose(
-        quat_to_matrix(_quat_multiply(a, b)), quat_to_matrix(a) @ quat_to_matrix(b), atol=1e-12
+        quat_to_matrix(quat_multiply(a, b)), quat_to_matrix(a) @ quat_to_matrix(b), atol=1e-12
     )
 
 

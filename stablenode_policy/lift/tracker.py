@@ -29,6 +29,7 @@ __all__ = [
     "TRACKER_MODES",
     "TrackerConfig",
     "WaypointTracker",
+    "quat_multiply",
     "rotation_error",
     "tracking_action",
 ]
@@ -105,7 +106,7 @@ def _saturate(v: np.ndarray, limit: float) -> np.ndarray:
     return v * (limit / peak) if peak > limit else v
 
 
-def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of xyzw quaternions."""
     ax, ay, az, aw = a
     bx, by, bz, bw = b
@@ -130,7 +131,7 @@ def rotation_error(target_quat: np.ndarray, quat: np.ndarray) -> np.ndarray:
         Rotation vector with shape ``(3,)``, angle in ``[0, pi]``.
     """
     conj = np.array([-quat[0], -quat[1], -quat[2], quat[3]]) / np.dot(quat, quat)
-    q = _quat_multiply(np.asarray(target_quat, dtype=np.float64), conj)
+    q = quat_multiply(np.asarray(target_quat, dtype=np.float64), conj)
     q /= np.linalg.norm(q)
     if q[3] < 0:  # q and -q are the same rotation; take the short way round
         q = -q

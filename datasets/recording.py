@@ -1,0 +1,149 @@
+"""Recording scripted demonstrations, whatever the task: the attempts run in one simulator
+or in worker processes (in attempt order either way), frames replayed from the recorded
+MuJoCo states, and one attempt's record written as a robomimic demo. ``stablenode collect``
+(:mod:`.collect` for Lift, :mod:`.collect_tasks` for Can and Square) is built on it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stablenode_policy.envs.scene import render_frame
+
+from .robomimic import RobomimicWriter
+
+__all__ = [
+    "LOW_DIM_KEYS",
+    "WRIST_CAMERA",
+    "CollectSummary",
+    "attempt_results",
+    "low_dim",
+    "replay_frames",
+    "write_record",
+]
+
+#: robosuite's wrist camera on the Panda's hand (robomimic's ``robot0_eye_in_hand_image``).
+WRIST_CAMERA = "robot0_eye_in_hand"
+
+#: Low-dimensional observation keys stored per step, as robomimic names them.
+LOW_DIM_KEYS = (
+    "object",
+    "robot0_eef_pos",
+    "robot0_eef_quat",
+    "robot0_gripper_qpos",
+    "robot0_gripper_qvel",
+    "robot0_joint_pos",
+    "robot0_joint_pos_cos",
+    "robot0_joint_pos_sin",
+    "robot0_joint_vel",
+)
+
+
+@dataclass(frozen=True)
+class CollectSummary:
+    """What :func:`collect_demos` wrote.
+
+    Attributes:
+        path: The HDF5 file.
+        demos: Demos written.
+        attempts: Episodes run, failures included.
+        total_samples: Steps over all demos (``data.attrs["total"]``).
+    """
+
+    path: Path
+    demos: int
+    attempts: int
+    total_samples: int
+
+    @property
+    def success_rate(self) -> float:
+        """Share of attempts that lifted the cube."""
+        return self.demos / self.attempts
+
+
+def low_dim(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    obs = {key: np.array(raw[key], dtype=np.float64) for key in LOW_DIM_KEYS if key != "object"}
+    obs["object"] = np.array(raw["object-state"], dtype=np.float64)
+    return obs
+
+
+def replay_frames(
+    sim_env: Any, states: np.ndarray, config: Any, cameras: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """Upright frames of the given flattened MuJoCo states from each camera:
+    ``{"<camera>_image": uint8 (len(states), S, S, 3)}``."""
+    size = config.image_size
+    frames = {f"{c}_image": np.empty((len(states), size, size, 3), np.uint8) for c in cameras}
+    for i, state in enumerate(states):
+        sim_env.sim.set_state_from_flattened(state)
+        sim_env.sim.forward()
+        for camera in cameras:
+            frames[f"{camera}_image"][i] = render_frame(sim_env, camera, size)
+    return frames
+
+
+_WORKER_ATTEMPTS: Any = None
+
+
+def _worker_init(factory: Callable[..., Any], args: tuple[Any, ...]) -> None:
+    global _WORKER_ATTEMPTS
+    _WORKER_ATTEMPTS = factory(*args)
+
+
+def _worker_attempt(attempt: Any) -> dict[str, Any] | None:
+    assert _WORKER_ATTEMPTS is not None
+    return _WORKER_ATTEMPTS(attempt)
+
+
+@contextlib.contextmanager
+def attempt_results(
+    attempts: Sequence[Any], workers: int, factory: Callable[..., Any], args: tuple[Any, ...]
+) -> Iterator[Iterator[dict[str, Any] | None]]:
+    """Each attempt's result, in attempt order, from one runner ``factory(*args)`` (an attempt
+    to its record or ``None``, with a ``close()``) or from ``workers`` processes holding one
+    each."""
+    if workers == 1:
+        runner = factory(*args)
+        try:
+            yield map(runner, attempts)
+        finally:
+            runner.close()
+        return
+    ctx = mp.get_context("spawn")
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(factory, args))
+    try:
+        yield pool.imap(_worker_attempt, attempts)
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def write_record(w: RobomimicWriter, record: dict[str, Any], attrs: dict[str, Any]) -> None:
+    """Adds one attempt's record (``actions``, ``states``, ``rewards``, the low-dimensional
+    ``obs`` of every step and the one after, the replayed ``frames``, ``model_file``) to ``w``
+    as a robomimic demo."""
+    T = len(record["actions"])
+    steps = record["obs"]
+    obs = {k: np.stack([o[k] for o in steps[:-1]]) for k in steps[0]}
+    next_obs = {k: np.stack([o[k] for o in steps[1:]]) for k in steps[0]}
+    for key, images in record["frames"].items():
+        obs[key], next_obs[key] = images[:-1], images[1:]
+    dones = np.zeros(T, dtype=np.int64)
+    dones[-1] = 1
+    w.add_demo(
+        actions=record["actions"],
+        states=record["states"],
+        rewards=record["rewards"],
+        dones=dones,
+        obs=obs,
+        next_obs=next_obs,
+        model_file=record["model_file"],
+        attrs=attrs,
+    )

@@ -1,0 +1,296 @@
+r"""Scripted demonstrators for Can and Square: phase by phase, each phase a minimum-jerk move of
+the hand (position and yaw about the world's vertical) to a goal read from the scene when the
+phase starts, tracked with the Lift tracker's control law
+(:func:`~stablenode_policy.lift.tracker.tracking_action`).
+
+- **Can**: above the can, down around it, close, up out of bin 1, over the can's quadrant of
+  bin 2, down, open, up (the hand must end away from the can). The can is symmetric about its
+  axis, so the hand keeps its start yaw.
+- **Square**: turn the hand to the handle's yaw above it, down, close, up; turn the nut to the
+  square peg's orientation (its yaw modulo a quarter turn) while carrying it over the peg,
+  centred by the live nut position; down around the peg, open, up.
+
+A demonstrator knows the true scene (the object's pose from the observation, the goal from the
+simulator, as robomimic's human operators see it) and is seeded per episode for variety: each
+phase's duration and the hover heights are drawn from small ranges.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from stablenode_policy.lift.tracker import TrackerConfig, quat_multiply, tracking_action
+
+__all__ = [
+    "EXPERTS",
+    "YAW_WINDOW",
+    "Phase",
+    "PhaseExpert",
+    "can_phases",
+    "square_phases",
+    "yaw_of",
+]
+
+#: A phase's goal, read when it starts: ``(hand position (3,), hand yaw change from the start
+#: orientation (radians))`` from the observation and the scene facts.
+Goal = Callable[[Mapping[str, np.ndarray], Mapping[str, Any]], tuple[np.ndarray, float]]
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One move of a demonstration.
+
+    Attributes:
+        name: What the move does.
+        steps: Its duration, control steps.
+        goal: Where the hand goes (and how far it turns), read at the phase's first step.
+        gripper: The gripper command through the phase (-1 open, +1 closed).
+    """
+
+    name: str
+    steps: int
+    goal: Goal
+    gripper: float
+
+
+def yaw_of(quat: np.ndarray) -> float:
+    """The heading (rotation about the world's vertical) of an xyzw quaternion, radians."""
+    x, y, z, w = (float(v) for v in quat)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+#: The hand pointing straight down at heading 0 (half a turn about the world x axis), xyzw.
+_DOWN = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+
+
+def _wrap(angle: float, period: float) -> float:
+    """``angle`` moved by whole periods into ``[-period/2, period/2)``."""
+    return (angle + period / 2) % period - period / 2
+
+
+class PhaseExpert:
+    """Runs a list of phases: ``reset(phases, scene)``, then ``expert(obs) -> action``.
+
+    Args:
+        tracker_config: Gains of the tracking law; the default turns the hand faster than the
+            Lift tracker's (orientation gain 2).
+    """
+
+    def __init__(self, tracker_config: TrackerConfig | None = None) -> None:
+        self.config = tracker_config or TrackerConfig(orientation_gain=2.0)
+        self.phases: list[Phase] = []
+        self.scene: Mapping[str, Any] = {}
+
+    def reset(self, phases: list[Phase], scene: Mapping[str, Any]) -> None:
+        self.phases, self.scene = list(phases), scene
+        self._index, self._k = -1, 0
+        self._start_quat: np.ndarray | None = None
+        self._from: tuple[np.ndarray, float] | None = None
+        self._to: tuple[np.ndarray, float] | None = None
+
+    @property
+    def phase(self) -> str:
+        """The current phase's name (``"done"`` after the last one)."""
+        if 0 <= self._index < len(self.phases):
+            return self.phases[self._index].name
+        return "done" if self._index >= len(self.phases) else "start"
+
+    @property
+    def total_steps(self) -> int:
+        return sum(p.steps for p in self.phases)
+
+    def __call__(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        quat = np.asarray(obs["robot0_eef_quat"], dtype=np.float64)
+        if self._start_quat is None:
+            # the hand pointing straight down, at its reset heading: levelled, so that a hand
+            # turned half a turn meets an object as it did before
+            self._start_quat = quat_multiply(_yaw_quat(yaw_of(quat)), _DOWN)
+            self._to = (eef.copy(), 0.0)
+        while self._index < len(self.phases) and (
+            self._index < 0 or self._k >= self.phases[self._index].steps
+        ):
+            self._index += 1
+            self._k = 0
+            if self._index < len(self.phases):
+                self._from = self._to
+                self._to = self.phases[self._index].goal(obs, self.scene)
+        if self._index >= len(self.phases):  # done: hold the last goal, gripper as it was
+            target, yaw, grip = *self._to, self.phases[-1].gripper
+        else:
+            phase = self.phases[self._index]
+            self._k += 1
+            tau = self._k / phase.steps
+            s = tau**3 * (10 - 15 * tau + 6 * tau**2)
+            (a, ya), (b, yb) = self._from, self._to
+            target, yaw, grip = a + s * (b - a), ya + s * (yb - ya), phase.gripper
+        target_quat = quat_multiply(_yaw_quat(yaw), self._start_quat)
+        return tracking_action(eef, quat, target, target_quat, grip, self.config)
+
+
+def _steps(rng: np.random.Generator, lo: int, hi: int) -> int:
+    return int(rng.integers(lo, hi + 1))
+
+
+def can_phases(rng: np.random.Generator) -> list[Phase]:
+    """The Can demonstration's phases, durations and heights drawn from ``rng``.
+
+    The scene facts it reads: ``target`` (the centre of the can's quadrant of bin 2, ``(3,)``).
+    """
+    hover = rng.uniform(0.08, 0.12)
+    carry = rng.uniform(1.02, 1.08)  # world height of the carry, clear of the bins' walls
+    grasp_dz = rng.uniform(-0.005, 0.005)
+    place = rng.uniform(0.0, 0.02)  # offset of the release point in the quadrant
+
+    def can(obs):
+        return np.asarray(obs["object_pos"], dtype=np.float64)
+
+    def above_can(obs, scene):
+        return can(obs) + [0, 0, hover], 0.0
+
+    def at_can(obs, scene):
+        return can(obs) + [0, 0, grasp_dz], 0.0
+
+    def here(obs, scene):
+        return np.asarray(obs["robot0_eef_pos"], dtype=np.float64), 0.0
+
+    def up(obs, scene):
+        return np.array([*obs["robot0_eef_pos"][:2], carry]), 0.0
+
+    def over_target(obs, scene):
+        t = np.asarray(scene["target"], dtype=np.float64)
+        return np.array([t[0] + place, t[1] - place, carry]), 0.0
+
+    def down_in_bin(obs, scene):
+        t = np.asarray(scene["target"], dtype=np.float64)
+        return np.array([t[0] + place, t[1] - place, t[2] + 0.14]), 0.0
+
+    def away(obs, scene):
+        return np.array([*obs["robot0_eef_pos"][:2], carry]), 0.0
+
+    return [
+        Phase("approach", _steps(rng, 45, 60), above_can, -1.0),
+        Phase("descend", _steps(rng, 20, 28), at_can, -1.0),
+        Phase("close", _steps(rng, 8, 12), here, 1.0),
+        Phase("lift", _steps(rng, 20, 28), up, 1.0),
+        Phase("carry", _steps(rng, 45, 60), over_target, 1.0),
+        Phase("lower", _steps(rng, 15, 22), down_in_bin, 1.0),
+        Phase("release", _steps(rng, 8, 12), here, -1.0),
+        Phase("leave", _steps(rng, 12, 18), away, -1.0),
+    ]
+
+
+#: The hand's reachable heading changes from the reset pose, radians: the Panda's last joint
+#: (limits +-2.9 rad) starts near 0.8 rad, and turning the hand by ``y`` about the vertical
+#: turns it by about ``-y`` (measured: -1.8 and +3.8 reached, -2.2 and +4.0 not).
+YAW_WINDOW = (-1.8, 3.8)
+
+
+def _into_window(yaw: float, window: tuple[float, float] = YAW_WINDOW) -> float:
+    """The heading change equal to ``yaw`` modulo a full turn inside ``window``, else the
+    nearer of the window's edges."""
+    lo, hi = window
+    y = (yaw - lo) % (2 * math.pi) + lo
+    if y <= hi:
+        return y
+    return hi if y - hi <= lo + 2 * math.pi - y else lo
+
+
+def square_phases(rng: np.random.Generator) -> list[Phase]:
+    """The Square demonstration's phases, durations and heights drawn from ``rng``.
+
+    The scene facts it reads: ``handle`` (``handle(obs) -> (3,)``, the nut's handle site now),
+    ``peg`` (the square peg's centre, ``(3,)``), ``start_yaw`` (the hand's heading at reset).
+    The hand grasps the handle heading along it; it turns first, in place, then moves.
+    """
+    hover = rng.uniform(0.06, 0.10)
+    carry = rng.uniform(1.0, 1.05)
+    grasp_dz = rng.uniform(-0.004, 0.004)
+    state: dict[str, float] = {}
+
+    def nut_yaw(obs):
+        return yaw_of(obs["object_quat"])
+
+    def handle_heading(obs, scene):
+        radial = (scene["handle"](obs) - np.asarray(obs["object_pos"]))[:2]
+        return math.atan2(radial[1], radial[0])
+
+    def turned(obs, scene):
+        # along the handle either way round (the levelled hand is symmetric under half a
+        # turn): the smaller turn that stays reachable
+        want = handle_heading(obs, scene) - scene["start_yaw"]
+        lo, hi = YAW_WINDOW
+        turns = [_wrap(want, math.pi) + k * math.pi for k in (0, -1, 1)]
+        state["yaw"] = next((y for y in turns if lo + 0.4 <= y <= hi - 0.4), turns[0])
+        return np.asarray(obs["robot0_eef_pos"], dtype=np.float64), state["yaw"]
+
+    def above_handle(obs, scene):
+        return scene["handle"](obs) + [0, 0, hover], state["yaw"]
+
+    def at_handle(obs, scene):
+        return scene["handle"](obs) + [0, 0, grasp_dz], state["yaw"]
+
+    def here(obs, scene):
+        return np.asarray(obs["robot0_eef_pos"], dtype=np.float64), state["yaw"]
+
+    def up(obs, scene):
+        return np.array([*obs["robot0_eef_pos"][:2], carry]), state["yaw"]
+
+    def over_peg(obs, scene):
+        # turn the nut (with the hand) to one of the peg's orientations (a quarter turn apart)
+        # with its handle towards the robot or sideways, never away (the hand could not reach
+        # beyond the peg), by the smallest turn that keeps the hand's heading reachable
+        heading = handle_heading(obs, scene)
+        lo, hi = YAW_WINDOW
+        turns = sorted(
+            (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi, math.pi / 2, -math.pi / 2)),
+            key=abs,
+        )
+        dyaw = next((d for d in turns if lo <= state["yaw"] + d <= hi), turns[0])
+        offset = (np.asarray(obs["robot0_eef_pos"]) - np.asarray(obs["object_pos"]))[:2]
+        c, s = math.cos(dyaw), math.sin(dyaw)
+        offset = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+        state["yaw"] += dyaw
+        peg = np.asarray(scene["peg"], dtype=np.float64)
+        return np.array([*(peg[:2] + offset), carry]), state["yaw"]
+
+    def centred(obs, scene):
+        # correct what the carry left, still above the peg: the nut's centre over the peg's
+        peg = np.asarray(scene["peg"], dtype=np.float64)
+        miss = (peg - np.asarray(obs["object_pos"]))[:2]
+        return np.array([*(obs["robot0_eef_pos"][:2] + miss), carry]), state["yaw"]
+
+    def down_peg(obs, scene):
+        # lower until the nut would sit 2 cm below the peg's centre: on the table
+        drop = float(obs["object_pos"][2]) - (float(scene["peg"][2]) - 0.02)
+        return np.asarray(obs["robot0_eef_pos"], dtype=np.float64) - [0, 0, drop], state["yaw"]
+
+    def away(obs, scene):
+        return np.array([*obs["robot0_eef_pos"][:2], carry]), state["yaw"]
+
+    return [
+        Phase("turn", _steps(rng, 40, 50), turned, -1.0),
+        Phase("approach", _steps(rng, 45, 60), above_handle, -1.0),
+        Phase("descend", _steps(rng, 18, 26), at_handle, -1.0),
+        Phase("close", _steps(rng, 8, 12), here, 1.0),
+        Phase("lift", _steps(rng, 18, 26), up, 1.0),
+        Phase("carry", _steps(rng, 50, 65), over_peg, 1.0),
+        Phase("centre", _steps(rng, 15, 20), centred, 1.0),
+        Phase("recentre", _steps(rng, 10, 14), centred, 1.0),
+        Phase("lower", _steps(rng, 18, 26), down_peg, 1.0),
+        Phase("release", _steps(rng, 8, 12), here, -1.0),
+        Phase("leave", _steps(rng, 12, 18), away, -1.0),
+    ]
+
+
+#: Task name -> its phases' builder.
+EXPERTS = {"can": can_phases, "square": square_phases}

@@ -1,0 +1,164 @@
+"""robomimic's Can and Square: the envs' contract (Gymnasium's checker, seeding, success as
+robosuite's), the scripted demonstrators on the real simulator, and their demos read back by
+this package's reader and by robomimic's own SequenceDataset."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import h5py
+import numpy as np
+import pytest
+
+from stablenode_policy.cli import main as cli_main
+from stablenode_policy.envs.tasks import TASKS, TaskConfig, TaskEnv
+
+TASK_NAMES = tuple(TASKS)
+
+
+def test_registered_ids_use_each_tasks_horizon():
+    from stablenode_policy.registration import ENV_IDS
+
+    assert ENV_IDS["StableNODE/PickPlaceCan-v0"][1] == TASKS["can"].horizon
+    assert ENV_IDS["StableNODE/NutAssemblySquare-v0"][1] == TASKS["square"].horizon
+    assert TaskConfig("can").horizon == TASKS["can"].horizon
+
+
+def test_a_bad_task_config_is_refused_with_its_name():
+    with pytest.raises(ValueError, match="task must be one of"):
+        TaskConfig("lift")
+    with pytest.raises(ValueError, match="later_frames"):
+        TaskConfig("can", later_frames="sometimes")
+    with pytest.raises(TypeError, match="unknown TaskConfig option"):
+        TaskConfig("can").replace(horizn=3)
+
+
+def test_a_heading_outside_the_reachable_window_goes_to_its_nearer_edge():
+    from stablenode_policy.datasets.task_experts import YAW_WINDOW, _into_window, yaw_of
+
+    lo, hi = YAW_WINDOW
+    assert _into_window(0.3) == pytest.approx(0.3)
+    assert _into_window(0.3 - 2 * math.pi) == pytest.approx(0.3)  # the same heading
+    assert _into_window(hi + 0.1) == pytest.approx(hi)
+    assert _into_window(lo - 0.1) == pytest.approx(lo)
+    half = 0.7
+    assert yaw_of([0.0, 0.0, math.sin(half / 2), math.cos(half / 2)]) == pytest.approx(half)
+
+
+@pytest.fixture(scope="module", params=TASK_NAMES)
+def task_env(request):
+    import gymnasium
+
+    env_id = {"can": "StableNODE/PickPlaceCan-v0", "square": "StableNODE/NutAssemblySquare-v0"}
+    env = gymnasium.make(env_id[request.param]).unwrapped
+    assert isinstance(env, TaskEnv) and env.config.task == request.param
+    yield env
+    env.close()
+
+
+@pytest.mark.sim
+def test_passes_gymnasium_env_checker(task_env):
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*infinity.*")  # world coordinates
+        check_env(task_env)
+
+
+@pytest.mark.sim
+def test_a_seeded_reset_places_the_object_again_and_seeds_differ(task_env):
+    first = task_env.reset(seed=11)[0]
+    again = task_env.reset(seed=11)[0]
+    other = task_env.reset(seed=12)[0]
+    np.testing.assert_array_equal(first["object_pos"], again["object_pos"])
+    np.testing.assert_array_equal(first["agentview_image"], again["agentview_image"])
+    assert not np.allclose(first["object_pos"][:2], other["object_pos"][:2])
+    assert first["agentview_image"].shape == (84, 84, 3)
+    assert first["object_quat"].shape == (4,)
+
+
+@pytest.mark.sim
+def test_standing_still_never_succeeds(task_env):
+    task_env.reset(seed=0)
+    for _ in range(20):
+        _, reward, terminated, _, info = task_env.step(np.zeros(7))
+    assert (reward, terminated, info["is_success"]) == (0.0, False, False)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_the_demonstrator_succeeds_in_the_env_as_robosuite_judges(task):
+    """Seeded episodes of the scripted expert, run through the Gymnasium env (its own
+    success flag is robosuite's check); the object ends where the task wants it."""
+    from stablenode_policy.datasets.collect_tasks import scene_facts
+    from stablenode_policy.datasets.task_experts import EXPERTS, PhaseExpert
+
+    env = TaskEnv(task=task)
+    try:
+        for seed in range(3):
+            obs, _ = env.reset(seed=seed)
+            expert = PhaseExpert()
+            expert.reset(
+                EXPERTS[task](np.random.default_rng(seed)), scene_facts(task, env.sim_env, obs)
+            )
+            for _ in range(env.config.horizon):
+                obs, reward, terminated, truncated, _ = env.step(expert(obs))
+                if terminated or truncated:
+                    break
+            assert terminated and reward == 1.0, f"{task} seed {seed}: phase {expert.phase}"
+            if task == "can":  # in bin 2, its quadrant
+                assert obs["object_pos"][1] > 0.28
+            else:  # around the peg
+                peg = env.sim_env.sim.data.body_xpos[env.sim_env.peg1_body_id]
+                assert np.linalg.norm(obs["object_pos"][:2] - peg[:2]) < 0.03
+    finally:
+        env.close()
+
+
+@pytest.fixture(scope="module")
+def can_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("can") / "can.hdf5"
+    argv = ["collect", "--task", "can", "--demos", "1", "--wrist-camera", "--out", str(path)]
+    assert cli_main([*argv, "--no-progress"]) == 0
+    return path
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_collected_can_demos_read_back_by_both_readers(can_file):
+    from stablenode_policy.baselines.bc_rnn import robomimic_modules
+    from stablenode_policy.datasets import load_demos
+
+    demos = load_demos(can_file)
+    assert len(demos) == 1 and demos.env_args["env_name"] == "PickPlaceCan"
+    assert demos.env_args["stablenode"]["task"] == "can"
+    with h5py.File(can_file, "r") as f:
+        obs = f["data/demo_0/obs"]
+        assert obs["object"].shape[1] == 14  # robosuite's object-state, robomimic's "object"
+        np.testing.assert_array_equal(demos.first_frames[0], obs["agentview_image"][0])
+        # the demo ends in success, held: robosuite's check on its last recorded state
+        assert f["data/demo_0/rewards"][-1] == 1.0
+    rm = robomimic_modules()
+    from robomimic.utils.dataset import SequenceDataset
+
+    keys = ("robot0_eef_pos", "object", "agentview_image", "robot0_eye_in_hand_image")
+    rm["ObsUtils"].initialize_obs_utils_with_obs_specs(
+        {"obs": {"low_dim": list(keys[:2]), "rgb": list(keys[2:])}}
+    )
+    dataset = SequenceDataset(
+        hdf5_path=str(can_file),
+        obs_keys=keys,
+        dataset_keys=("actions",),
+        seq_length=10,
+        hdf5_cache_mode="low_dim",
+    )
+    item = dataset[5]
+    assert item["actions"].shape == (10, 7)
+    assert item["obs"]["object"].shape == (10, 14)
+
+
+def test_lift_options_are_refused_for_another_task(tmp_path):
+    argv = ["collect", "--task", "square", "--rect", "0.05", "0.05"]
+    assert cli_main([*argv, "--out", str(tmp_path / "s.hdf5")]) == 2
