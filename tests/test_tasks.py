@@ -162,3 +162,33 @@ def test_collected_can_demos_read_back_by_both_readers(can_file):
 def test_lift_options_are_refused_for_another_task(tmp_path):
     argv = ["collect", "--task", "square", "--rect", "0.05", "0.05"]
     assert cli_main([*argv, "--out", str(tmp_path / "s.hdf5")]) == 2
+
+
+def test_a_failed_task_trial_is_classified_by_the_objects_heights():
+    from stablenode_policy.eval.success.trials import _task_failure
+
+    assert _task_failure([0.83, 0.835, 0.84, 0.83]) == "missed grasp"
+    assert _task_failure([0.83, 0.95, 1.0, 0.99]) == "not released"
+    assert _task_failure([0.83, 0.95, 1.0, 0.85]) == "misplaced"
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_evaluate_runs_a_tasks_expert_and_blind_policy_and_resumes(tmp_path, capsys):
+    from stablenode_policy.eval.success.evaluate import load_records
+
+    out = tmp_path / "square"
+    argv = ["evaluate", "--task", "square", "--trials", "2", "--workers", "1", "--out", str(out)]
+    assert cli_main([*argv, "--no-progress"]) == 0
+    expert = load_records(out / "expert" / "trials.jsonl")
+    blind = load_records(out / "blind" / "trials.jsonl")
+    assert [r["success"] for r in expert] == [True, True]
+    assert [r["object"] for r in expert] == [r["object"] for r in blind]  # the same trials
+    assert all(not r["success"] and r["failure"] for r in blind)  # it never sees the nut
+    assert "blind's failures" in (out / "summary.md").read_text()
+    stamp = (out / "expert" / "trials.jsonl").stat().st_mtime_ns
+    assert cli_main([*argv, "--no-progress"]) == 0  # resumed: nothing left to run
+    assert (out / "expert" / "trials.jsonl").stat().st_mtime_ns == stamp
+    # no StableNODE checkpoint is trained for the tasks yet: refused, with a message
+    assert cli_main([*argv, "--policy", "checkpoint", "--checkpoint", "x.pt"]) == 2
+    assert "no StableNODE checkpoint" in capsys.readouterr().err

@@ -104,6 +104,8 @@ def evaluate(
     address: str | None = None,
     trials_per_task: int = 8,
     faults: Mapping[int, str] | None = None,
+    task: str = "lift",
+    task_config: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Runs (or resumes) one policy's trials; returns all its records, in trial order.
 
@@ -140,8 +142,14 @@ def evaluate(
         faults: Trials made to fail on purpose, ``{trial: "raise" | "kill"}`` (the trial
             raises, or its worker exits with status 17): how tests check that failures are
             recorded and the run goes on.
+        task: ``"lift"``, or robomimic's ``"can"`` or ``"square"``
+            (:class:`~stablenode_policy.envs.tasks.TaskEnv`, robosuite's own placement), whose
+            ``blind`` and ``expert`` policies are its scripted demonstrator
+            (:class:`~stablenode_policy.eval.success.trials.TaskScriptedPolicy`); a failed
+            task trial records how it failed (``failure``).
+        task_config: :class:`~stablenode_policy.envs.tasks.TaskConfig` fields of a task's
+            scene (``horizon``, ...).
     """
-    from tqdm.auto import tqdm
 
     from stablenode_policy.lift.model import GRASP_HEIGHT
 
@@ -164,6 +172,25 @@ def evaluate(
         check_int(f"--{name}", value, least, what=f"an int >= {least}")
     if policy == "checkpoint" and checkpoint is None:
         raise ValueError("--policy checkpoint needs --checkpoint PATH")
+    if task != "lift":
+        from stablenode_policy.envs.tasks import TaskConfig
+
+        if policy == "checkpoint":
+            raise ValueError(
+                f"--task {task}: the blind and expert policies run here; no StableNODE "
+                f"checkpoint is trained for {task} yet"
+            )
+        if push or replan is not None or gripper is not None:
+            raise ValueError("--push, --replan and --gripper are Lift's options")
+        config = TaskConfig(task, **(task_config or {}))  # validates
+        spec = {
+            "policy": policy,
+            "task": task,
+            "task_config": {"task": task, "horizon": config.horizon},
+            "seed": seed,
+        }
+        return _run_spec(out, policy, spec, trials, seed, workers, video, progress, backend,
+                         address, trials_per_task, faults, compile)  # fmt: skip
     lift_config = dict(lift_config or {})
     from stablenode_policy.envs.lift import LiftConfig
 
@@ -205,6 +232,39 @@ def evaluate(
         "seed": seed,
         **({"push": {"step": push["step"], "distance": list(push["distance"])}} if push else {}),
     }
+    if robomimic:  # fail here, not in every worker
+        RobomimicAgent(spec["checkpoint"])
+    elif policy == "checkpoint":
+        LearnedPolicy(
+            spec["checkpoint"],
+            gripper,
+            stall_steps=stall_steps,
+            replan_every=replan,
+            replan_distance=replan_distance,
+        )
+    return _run_spec(out, policy, spec, trials, seed, workers, video, progress, backend,
+                     address, trials_per_task, faults, compile)  # fmt: skip
+
+
+def _run_spec(
+    out: str | Path,
+    policy: str,
+    spec: dict[str, Any],
+    trials: int,
+    seed: int,
+    workers: int,
+    video: int,
+    progress: bool,
+    backend: str,
+    address: str | None,
+    trials_per_task: int,
+    faults: Mapping[int, str] | None,
+    compile: bool,
+) -> list[dict[str, Any]]:
+    """Runs (or resumes) the trials of one policy's settings ``spec``: the records in
+    ``out/policy/trials.jsonl``, the settings in ``out/policy/run.json``."""
+    from tqdm.auto import tqdm
+
     folder = Path(out) / policy
     folder.mkdir(parents=True, exist_ok=True)
     settings_path = folder / "run.json"
@@ -219,16 +279,6 @@ def evaluate(
             raise ValueError(f"{settings_path} records other settings ({saved}); use another --out")
     else:
         settings_path.write_text(json.dumps(spec, indent=1) + "\n")
-    if robomimic:  # fail here, not in every worker
-        RobomimicAgent(spec["checkpoint"])
-    elif policy == "checkpoint":
-        LearnedPolicy(
-            spec["checkpoint"],
-            gripper,
-            stall_steps=stall_steps,
-            replan_every=replan,
-            replan_distance=replan_distance,
-        )
 
     log_path = folder / "trials.jsonl"
     done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
@@ -424,6 +474,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     add_scene_options(p)
     p.add_argument(
+        "--task",
+        choices=("lift", "can", "square"),
+        default="lift",
+        help="lift, or robomimic's can (PickPlaceCan) or square (NutAssemblySquare), with "
+        "robosuite's own placement: their blind and expert policies (the scripted "
+        "demonstrator); a failed trial records how (missed grasp, not released, misplaced)",
+    )
+    p.add_argument(
         "--horizon",
         type=int,
         default=None,
@@ -444,6 +502,8 @@ def run(args: argparse.Namespace) -> int:
     bad = [name for name in policies if name not in POLICIES]
     if bad or not policies:
         raise ValueError(f"--policy must name some of {', '.join(POLICIES)}; got {names!r}")
+    if args.task != "lift":
+        return _run_task(args, policies)
     lift_config = scene_of(args.checkpoint, args.distribution, args.rect, args.horizon)
     push = None
     if args.push is not None:
@@ -480,4 +540,34 @@ def run(args: argparse.Namespace) -> int:
         lo, hi = row["wilson95"]
         print(f"{policy}: {row['successes']}/{row['trials']} lifted ({lo:.1%} - {hi:.1%})")
     print(f"figures: {args.out / 'success_map.png'}, {args.out / 'paths.png'}")
+    return 0
+
+
+def _run_task(args: argparse.Namespace, policies: list[str]) -> int:
+    from stablenode_policy.eval.success.report import summarize
+
+    if args.rect is not None or args.distribution != "checkpoint" or args.push is not None:
+        raise ValueError(f"--rect, --distribution and --push are Lift's options, not {args.task}'s")
+    for policy in policies:
+        evaluate(
+            args.out,
+            policy,
+            args.trials,
+            seed=args.seed,
+            workers=args.workers,
+            checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+            replan=args.replan,
+            video=args.video,
+            progress=not args.no_progress,
+            backend=args.backend,
+            address=args.address,
+            trials_per_task=args.trials_per_task,
+            task=args.task,
+            task_config={} if args.horizon is None else {"horizon": args.horizon},
+        )
+    rows = summarize(args.out, policies, args.trials)
+    print((args.out / "summary.md").read_text(), end="")
+    for policy, row in rows.items():
+        lo, hi = row["wilson95"]
+        print(f"{policy}: {row['successes']}/{row['trials']} succeeded ({lo:.1%} - {hi:.1%})")
     return 0

@@ -59,6 +59,9 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
             # the policy's own cost per control step (records made before it was kept: None)
             "policy_ms_per_step": float(np.mean(policy_ms)) if policy_ms else None,
         }
+        failures = [r["failure"] for r in records if r.get("failure")]
+        if failures:  # a task's trials (Can, Square) say how they failed
+            rows[policy]["failures"] = {f: failures.count(f) for f in sorted(set(failures))}
     (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
     lines = [
         "| policy | trials | success | 95% Wilson | median steps to success | errors |",
@@ -71,6 +74,10 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
             f"{row['wilson95'][0]:.2%} - {row['wilson95'][1]:.2%} | "
             f"{'-' if steps is None else f'{steps:.0f}'} | {row['errors']} |"
         )
+    for policy, row in rows.items():
+        if "failures" in row:
+            counts = ", ".join(f"{k} {v}" for k, v in row["failures"].items())
+            lines.append(f"\n{policy}'s failures: {counts}")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     _figures(out, policies, trials)
     return rows
@@ -78,9 +85,10 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
 
 def _cube_xy(record: dict[str, Any]) -> list[float]:
     """Where a trial's cube sat on the table for its grasp: its start, moved by its push."""
-    if "cube" not in record:
+    start = record.get("cube", record.get("object"))  # a task's trials: its object
+    if start is None:
         return [np.nan, np.nan]
-    x, y = record["cube"][:2]
+    x, y = start[:2]
     dx, dy = record.get("push", (0.0, 0.0))
     return [x + dx, y + dy]
 
@@ -125,7 +133,7 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
         for ax, (a, b) in zip(axes, ((0, 2), (0, 1)), strict=True):
             ax.plot(planned[:, a], planned[:, b], "--", color=color, lw=1)
             ax.plot(executed[:, a], executed[:, b], "-", color=color, lw=1.2)
-            cube = np.array(r["cube"], dtype=float)
+            cube = np.array(r.get("cube", r.get("object")), dtype=float)
             cube[:2] = _cube_xy(r)
             ax.plot(*cube[[a, b]], "s", color=color, ms=5)
         axes[0].plot([], [], "-", color=color, label=f"{policy} trial {r['trial']}")

@@ -25,8 +25,10 @@ import numpy as np
 __all__ = [
     "FAULTS",
     "PATH_TRIALS",
+    "FAILURES",
     "LearnedPolicy",
     "ScriptedPolicy",
+    "TaskScriptedPolicy",
     "TrialRunner",
     "failed_record",
     "pool_worker",
@@ -62,6 +64,56 @@ class ScriptedPolicy:
         if self.last_plan is None:
             self.last_plan = self.expert.plan[0].copy()
         return action
+
+
+class TaskScriptedPolicy:
+    """A task's scripted demonstrator (:mod:`~stablenode_policy.datasets.task_experts`), told
+    the true object pose (expert) or, blind, the centre of robosuite's placement region with
+    the object unturned (what knowing the task but not the scene allows). Its phases are the
+    same every trial (drawn once, seed 0)."""
+
+    def __init__(self, task: str, blind: bool) -> None:
+        self.task, self.blind = task, blind
+        self.env: Any = None
+        self.last_plan: np.ndarray | None = None
+        self._seen: dict[str, np.ndarray] = {}
+
+    def bind(self, env: Any) -> None:
+        self.env = env
+
+    def _placement_centre(self) -> np.ndarray:
+        sampler = self.env.sim_env.placement_initializer
+        first = next(iter(sampler.samplers.values()))  # the task's object's own
+        ref = np.asarray(first.reference_pos, dtype=np.float64)
+        return ref[:2] + [sum(first.x_range) / 2, sum(first.y_range) / 2]
+
+    def _reading(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if not self.blind:
+            return obs
+        return {**obs, **self._seen}  # never the true object pose
+
+    def reset(self, obs: dict[str, np.ndarray]) -> None:
+        from stablenode_policy.datasets.collect_tasks import scene_facts
+        from stablenode_policy.datasets.task_experts import EXPERTS, PhaseExpert
+
+        assert self.env is not None, "bind(env) first"
+        if self.blind:
+            xy = self._placement_centre()
+            self._seen = {
+                "object_pos": np.array([*xy, obs["object_pos"][2]]),
+                "object_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+            }
+        facts = scene_facts(self.task, self.env.sim_env, self._reading(obs))
+        if self.blind and "handle" in facts:  # the handle where an unturned nut has it
+            live = facts["handle"](obs)
+            arm = np.linalg.norm((live - obs["object_pos"])[:2])
+            seen = self._seen["object_pos"]
+            facts["handle"] = lambda _obs: np.array([seen[0] + arm, seen[1], live[2]])
+        self.expert = PhaseExpert()
+        self.expert.reset(EXPERTS[self.task](np.random.default_rng(0)), facts)
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return self.expert(self._reading(obs))
 
 
 class LearnedPolicy:
@@ -129,13 +181,33 @@ def _make_policy(spec: dict[str, Any]) -> Any:
             spec.get("replan"),
             spec.get("replan_distance"),
         )
+    if spec.get("task", "lift") != "lift":
+        return TaskScriptedPolicy(spec["task"], spec["policy"] == "blind")
     return ScriptedPolicy(spec["policy"] == "blind", spec["centre"])
 
 
 def _make_env(spec: dict[str, Any]) -> Any:
+    if spec.get("task", "lift") != "lift":
+        from stablenode_policy.envs.tasks import TaskConfig, TaskEnv
+
+        return TaskEnv(TaskConfig(**spec["task_config"]))
     from stablenode_policy.envs.lift import LiftEnv
 
     return LiftEnv(**spec["lift_config"])
+
+
+#: How a task trial (Can, Square) failed, from the object's height along it: never lifted
+#: (``"missed grasp"``), still held off the table at the end (``"not released"``), or lifted
+#: and put or dropped elsewhere (``"misplaced"``).
+FAILURES = ("missed grasp", "not released", "misplaced")
+_LIFTED = 0.03  # metres above its start height that count as lifted
+
+
+def _task_failure(heights: list[float]) -> str:
+    rise = np.asarray(heights) - heights[0]
+    if rise.max() < _LIFTED:
+        return FAILURES[0]
+    return FAILURES[1] if rise[-1] >= _LIFTED else FAILURES[2]
 
 
 def _cube_yaw(env: Any) -> float:
@@ -160,14 +232,18 @@ def run_trial(
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed)
     frames = [] if video is None else [_video_frame(env)]
-    record: dict[str, Any] = {
-        "trial": trial,
-        "seed": seed,
-        "cube": [round(float(v), 6) for v in obs["cube_pos"]],
-        "cube_yaw": round(_cube_yaw(env), 6),
-        "success": False,
-        "steps": 0,
-    }
+    task = "cube_pos" not in obs  # Can or Square: an object, not Lift's cube
+    record: dict[str, Any] = {"trial": trial, "seed": seed}
+    if task:
+        from stablenode_policy.datasets.task_experts import yaw_of
+
+        record["object"] = [round(float(v), 6) for v in obs["object_pos"]]
+        record["object_yaw"] = round(yaw_of(obs["object_quat"]), 6)
+        heights = [float(obs["object_pos"][2])]
+    else:
+        record["cube"] = [round(float(v), 6) for v in obs["cube_pos"]]
+        record["cube_yaw"] = round(_cube_yaw(env), 6)
+    record.update(success=False, steps=0)
     if env.config.hard_reset:  # each episode draws its own cube (half-sizes, metres)
         model = env.sim_env.sim.model
         size = model.geom_size[model.geom_name2id("cube_g0")]
@@ -186,12 +262,16 @@ def run_trial(
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         path.append(obs["robot0_eef_pos"].copy())
+        if task:
+            heights.append(float(obs["object_pos"][2]))
         if video is not None:
             frames.append(_video_frame(env))
         if terminated or truncated:
             success = bool(info["is_success"])
             break
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
+    if task and not success:
+        record["failure"] = _task_failure(heights)
     # The policy's own cost per control step (planning, rendering what it reads, acting).
     record["policy_ms"] = round(1000 * policy_s / max(steps, 1), 3)
     if getattr(policy, "replan_every", None):
