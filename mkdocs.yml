@@ -14,6 +14,7 @@ nav:
       - Lift: lift.md
       - Peers (robomimic's BC-RNN): peers.md
       - LASA: lasa.md
+      - Can and Square: tasks.md
   - Guides:
       - Commands: commands.md
       - Design: design.md
