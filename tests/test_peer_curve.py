@@ -60,7 +60,8 @@ def test_the_curve_writes_its_records_table_and_figure(tmp_path, monkeypatch):
         k = {"model_step_0002000": 10, "model_step_0003000": 30}.get(checkpoint.stem, 49)
         return {"checkpoint": str(checkpoint), "trials": trials, "successes": k,
                 "wilson95": [k / trials - 0.1, min(1.0, k / trials + 0.1)], "errors": 0,
-                "policy_ms_per_step": 150.0}  # fmt: skip
+                "policy_ms_per_step": 150.0, "median_steps": 60.0,
+                "checkpoint_mb": 50.9}  # fmt: skip
 
     monkeypatch.setattr(peer_curve, "_point", point)
     monkeypatch.setattr(peer_curve, "stablenode_cost", lambda path: 583.0)
@@ -81,6 +82,7 @@ def test_the_curve_writes_its_records_table_and_figure(tmp_path, monkeypatch):
     table = (out / "curve.md").read_text()
     assert "| BC-RNN image (ShallowConv) | `model_step_0003000.pth` | 2.03 | 30/50 |" in table
     assert "| StableNODE | `model.pt` | 0.16 | 49/50 |" in table
+    assert "| 60 | 150.0 | 50.9 | 0 |" in table  # median steps, ms per step, MB, errors
     assert (out / "curve.png").stat().st_size > 10_000
 
 

@@ -24,6 +24,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = ["pick_checkpoints", "stablenode_cost", "training_curve"]
 
 
@@ -77,6 +79,7 @@ def _point(out: Path, name: str, checkpoint: Path, trials: int, workers: int) ->
     )
     k = sum(bool(r["success"]) for r in records)
     ms = [r["policy_ms"] for r in records if "policy_ms" in r]
+    steps = sorted(r["steps"] for r in records if r["success"])
     return {
         "checkpoint": str(checkpoint),
         "trials": len(records),
@@ -84,6 +87,8 @@ def _point(out: Path, name: str, checkpoint: Path, trials: int, workers: int) ->
         "wilson95": [round(v, 4) for v in wilson_interval(k, len(records))],
         "errors": sum(r.get("error") is not None for r in records),
         "policy_ms_per_step": round(sum(ms) / len(ms), 2) if ms else None,
+        "median_steps": float(np.median(steps)) if steps else None,
+        "checkpoint_mb": round(Path(checkpoint).stat().st_size / 1e6, 2),
     }
 
 
@@ -126,8 +131,9 @@ def _table(curve: dict[str, Any]) -> str:
         f"Success on trials 0-{curve['trials'] - 1} (seeds 0-{curve['trials'] - 1}) against "
         "training CPU time.",
         "",
-        "| agent | checkpoint | training CPU-h | success | 95% Wilson | ms per step | errors |",
-        "|---|---|---:|---:|---|---:|---:|",
+        "| agent | checkpoint | training CPU-h | success | 95% Wilson | median steps to lift "
+        "| ms per step | checkpoint MB | errors |",
+        "|---|---|---:|---:|---|---:|---:|---:|---:|",
     ]
     rows = [(p["label"], pt) for p in curve["peers"].values() for pt in p["points"]]
     rows += [("StableNODE", pt) for pt in curve["stablenode"]]
@@ -135,9 +141,12 @@ def _table(curve: dict[str, Any]) -> str:
         cpu = "-" if pt["cpu_s"] is None else f"{pt['cpu_s'] / 3600:.2f}"
         lo, hi = pt["wilson95"]
         ms = "-" if pt["policy_ms_per_step"] is None else f"{pt['policy_ms_per_step']:.1f}"
+        steps = "-" if pt.get("median_steps") is None else f"{pt['median_steps']:.0f}"
+        size = "-" if pt.get("checkpoint_mb") is None else f"{pt['checkpoint_mb']:.1f}"
         lines.append(
             f"| {label} | `{Path(pt['checkpoint']).name}` | {cpu} | "
-            f"{pt['successes']}/{pt['trials']} | {lo:.1%} - {hi:.1%} | {ms} | {pt['errors']} |"
+            f"{pt['successes']}/{pt['trials']} | {lo:.1%} - {hi:.1%} | {steps} | {ms} | {size} "
+            f"| {pt['errors']} |"
         )
     return "\n".join(lines) + "\n"
 
