@@ -47,12 +47,10 @@ from stablenode_policy.options import OPTIONS, add_options
 from .recording import (
     WRIST_CAMERA,
     CollectSummary,
-    attempt_results,
     low_dim,
+    record_demos,
     replay_frames,
-    write_record,
 )
-from .robomimic import RobomimicWriter
 from .scripted import OPERATORS, DemoStyle, ScriptedLiftExpert, sample_operator
 
 __all__ = ["CollectSummary", "add_arguments", "collect_demos", "draw_push", "run"]
@@ -213,7 +211,6 @@ def collect_demos(
     max_attempts = 2 * n_demos + 10 if max_attempts is None else max_attempts
     if max_attempts < n_demos:
         raise ValueError(f"max_attempts must be >= n_demos = {n_demos}, got {max_attempts!r}")
-    from tqdm import tqdm
 
     if push is not None:
         first, last, low, high = push
@@ -234,8 +231,6 @@ def collect_demos(
             plan.append((episode_seed, sample_operator(rng, operators[i % len(operators)])))
         else:
             plan.append((episode_seed, DemoStyle.sample(rng)))
-    attempts = 0
-    bar = tqdm(total=n_demos, desc="collect", unit="demo", disable=not progress)
     cameras = (config.camera, WRIST_CAMERA) if wrist_camera else (config.camera,)
     args = env_args(config, demonstrator="ScriptedLiftExpert", seed=seed, through_lift=through_lift)
     args["env_kwargs"]["camera_names"] = list(cameras)
@@ -243,39 +238,35 @@ def collect_demos(
         args["stablenode"]["operators"] = list(operators)
     if push is not None:
         args["stablenode"]["push"] = [int(push[0]), int(push[1]), float(push[2]), float(push[3])]
-    try:
-        with (
-            RobomimicWriter(out, args) as w,
-            attempt_results(
-                plan, workers, _Attempts, (config, through_lift, push, cameras)
-            ) as results,
-        ):
-            for record in results:
-                attempts += 1
-                bar.set_postfix(attempts=attempts)
-                if record is None:
-                    continue
-                style = plan[attempts - 1][1]
-                attrs = {"stablenode_style": json.dumps(dataclasses.asdict(style))}
-                if operators:
-                    attrs["stablenode_operator"] = operators[(attempts - 1) % len(operators)]
-                if "push" in record:
-                    attrs["stablenode_push"] = json.dumps(record["push"])
-                write_record(w, record, attrs)
-                bar.update(1)
-                if len(w.names) == n_demos:
-                    break
-            if len(w.names) < n_demos:
-                raise ValueError(
-                    f"only {len(w.names)} of {attempts} scripted attempts lifted the cube "
-                    f"(max_attempts={max_attempts}); is the rectangle x_range="
-                    f"{config.x_range}, y_range={config.y_range} within reach?"
-                )
-            path = w.close(valid_fraction=valid_fraction, seed=seed)
-            total = w.total
-    finally:
-        bar.close()
-    return CollectSummary(path=path, demos=n_demos, attempts=attempts, total_samples=total)
+
+    def attrs_of(i: int, record: dict[str, Any]) -> dict[str, Any]:
+        attrs = {"stablenode_style": json.dumps(dataclasses.asdict(plan[i][1]))}
+        if operators:
+            attrs["stablenode_operator"] = operators[i % len(operators)]
+        if "push" in record:
+            attrs["stablenode_push"] = json.dumps(record["push"])
+        return attrs
+
+    def shortfall(kept: int, tried: int) -> str:
+        return (
+            f"only {kept} of {tried} scripted attempts lifted the cube "
+            f"(max_attempts={max_attempts}); is the rectangle x_range="
+            f"{config.x_range}, y_range={config.y_range} within reach?"
+        )
+
+    return record_demos(
+        out,
+        args,
+        plan,
+        n_demos,
+        (_Attempts, (config, through_lift, push, cameras)),
+        workers=workers,
+        attrs_of=attrs_of,
+        valid_fraction=valid_fraction,
+        seed=seed,
+        progress=progress,
+        shortfall=shortfall,
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

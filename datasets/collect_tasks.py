@@ -18,7 +18,6 @@ import json
 import math
 import os
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,12 +30,10 @@ from stablenode_policy.envs.tasks import TASKS, TaskConfig
 from .recording import (
     WRIST_CAMERA,
     CollectSummary,
-    attempt_results,
     low_dim,
+    record_demos,
     replay_frames,
-    write_record,
 )
-from .robomimic import RobomimicWriter
 from .task_experts import EXPERTS, PhaseExpert, yaw_of
 
 __all__ = ["collect_task_demos", "scene_facts", "task_env_args"]
@@ -172,37 +169,25 @@ def collect_task_demos(
         max_attempts = math.ceil(1.1 * n_demos) + 10
     if max_attempts < n_demos:
         raise ValueError(f"max_attempts must be >= n_demos = {n_demos}, got {max_attempts!r}")
-    from tqdm import tqdm
-
     rng = np.random.default_rng(seed)
     seeds = [int(rng.integers(2**31)) for _ in range(max_attempts)]
     cameras = (config.camera, WRIST_CAMERA) if wrist_camera else (config.camera,)
     args = task_env_args(config, demonstrator=f"task_experts.{task}", seed=seed)
     args["env_kwargs"]["camera_names"] = list(cameras)
-    attempts = 0
-    bar = tqdm(total=n_demos, desc=f"collect {task}", unit="demo", disable=not progress)
-    try:
-        with (
-            RobomimicWriter(out, args) as w,
-            attempt_results(seeds, workers, _TaskAttempts, (config, cameras)) as results,
-        ):
-            for record in results:
-                attempts += 1
-                bar.set_postfix(attempts=attempts)
-                if record is None:
-                    continue
-                attrs = {"stablenode_seed": json.dumps(seeds[attempts - 1])}
-                write_record(w, record, attrs)
-                bar.update(1)
-                if len(w.names) == n_demos:
-                    break
-            if len(w.names) < n_demos:
-                raise ValueError(
-                    f"only {len(w.names)} of {attempts} scripted {task} attempts succeeded "
-                    f"(max_attempts={max_attempts})"
-                )
-            path = w.close(valid_fraction=valid_fraction, seed=seed)
-            total = w.total
-    finally:
-        bar.close()
-    return CollectSummary(path=Path(path), demos=n_demos, attempts=attempts, total_samples=total)
+    return record_demos(
+        out,
+        args,
+        seeds,
+        n_demos,
+        (_TaskAttempts, (config, cameras)),
+        workers=workers,
+        attrs_of=lambda i, record: {"stablenode_seed": json.dumps(seeds[i])},
+        valid_fraction=valid_fraction,
+        seed=seed,
+        progress=progress,
+        desc=f"collect {task}",
+        shortfall=lambda kept, tried: (
+            f"only {kept} of {tried} scripted {task} attempts succeeded "
+            f"(max_attempts={max_attempts})"
+        ),
+    )

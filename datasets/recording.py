@@ -25,6 +25,7 @@ __all__ = [
     "CollectSummary",
     "attempt_results",
     "low_dim",
+    "record_demos",
     "replay_frames",
     "write_record",
 ]
@@ -147,3 +148,50 @@ def write_record(w: RobomimicWriter, record: dict[str, Any], attrs: dict[str, An
         model_file=record["model_file"],
         attrs=attrs,
     )
+
+
+def record_demos(
+    out: str | Path,
+    env_args: dict[str, Any],
+    attempts: Sequence[Any],
+    n_demos: int,
+    runner: tuple[Callable[..., Any], tuple[Any, ...]],
+    *,
+    workers: int = 1,
+    attrs_of: Callable[[int, dict[str, Any]], dict[str, Any]] = lambda i, record: {},
+    valid_fraction: float = 0.1,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "collect",
+    shortfall: Callable[[int, int], str] = lambda kept, tried: f"only {kept} of {tried}",
+) -> CollectSummary:
+    """Runs ``attempts`` in order (:func:`attempt_results` with ``runner = (factory, args)``)
+    until ``n_demos`` succeeded, writing each success to ``out`` (robomimic's schema, with
+    ``env_args``; ``attrs_of(i, record)`` are attempt ``i``'s demo attributes); the file is
+    complete only when renamed at the end. Too few successes: ``ValueError(shortfall(kept,
+    tried))``."""
+    from tqdm import tqdm
+
+    tried = 0
+    bar = tqdm(total=n_demos, desc=desc, unit="demo", disable=not progress)
+    try:
+        with (
+            RobomimicWriter(out, env_args) as w,
+            attempt_results(attempts, workers, *runner) as results,
+        ):
+            for record in results:
+                tried += 1
+                bar.set_postfix(attempts=tried)
+                if record is None:
+                    continue
+                write_record(w, record, attrs_of(tried - 1, record))
+                bar.update(1)
+                if len(w.names) == n_demos:
+                    break
+            if len(w.names) < n_demos:
+                raise ValueError(shortfall(len(w.names), tried))
+            path = w.close(valid_fraction=valid_fraction, seed=seed)
+            total = w.total
+    finally:
+        bar.close()
+    return CollectSummary(path=Path(path), demos=n_demos, attempts=tried, total_samples=total)
