@@ -40,7 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "train the image-to-trajectory StableNODE on Lift demonstrations",
     ),
     "evaluate": (
-        "stablenode_policy.eval.success.evaluate",
+        "stablenode_policy.eval.success.command",
         "headless Lift success-rate evaluation of a policy over many trials",
     ),
     "baseline": (
