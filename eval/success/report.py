@@ -105,11 +105,13 @@ def _figures(out: Path, policies: Sequence[str], trials: int) -> None:
         cubes = np.array([_cube_xy(r) for r in records])
         pushed = any("push" in r for r in records)
         ok = np.array([bool(r["success"]) for r in records])
+        task = any("object" in r for r in records)  # Can or Square: an object's start
         if len(records):
-            ax.scatter(*cubes[ok].T * 100, s=6, c="tab:green", label="lifted")
+            won = "succeeded" if task else "lifted"
+            ax.scatter(*cubes[ok].T * 100, s=6, c="tab:green", label=won)
             ax.scatter(*cubes[~ok].T * 100, s=10, c="tab:red", marker="x", label="failed")
         ax.set_title(f"{policy}: {ok.mean() if len(ok) else float('nan'):.1%} of {len(ok)}")
-        where = "pushed cube" if pushed else "cube"
+        where = "object" if task else "pushed cube" if pushed else "cube"
         ax.set_xlabel(f"{where} x (cm)")
         ax.set_ylabel(f"{where} y (cm)")
         ax.set_aspect("equal")
