@@ -37,7 +37,6 @@ from stablenode_policy.envs.env_args import env_args
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.envs.lift import (
     LiftConfig,
-    close_sim_env,
     draw_push_vector,
     push_cube,
     seed_episode_rng,
@@ -46,10 +45,10 @@ from stablenode_policy.options import OPTIONS, add_options
 
 from .recording import (
     WRIST_CAMERA,
+    Attempts,
     CollectSummary,
     low_dim,
     record_demos,
-    replay_frames,
 )
 from .scripted import OPERATORS, DemoStyle, ScriptedLiftExpert, sample_operator
 
@@ -112,8 +111,8 @@ def _run_attempt(
     return None
 
 
-class _Attempts:
-    """Runs scripted attempts in one simulator and returns what a demo needs, or ``None``."""
+class _Attempts(Attempts):
+    """Lift's scripted attempts in one simulator."""
 
     def __init__(
         self,
@@ -124,14 +123,13 @@ class _Attempts:
     ) -> None:
         from stablenode_policy.envs.lift import make_lift_env
 
-        self.config, self.through_lift, self.push = config, through_lift, push
-        self.cameras = tuple(cameras)
-        self.sim_env = make_lift_env(config)
+        super().__init__(make_lift_env(config), config, cameras)
+        self.through_lift, self.push = through_lift, push
         self.expert = ScriptedLiftExpert()
 
-    def __call__(self, attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
+    def run(self, attempt: tuple[int, DemoStyle]) -> dict[str, Any] | None:
         episode_seed, style = attempt
-        record = _run_attempt(
+        return _run_attempt(
             self.sim_env,
             self.expert,
             style,
@@ -140,16 +138,6 @@ class _Attempts:
             self.through_lift,
             self.push,
         )
-        if record is None:
-            return None
-        # Read per demo: a hard-resetting config rebuilds the model every episode.
-        record["model_file"] = self.sim_env.sim.model.get_xml()
-        states = np.vstack([record["states"], record["final_state"]])
-        record["frames"] = replay_frames(self.sim_env, states, self.config, self.cameras)
-        return record
-
-    def close(self) -> None:
-        close_sim_env(self.sim_env)
 
 
 def collect_demos(

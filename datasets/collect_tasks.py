@@ -24,15 +24,15 @@ import numpy as np
 
 from stablenode_policy.checks import check_int
 from stablenode_policy.envs.gl import require_headless_gl
-from stablenode_policy.envs.scene import close_sim_env, seed_episode_rng
+from stablenode_policy.envs.scene import seed_episode_rng
 from stablenode_policy.envs.tasks import TASKS, TaskConfig
 
 from .recording import (
     WRIST_CAMERA,
+    Attempts,
     CollectSummary,
     low_dim,
     record_demos,
-    replay_frames,
 )
 from .task_experts import EXPERTS, PhaseExpert, yaw_of
 
@@ -101,26 +101,16 @@ def run_task_attempt(sim_env: Any, task: str, seed: int, horizon: int) -> dict[s
     return None
 
 
-class _TaskAttempts:
-    """Runs a task's scripted attempts in one simulator; a demo's record, or ``None``."""
+class _TaskAttempts(Attempts):
+    """A task's scripted attempts in one simulator."""
 
     def __init__(self, config: TaskConfig, cameras: tuple[str, ...]) -> None:
         from stablenode_policy.envs.tasks import make_task_env
 
-        self.config, self.cameras = config, cameras
-        self.sim_env = make_task_env(config)
+        super().__init__(make_task_env(config), config, cameras)
 
-    def __call__(self, seed: int) -> dict[str, Any] | None:
-        record = run_task_attempt(self.sim_env, self.config.task, seed, self.config.horizon)
-        if record is None:
-            return None
-        record["model_file"] = self.sim_env.sim.model.get_xml()
-        states = np.vstack([record["states"], record["final_state"]])
-        record["frames"] = replay_frames(self.sim_env, states, self.config, self.cameras)
-        return record
-
-    def close(self) -> None:
-        close_sim_env(self.sim_env)
+    def run(self, seed: int) -> dict[str, Any] | None:
+        return run_task_attempt(self.sim_env, self.config.task, seed, self.config.horizon)
 
 
 def task_env_args(config: TaskConfig, **extra: Any) -> dict[str, Any]:

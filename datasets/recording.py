@@ -15,13 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.envs.scene import render_frame
+from stablenode_policy.envs.scene import close_sim_env, render_frame
 
 from .robomimic import RobomimicWriter
 
 __all__ = [
     "LOW_DIM_KEYS",
     "WRIST_CAMERA",
+    "Attempts",
     "CollectSummary",
     "attempt_results",
     "low_dim",
@@ -88,6 +89,31 @@ def replay_frames(
         for camera in cameras:
             frames[f"{camera}_image"][i] = render_frame(sim_env, camera, size)
     return frames
+
+
+class Attempts:
+    """Scripted attempts in one simulator (``sim_env``, built from ``config``): a subclass's
+    :meth:`run` gives an attempt's record or ``None``; a success gets its MuJoCo model and
+    its frames, replayed from the recorded states, from each camera of ``cameras``."""
+
+    def __init__(self, sim_env: Any, config: Any, cameras: Sequence[str]) -> None:
+        self.sim_env, self.config, self.cameras = sim_env, config, tuple(cameras)
+
+    def run(self, attempt: Any) -> dict[str, Any] | None:
+        raise NotImplementedError
+
+    def __call__(self, attempt: Any) -> dict[str, Any] | None:
+        record = self.run(attempt)
+        if record is None:
+            return None
+        # Read per demo: a hard-resetting config rebuilds the model every episode.
+        record["model_file"] = self.sim_env.sim.model.get_xml()
+        states = np.vstack([record["states"], record["final_state"]])
+        record["frames"] = replay_frames(self.sim_env, states, self.config, self.cameras)
+        return record
+
+    def close(self) -> None:
+        close_sim_env(self.sim_env)
 
 
 _WORKER_ATTEMPTS: Any = None
