@@ -104,10 +104,6 @@ class PhaseExpert:
             return self.phases[self._index].name
         return "done" if self._index >= len(self.phases) else "start"
 
-    @property
-    def total_steps(self) -> int:
-        return sum(p.steps for p in self.phases)
-
     def __call__(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         quat = np.asarray(obs["robot0_eef_quat"], dtype=np.float64)
@@ -195,16 +191,6 @@ def can_phases(rng: np.random.Generator) -> list[Phase]:
 YAW_WINDOW = (-1.8, 3.8)
 
 
-def _into_window(yaw: float, window: tuple[float, float] = YAW_WINDOW) -> float:
-    """The heading change equal to ``yaw`` modulo a full turn inside ``window``, else the
-    nearer of the window's edges."""
-    lo, hi = window
-    y = (yaw - lo) % (2 * math.pi) + lo
-    if y <= hi:
-        return y
-    return hi if y - hi <= lo + 2 * math.pi - y else lo
-
-
 def square_phases(rng: np.random.Generator) -> list[Phase]:
     """The Square demonstration's phases, durations and heights drawn from ``rng``.
 
@@ -216,9 +202,6 @@ def square_phases(rng: np.random.Generator) -> list[Phase]:
     carry = rng.uniform(1.0, 1.05)
     grasp_dz = rng.uniform(-0.004, 0.004)
     state: dict[str, float] = {}
-
-    def nut_yaw(obs):
-        return yaw_of(obs["object_quat"])
 
     def handle_heading(obs, scene):
         radial = (scene["handle"](obs) - np.asarray(obs["object_pos"]))[:2]

@@ -34,14 +34,9 @@ def test_a_bad_task_config_is_refused_with_its_name():
         TaskConfig("can").replace(horizn=3)
 
 
-def test_a_heading_outside_the_reachable_window_goes_to_its_nearer_edge():
-    from stablenode_policy.datasets.task_experts import YAW_WINDOW, _into_window, yaw_of
+def test_yaw_of_reads_the_heading_about_the_vertical():
+    from stablenode_policy.datasets.task_experts import yaw_of
 
-    lo, hi = YAW_WINDOW
-    assert _into_window(0.3) == pytest.approx(0.3)
-    assert _into_window(0.3 - 2 * math.pi) == pytest.approx(0.3)  # the same heading
-    assert _into_window(hi + 0.1) == pytest.approx(hi)
-    assert _into_window(lo - 0.1) == pytest.approx(lo)
     half = 0.7
     assert yaw_of([0.0, 0.0, math.sin(half / 2), math.cos(half / 2)]) == pytest.approx(half)
 
