@@ -7,7 +7,7 @@ path to end there:
 
 .. math:: p'(t) = p(t) + \min(1, t / t_g)\, [\Delta_x, \Delta_y, 0]
 
-with :math:`t_g` the demo's grasp step (:func:`~stablenode_policy.lift.model.approach_end`)
+with :math:`t_g` the demo's grasp step (:func:`~stablenode_policy.lift.targets.approach_end`)
 and :math:`\Delta` the new cube position minus the demo's grasp point, so the path starts where
 the demo starts and reaches the grasp and then the lift shifted by :math:`\Delta`.
 
@@ -28,7 +28,7 @@ from dataclasses import replace
 import numpy as np
 
 from stablenode_policy.checks import check_int
-from stablenode_policy.lift.model import approach_end
+from stablenode_policy.lift.targets import approach_end
 
 from .robomimic import Demos
 
@@ -78,7 +78,7 @@ def cube_centroid(frame: np.ndarray) -> np.ndarray:
 
 
 def _grasp_steps(demos: Demos) -> list[int]:
-    """Each demo's grasp step (:func:`~stablenode_policy.lift.model.approach_end`)."""
+    """Each demo's grasp step (:func:`~stablenode_policy.lift.targets.approach_end`)."""
     return [approach_end(g, p[:, 2]) for p, g in zip(demos.eef_pos, demos.gripper, strict=True)]
 
 

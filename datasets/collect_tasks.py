@@ -26,6 +26,7 @@ from stablenode_policy.checks import check_int
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.envs.scene import seed_episode_rng
 from stablenode_policy.envs.tasks import TASKS, TaskConfig
+from stablenode_policy.lift.rotations import yaw_of
 
 from .recording import (
     WRIST_CAMERA,
@@ -34,7 +35,7 @@ from .recording import (
     low_dim,
     record_demos,
 )
-from .task_experts import EXPERTS, PhaseExpert, yaw_of
+from .task_experts import EXPERTS, PhaseExpert
 
 __all__ = ["collect_task_demos", "scene_facts", "task_env_args"]
 

@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.lift.tracker import TrackerConfig, quat_multiply, tracking_action
+from stablenode_policy.lift.rotations import levelled, quat_multiply, yaw_quat
+from stablenode_policy.lift.tracker import TrackerConfig, tracking_action
 
 __all__ = [
     "EXPERTS",
@@ -33,7 +34,6 @@ __all__ = [
     "PhaseExpert",
     "can_phases",
     "square_phases",
-    "yaw_of",
 ]
 
 #: A phase's goal, read when it starts: ``(hand position (3,), hand yaw change from the start
@@ -56,20 +56,6 @@ class Phase:
     steps: int
     goal: Goal
     gripper: float
-
-
-def yaw_of(quat: np.ndarray) -> float:
-    """The heading (rotation about the world's vertical) of an xyzw quaternion, radians."""
-    x, y, z, w = (float(v) for v in quat)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-#: The hand pointing straight down at heading 0 (half a turn about the world x axis), xyzw.
-_DOWN = np.array([1.0, 0.0, 0.0, 0.0])
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
 
 
 def _wrap(angle: float, period: float) -> float:
@@ -108,9 +94,7 @@ class PhaseExpert:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         quat = np.asarray(obs["robot0_eef_quat"], dtype=np.float64)
         if self._start_quat is None:
-            # the hand pointing straight down, at its reset heading: levelled, so that a hand
-            # turned half a turn meets an object as it did before
-            self._start_quat = quat_multiply(_yaw_quat(yaw_of(quat)), _DOWN)
+            self._start_quat = levelled(quat)
             self._to = (eef.copy(), 0.0)
         while self._index < len(self.phases) and (
             self._index < 0 or self._k >= self.phases[self._index].steps
@@ -129,7 +113,7 @@ class PhaseExpert:
             s = tau**3 * (10 - 15 * tau + 6 * tau**2)
             (a, ya), (b, yb) = self._from, self._to
             target, yaw, grip = a + s * (b - a), ya + s * (yb - ya), phase.gripper
-        target_quat = quat_multiply(_yaw_quat(yaw), self._start_quat)
+        target_quat = quat_multiply(yaw_quat(yaw), self._start_quat)
         return tracking_action(eef, quat, target, target_quat, grip, self.config)
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.lift.training import LiftTrainingData, training_rectangle
 
-__all__ = ["AUGMENT_MAPS", "lift_training_data", "train_lift_from_file"]
+__all__ = ["AUGMENT_MAPS", "lift_training_data", "task_training_data", "train_lift_from_file"]
 
 #: ``--augment-map`` choices.
 AUGMENT_MAPS = ("fitted", "camera", "camera-mean")
@@ -61,7 +61,7 @@ def lift_training_data(
         replan_every: For a policy that re-plans from live frames
             (``StableNODEPolicy(replan_every=...)``): also train on pairs of a later frame and
             the rest of its demo, from every ``replan_every``-th step of each real demo while
-            its gripper is open (:func:`~stablenode_policy.lift.model.replan_starts`); each
+            its gripper is open (:func:`~stablenode_policy.lift.targets.replan_starts`); each
             rest spans its share of the demo's ODE time, so plans keep the demos' pace.
         replan_data: A second robomimic file whose demos give such pairs only, from the step
             each demo's cube was pushed on (``stablenode collect --push``) and every
@@ -70,7 +70,7 @@ def lift_training_data(
         warn: Print the rectangle's warning (a dataset that does not record its own) to stderr.
     """
     from stablenode_policy.datasets import load_demos, load_frames, push_steps
-    from stablenode_policy.lift.model import replan_starts
+    from stablenode_policy.lift.targets import replan_starts
 
     n_demos = None if n_demos is None else check_int("--demos", n_demos, 1)
     augment = check_int("--augment", augment, 0)
@@ -161,6 +161,66 @@ def lift_training_data(
     )
 
 
+def task_training_data(
+    dataset: str | Path,
+    task: str,
+    n_demos: int | None = None,
+    *,
+    filter_key: str | None = None,
+) -> LiftTrainingData:
+    """Reads the training set of a Can or Square model: each demo's first frame and its whole
+    path (approach, grasp, carry, release, leave) with its gripper channel.
+
+    The plans end where the demos end, so the model's one attractor (``goals``) is the demos'
+    mean end point with the gripper open: for Can, over the can's quadrant of bin 2; for
+    Square, over the peg.
+
+    Raises:
+        ValueError: the file holds another task's demos, or too few; a demo that does not
+            end with the gripper open.
+    """
+    from stablenode_policy.datasets import load_demos
+    from stablenode_policy.envs.tasks import TASKS
+
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
+    n_demos = None if n_demos is None else check_int("--demos", n_demos, 1)
+    demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
+    env_name = demos.env_args.get("env_name")
+    if env_name != TASKS[task].env_name:
+        raise ValueError(
+            f"--task {task} trains on {TASKS[task].env_name} demos, but {dataset} holds "
+            f"{env_name or 'no env_name'} demos"
+        )
+    if n_demos is not None and len(demos) < n_demos:
+        raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos")
+    open_at_end = [float(g[-1]) < 0 for g in demos.gripper]
+    if not all(open_at_end):
+        name = demos.names[open_at_end.index(False)]
+        raise ValueError(
+            f"{dataset}: demo {name} ends with the gripper closed; a {task} "
+            "demo ends with the object released"
+        )
+    goal = np.mean([np.asarray(p[-1], np.float64) for p in demos.eef_pos], axis=0)
+    return LiftTrainingData(
+        frames=demos.first_frames,
+        eef_pos=list(demos.eef_pos),
+        gripper=list(demos.gripper),
+        whole=len(demos.eef_pos),
+        shares=None,
+        rect={},
+        env_args=demos.env_args,
+        info={
+            "path": str(dataset),
+            "names": list(demos.names),
+            "demos": len(demos.names),
+            "filter_key": filter_key,
+            "task": task,
+        },
+        goals=((*(round(float(v), 4) for v in goal), -1.0),),
+    )
+
+
 def train_lift_from_file(
     dataset: str | Path,
     out: str | Path,
@@ -182,31 +242,47 @@ def train_lift_from_file(
     augment_map: str = "fitted",
     replan_every: int = 0,
     replan_data: str | Path | None = None,
+    task: str = "lift",
 ) -> Path:
     """What ``stablenode train`` does: reads ``dataset``'s training set
-    (:func:`lift_training_data`) and trains on it
-    (:func:`~stablenode_policy.lift.training.train_lift`); returns the checkpoint path.
+    (:func:`lift_training_data`, or :func:`task_training_data` for ``task`` ``"can"`` or
+    ``"square"``) and trains on it (:func:`~stablenode_policy.lift.training.train_lift`);
+    returns the checkpoint path.
 
-    The arguments are those two functions'; ``train_config``'s seed seeds the synthetic demos.
+    The arguments are those functions'; ``train_config``'s seed seeds the synthetic demos.
     """
     from stablenode_policy.lift.model import LIFT_TRAIN
     from stablenode_policy.lift.training import check_out, train_lift
     from stablenode_policy.train import rank_and_world
 
     check_out(out, resume, force)  # before the data is read
-    data = lift_training_data(
-        dataset,
-        n_demos,
-        filter_key=filter_key,
-        rect=rect,
-        augment=augment,
-        augment_rect=augment_rect,
-        augment_map=augment_map,
-        seed=(train_config or LIFT_TRAIN).seed,
-        replan_every=replan_every,
-        replan_data=replan_data,
-        warn=rank_and_world()[0] == 0,
-    )
+    if task != "lift":
+        lift_only = {
+            "--augment": augment,
+            "--augment-rect": augment_rect,
+            "--augment-map": augment_map != "fitted",
+            "--rect": rect,
+            "--replan-every": replan_every,
+            "--replan-data": replan_data,
+        }
+        given = [flag for flag, value in lift_only.items() if value]
+        if given:
+            raise ValueError(f"{', '.join(given)}: Lift's options, not --task {task}'s")
+        data = task_training_data(dataset, task, n_demos, filter_key=filter_key)
+    else:
+        data = lift_training_data(
+            dataset,
+            n_demos,
+            filter_key=filter_key,
+            rect=rect,
+            augment=augment,
+            augment_rect=augment_rect,
+            augment_map=augment_map,
+            seed=(train_config or LIFT_TRAIN).seed,
+            replan_every=replan_every,
+            replan_data=replan_data,
+            warn=rank_and_world()[0] == 0,
+        )
     return train_lift(
         data,
         out,

@@ -14,7 +14,7 @@ from stablenode_policy.datasets.augment import (
     pixel_map,
     shift_cube,
 )
-from stablenode_policy.lift.model import approach_end
+from stablenode_policy.lift.targets import approach_end
 
 RECT = {"x_range": (-0.03, 0.03), "y_range": (-0.02, 0.02)}
 PX_PER_M = 300.0  # the drawn scene: row 42 + 300 x, column 42 + 300 y

@@ -17,13 +17,8 @@ import pytest
 from stablenode_policy.datasets.scripted import DemoStyle, ScriptedLiftExpert, plan_lift
 from stablenode_policy.envs import LiftConfig, LiftEnv
 from stablenode_policy.envs.lift import render_frame
-from stablenode_policy.lift.tracker import (
-    TrackerConfig,
-    WaypointTracker,
-    quat_multiply,
-    rotation_error,
-    tracking_action,
-)
+from stablenode_policy.lift.rotations import quat_multiply, rotation_error
+from stablenode_policy.lift.tracker import TrackerConfig, WaypointTracker, tracking_action
 
 # ---------------------------------------------------------------------------------------------
 # Helpers

@@ -17,16 +17,18 @@ from stablenode_policy.datasets import RobomimicWriter, plan_lift
 from stablenode_policy.datasets.scripted import DemoStyle
 from stablenode_policy.encoders import ConvEncoder
 from stablenode_policy.lift.model import (
-    DESCENT_STEP,
     LiftModelConfig,
     OutputNormalization,
-    approach_end,
     attractor_positions,
     build_lift_model,
+)
+from stablenode_policy.lift.policy import StableNODEPolicy
+from stablenode_policy.lift.targets import (
+    DESCENT_STEP,
+    approach_end,
     fit_normalization,
     prepare_targets,
 )
-from stablenode_policy.lift.policy import StableNODEPolicy
 
 TINY = dict(nominal_hidden=(16,), icnn_hidden=(8,), flow_hidden=(8,), channels=(4, 4, 4, 4))
 NORM = OutputNormalization((0.0, 0.0, 0.82), 0.1, 1.5, 40.0)

@@ -1,5 +1,6 @@
 import argparse
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -187,9 +188,11 @@ def test_train_defaults_are_the_default_recipe_on_the_lift_training_config():
     from stablenode_policy.lift.recipes import DEFAULT_RECIPE, LIFT_RECIPES
 
     args = build_parser().parse_args(["train"])
-    assert args.recipe == DEFAULT_RECIPE and args.steps is None  # not yet filled in
+    assert args.recipe is None and args.steps is None  # not yet filled in
     settings = apply_recipe(args)
-    assert settings == LIFT_RECIPES[DEFAULT_RECIPE].resolved()
+    assert settings == LIFT_RECIPES[DEFAULT_RECIPE].resolved() and args.recipe == DEFAULT_RECIPE
+    assert args.dataset == Path("runs/datasets/lift_scripted.hdf5")
+    assert args.out == Path("runs/lift120")
     fields = ("steps", "lr", "lr_end", "batch_size", "k", "k_end", "seed")
     config = config_from_args(args, LIFT_TRAIN, fields)
     assert config == dataclasses.replace(LIFT_TRAIN, steps=3000, lr_end=3e-4)

@@ -14,8 +14,9 @@ from test_lift_model import NORM, obs_for, tiny_checkpoint, train_argv, write_sy
 
 from stablenode_policy.checkpoint import load_checkpoint
 from stablenode_policy.cli import main as cli_main
-from stablenode_policy.lift.model import LiftModelConfig, prepare_targets, replan_starts
+from stablenode_policy.lift.model import LiftModelConfig
 from stablenode_policy.lift.policy import StableNODEPolicy
+from stablenode_policy.lift.targets import prepare_targets, replan_starts
 from stablenode_policy.losses import trajectory_loss
 from stablenode_policy.train import TrainConfig, at_shares, fit
 

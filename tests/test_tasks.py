@@ -35,7 +35,7 @@ def test_a_bad_task_config_is_refused_with_its_name():
 
 
 def test_yaw_of_reads_the_heading_about_the_vertical():
-    from stablenode_policy.datasets.task_experts import yaw_of
+    from stablenode_policy.lift.rotations import yaw_of
 
     half = 0.7
     assert yaw_of([0.0, 0.0, math.sin(half / 2), math.cos(half / 2)]) == pytest.approx(half)
@@ -184,6 +184,56 @@ def test_evaluate_runs_a_tasks_expert_and_blind_policy_and_resumes(tmp_path, cap
     stamp = (out / "expert" / "trials.jsonl").stat().st_mtime_ns
     assert cli_main([*argv, "--no-progress"]) == 0  # resumed: nothing left to run
     assert (out / "expert" / "trials.jsonl").stat().st_mtime_ns == stamp
-    # no StableNODE checkpoint is trained for the tasks yet: refused, with a message
-    assert cli_main([*argv, "--policy", "checkpoint", "--checkpoint", "x.pt"]) == 2
-    assert "no StableNODE checkpoint" in capsys.readouterr().err
+    # a Lift checkpoint does not run on Square: refused, with a message
+    lift = "checkpoints/lift120_image.pt"
+    assert cli_main([*argv, "--policy", "checkpoint", "--checkpoint", lift]) == 2
+    assert "not --task square's NutAssemblySquare" in capsys.readouterr().err
+
+
+TINY = ["--hidden", "16", "16", "--icnn-hidden", "8", "--flow-hidden", "16",
+        "--channels", "8", "8", "8", "8", "--batch-size", "1", "--no-progress"]  # fmt: skip
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_tiny_can_model_trains_plans_to_its_goal_and_runs_a_trial(can_file, tmp_path, capsys):
+    import torch
+
+    from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.datasets import load_demos
+    from stablenode_policy.encoders import images_to_tensor
+    from stablenode_policy.eval.success.evaluate import load_records
+    from stablenode_policy.lift.model import restore_lift_model
+
+    out = tmp_path / "can_model"
+    argv = ["train", "--task", "can", "--dataset", str(can_file), "--out", str(out), *TINY]
+    assert cli_main([*argv, "--steps", "3"]) == 0
+    ckpt = load_checkpoint(out / "model.pt", kind="lift")
+    model, config, norm = restore_lift_model(ckpt)
+    demo = load_demos(can_file)
+    # one attractor: where the demo ends, the gripper open; the hand held level
+    (goal,) = config.goals
+    np.testing.assert_allclose(goal[:3], demo.eef_pos[0][-1], atol=1e-4)
+    assert goal[3] == -1.0 and config.level and config.gripper == "learned"
+    assert ckpt["dataset"]["task"] == "can" and ckpt["model_config"]["context_dims"] == 4
+    # a long plan from the demo's frame ends in Theorem 1's set E = {V <= 1 / (s alpha)}
+    # around it, a few centimetres across for this untrained field
+    with torch.no_grad():
+        x = model.integrate(model.encode(images_to_tensor(demo.first_frames[:1])),
+                            torch.linspace(0, 60, 7))  # fmt: skip
+        V_end = float(model.dynamics.lyapunov(x[:, -1]))
+        end = norm.positions(model.decode(x)[0, -1, : config.dim].double().numpy())
+    assert V_end <= 1 / (config.s * config.alpha) * (1 + 1e-4)
+    assert np.linalg.norm(end - np.array(goal[:3])) < 0.1
+    # evaluate runs it on the task's trials (one here), and refuses another task's recipe
+    trials = tmp_path / "can_eval"
+    run = ["evaluate", "--task", "can", "--policy", "checkpoint", "--checkpoint",
+           str(out / "model.pt"), "--trials", "1", "--workers", "1"]  # fmt: skip
+    run += ["--out", str(trials)]
+    assert cli_main([*run, "--no-progress"]) == 0
+    (record,) = load_records(trials / "checkpoint" / "trials.jsonl")
+    assert record["steps"] > 0 and record["error"] is None and len(record["planned"]) > 1
+    assert cli_main([*argv, "--recipe", "image", "--force"]) == 2
+    assert "--recipe image trains lift, not --task can" in capsys.readouterr().err
+    assert cli_main([*argv, "--augment", "10", "--force"]) == 2
+    assert "--augment: Lift's options, not --task can's" in capsys.readouterr().err

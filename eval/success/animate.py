@@ -111,7 +111,8 @@ def animate_rollout(
     steps executed and the frames of each part.
 
     Args:
-        checkpoint: A Lift checkpoint of ``stablenode train``.
+        checkpoint: A checkpoint of ``stablenode train`` (Lift, or ``--task can``: then the
+            trial is the task's, its object in robosuite's own placement).
         dataset: The robomimic file it was trained on (the demonstration comes from it).
         out: The file, ``.webp`` or ``.gif``.
         seed: The trial's reset seed (as ``stablenode evaluate``'s trial ``seed``).
@@ -120,16 +121,22 @@ def animate_rollout(
     """
     import imageio.v2 as imageio
 
+    from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
+    from stablenode_policy.envs.tasks import TASKS, TaskConfig, TaskEnv
     from stablenode_policy.eval.success.scene import scene_of
     from stablenode_policy.lift.policy import StableNODEPolicy
 
     policy = StableNODEPolicy.load(checkpoint)
-    env = LiftEnv(LiftConfig(**scene_of(Path(checkpoint))))
+    task = load_checkpoint(checkpoint, kind="lift").get("dataset", {}).get("task")
+    if task in TASKS:  # Can, Square: robosuite's own placement
+        env, key, done = TaskEnv(TaskConfig(task)), "object_pos", "succeeded"
+    else:
+        env, key, done = LiftEnv(LiftConfig(**scene_of(Path(checkpoint)))), "cube_pos", "lifted"
     try:
         sim_env, sim = env.sim_env, env.sim_env.sim
         obs, _ = env.reset(seed=seed)
-        cube, first_state = obs["cube_pos"].copy(), sim.get_state().flatten()
+        cube, first_state = obs[key].copy(), sim.get_state().flatten()
         # what the model sees, and a side view closer in, centred above the cube
         views = [
             _View(sim, env.config.camera, size),
@@ -162,7 +169,7 @@ def animate_rollout(
             executed.append(obs["robot0_eef_pos"].copy())
             if terminated or truncated:
                 success = bool(info["is_success"])
-                text = "execution: lifted" if success else "execution: not lifted"
+                text = f"execution: {'' if success else 'not '}{done}"
             paths = [(plan, PLAN_COLOUR, True), (executed, EXECUTED_COLOUR, False)]
             execution.append(_frame(views, sim_env, paths, text))
             if terminated or truncated:
@@ -187,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__.split("\n\n")[0],
         formatter_class=HelpFormatter,
     )
-    OPTIONS["checkpoint"].add(p, required=True, help="a Lift checkpoint")
+    OPTIONS["checkpoint"].add(p, required=True, help="a stablenode train checkpoint")
     p.add_argument("--dataset", type=Path, required=True, help="the demos it was trained on")
     OPTIONS["seed"].add(p, help="the trial's reset seed")
     p.add_argument("--size", type=integer(32, 1024), default=192, help="each view's side, pixels")

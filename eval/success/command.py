@@ -75,8 +75,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=("lift", "can", "square"),
         default="lift",
         help="lift, or robomimic's can (PickPlaceCan) or square (NutAssemblySquare), with "
-        "robosuite's own placement: their blind and expert policies (the scripted "
-        "demonstrator); a failed trial records how (missed grasp, not released, misplaced)",
+        "robosuite's own placement: a checkpoint trained with stablenode train --task, and "
+        "their blind and expert policies (the scripted demonstrator); a failed trial records "
+        "how (missed grasp, not released, misplaced)",
     )
     p.add_argument(
         "--horizon",
@@ -153,6 +154,7 @@ def _run_task(args: argparse.Namespace, policies: list[str]) -> int:
             seed=args.seed,
             workers=args.workers,
             checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+            stall_steps=args.stall_steps,
             replan=args.replan,
             video=args.video,
             progress=not args.no_progress,

@@ -42,6 +42,7 @@ from typing import Any
 from stablenode_policy.checks import SetupError, check_int, check_number
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.eval.peers.robomimic_agent import RobomimicAgent, is_robomimic_checkpoint
+from stablenode_policy.eval.success.scene import check_task_checkpoint
 from stablenode_policy.eval.success.trials import (
     FAULTS,
     LearnedPolicy,
@@ -135,8 +136,9 @@ def evaluate(
             raises, or its worker exits with status 17): how tests check that failures are
             recorded and the run goes on.
         task: ``"lift"``, or robomimic's ``"can"`` or ``"square"``
-            (:class:`~stablenode_policy.envs.tasks.TaskEnv`, robosuite's own placement), whose
-            ``blind`` and ``expert`` policies are its scripted demonstrator
+            (:class:`~stablenode_policy.envs.tasks.TaskEnv`, robosuite's own placement): a
+            checkpoint trained on the task's demos (``stablenode train --task``), and its
+            ``blind`` and ``expert`` policies, its scripted demonstrator
             (:class:`~stablenode_policy.eval.success.trials.TaskScriptedPolicy`); a failed
             task trial records how it failed (``failure``).
         task_config: :class:`~stablenode_policy.envs.tasks.TaskConfig` fields of a task's
@@ -167,11 +169,6 @@ def evaluate(
     if task != "lift":
         from stablenode_policy.envs.tasks import TaskConfig
 
-        if policy == "checkpoint":
-            raise ValueError(
-                f"--task {task}: the blind and expert policies run here; no StableNODE "
-                f"checkpoint is trained for {task} yet"
-            )
         if push or replan is not None or gripper is not None:
             raise ValueError("--push, --replan and --gripper are Lift's options")
         config = TaskConfig(task, **(task_config or {}))  # validates
@@ -181,6 +178,10 @@ def evaluate(
             "task_config": {"task": task, "horizon": config.horizon},
             "seed": seed,
         }
+        if policy == "checkpoint":
+            check_task_checkpoint(checkpoint, task)
+            spec.update(checkpoint=str(checkpoint), gripper=None, stall_steps=stall_steps)
+            LearnedPolicy(checkpoint, None, stall_steps=stall_steps)  # fail here, not per worker
         return _run_spec(out, policy, spec, trials, seed, workers, video, progress, backend,
                          address, trials_per_task, faults, compile)  # fmt: skip
     lift_config = dict(lift_config or {})

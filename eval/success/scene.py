@@ -14,7 +14,13 @@ from typing import Any
 from stablenode_policy.checks import check_int
 from stablenode_policy.lift.training import ROBOSUITE_RECTANGLE
 
-__all__ = ["DISTRIBUTIONS", "ROBOSUITE_EPISODES", "add_scene_options", "scene_of"]
+__all__ = [
+    "DISTRIBUTIONS",
+    "ROBOSUITE_EPISODES",
+    "add_scene_options",
+    "check_task_checkpoint",
+    "scene_of",
+]
 
 #: Where the trials' scenes come from (``--distribution``).
 DISTRIBUTIONS = ("checkpoint", "robosuite")
@@ -104,3 +110,19 @@ def scene_of(
         for key, value in fields.items()
         if key in kept or getattr(config, key) != getattr(default, key)
     } | {"horizon": config.horizon}
+
+
+def check_task_checkpoint(checkpoint: str | Path, task: str) -> None:
+    """Refuses a checkpoint trained on another task's demos (its ``env_args``)."""
+    from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.envs.tasks import TASKS
+    from stablenode_policy.eval.peers.robomimic_agent import is_robomimic_checkpoint
+
+    if is_robomimic_checkpoint(checkpoint):
+        raise ValueError(f"--task {task}: robomimic checkpoints run on Lift only so far")
+    env_name = load_checkpoint(checkpoint, kind="lift").get("env_args", {}).get("env_name")
+    if env_name != TASKS[task].env_name:
+        raise ValueError(
+            f"{checkpoint} was trained on {env_name or 'unnamed'} demos, not --task {task}'s "
+            f"{TASKS[task].env_name}"
+        )

@@ -235,7 +235,7 @@ def run_trial(
     task = "cube_pos" not in obs  # Can or Square: an object, not Lift's cube
     record: dict[str, Any] = {"trial": trial, "seed": seed}
     if task:
-        from stablenode_policy.datasets.task_experts import yaw_of
+        from stablenode_policy.lift.rotations import yaw_of
 
         record["object"] = [round(float(v), 6) for v in obs["object_pos"]]
         record["object_yaw"] = round(yaw_of(obs["object_quat"]), 6)

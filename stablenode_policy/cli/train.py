@@ -57,24 +57,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.datasets import training_data
     from stablenode_policy.encoders import ENCODER_HEADS
     from stablenode_policy.lift.model import GRIPPER_MODES, LIFT_TRAIN, LiftModelConfig
+    from stablenode_policy.lift.recipes import LIFT_RECIPES, TASK_RECIPES
     from stablenode_policy.options import OPTIONS, add_config_options, add_options, integer, number
 
     p.add_argument(
+        "--task",
+        choices=tuple(TASK_RECIPES),
+        help="lift, or robomimic's next tasks: can (PickPlaceCan), whose model's one attractor "
+        "is the demos' end point over the bin (default: --recipe's task, else lift)",
+    )
+    p.add_argument(
         "--dataset",
         type=Path,
-        default=Path("runs/datasets/lift_scripted.hdf5"),
-        help="robomimic HDF5 file of Lift demos (ours or robomimic's)",
+        help="robomimic HDF5 file of the task's demos (ours or robomimic's) (default: "
+        "runs/datasets/TASK_scripted.hdf5)",
     )
-    from stablenode_policy.lift.recipes import DEFAULT_RECIPE, LIFT_RECIPES
-
     p.add_argument(
         "--recipe",
         choices=tuple(LIFT_RECIPES),
-        default=DEFAULT_RECIPE,
         help="the named settings to train with; a flag given beside it overrides that one "
         "setting. "
         + "; ".join(f"{r.name}: {r.summary}" for r in LIFT_RECIPES.values())
-        + f" (default: {DEFAULT_RECIPE})",
+        + " (default: "
+        + ", ".join(f"{recipe} for {task}" for task, recipe in TASK_RECIPES.items())
+        + ")",
     )
     p.add_argument(
         "--show-recipe",
@@ -96,7 +102,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="cube rectangle half-widths for a dataset that does not record its own (robomimic's "
         "do not; default then: robosuite's +-0.03 +-0.03, with a warning)",
     )
-    add_options(p, "out", out=Path("runs/lift120"))
+    add_options(p, "out")
+    p.set_defaults(out=None)
     train_help = {
         "steps": "Adam steps",
         "lr_end": "the learning rate falls to this along a half cosine (default: --lr throughout)",
@@ -198,10 +205,29 @@ def _defer_to_recipe(p: argparse.ArgumentParser) -> None:
 
 
 def apply_recipe(args: argparse.Namespace) -> dict[str, Any]:
-    """Fills the recipe-covered options left unset with ``--recipe``'s values (in place);
-    returns the effective settings."""
-    from stablenode_policy.lift.recipes import LIFT_RECIPES
+    """Fills the recipe-covered options left unset with ``--recipe``'s values (in place), and
+    ``--recipe``, ``--dataset`` and ``--out`` with the task's defaults; returns the effective
+    settings.
 
+    Raises:
+        ValueError: ``--recipe`` is another task's.
+    """
+    from stablenode_policy.lift.recipes import LIFT_RECIPES, TASK_RECIPES
+
+    task = getattr(args, "task", None)
+    if task is None:
+        task = "lift" if args.recipe is None else LIFT_RECIPES[args.recipe].task
+    args.task = task
+    if args.recipe is None:
+        args.recipe = TASK_RECIPES[task]
+    if LIFT_RECIPES[args.recipe].task != task:
+        raise ValueError(
+            f"--recipe {args.recipe} trains {LIFT_RECIPES[args.recipe].task}, not --task {task}"
+        )
+    if getattr(args, "dataset", None) is None:
+        args.dataset = Path(f"runs/datasets/{task}_scripted.hdf5")
+    if getattr(args, "out", None) is None:
+        args.out = Path("runs/lift120" if task == "lift" else f"runs/{task}_image")
     settings = LIFT_RECIPES[args.recipe].resolved()
     for key in settings:
         value = getattr(args, key)
@@ -257,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
             augment_map=args.augment_map,
             replan_every=args.replan_every,
             replan_data=args.replan_data,
+            task=args.task,
         )
         if rank_and_world()[0] != 0:
             return 0

@@ -1,4 +1,5 @@
-r"""The paper's image-to-trajectory StableNODE for the picking task, and its training targets.
+r"""The paper's image-to-trajectory StableNODE for the picking task (its training targets:
+:mod:`.targets`).
 
 Model (section "Image-to-trajectory generation"): a 4-layer :class:`ConvEncoder` maps the first
 84x84 frame to :math:`x_0 \in \mathbb{R}^d`; a nominal MLP with a :class:`ProductLyapunov` of
@@ -10,6 +11,10 @@ Attractors. The paper's five, :math:`z^*_0 = [0, 0, 0.82, 0, 0, 0]` and
 near the corners of its :math:`0.06 \times 0.04` m cube rectangle. For another rectangle they
 are placed at the same fractions of its half-widths (:math:`0.025/0.03` and :math:`0.015/0.02`)
 around its centre, so the paper's rectangle gives the paper's attractors exactly.
+
+A task whose plans end at one fixed place (robomimic's Can, the can set down in its quadrant
+of bin 2) gives its attractors instead (``goals``): each a world position and the gripper's
+state there, and the normalization's origin is then the middle of the demos' reach.
 
 Two gripper variants:
 
@@ -31,7 +36,7 @@ they stay where the paper puts them. ``steps_per_time`` converts ODE time to con
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -48,24 +53,15 @@ from ..nets import MLP
 from ..train import TrainConfig
 
 __all__ = [
-    "DESCENT_STEP",
     "GRASP_HEIGHT",
     "GRIPPER_MODES",
     "LIFT_TRAIN",
     "LiftModelConfig",
     "OutputNormalization",
-    "approach_end",
     "attractor_positions",
     "build_lift_model",
-    "fit_normalization",
-    "prepare_targets",
     "restore_lift_model",
-    "replan_starts",
 ]
-
-#: Metres a step the hand must still descend for the approach to go on past the close command
-#: (:func:`approach_end`).
-DESCENT_STEP = 1e-3
 
 #: World height of a resting cube's centre (table 0.8 m + half-size ~0.02 m): the paper's 0.82.
 GRASP_HEIGHT = 0.82
@@ -116,6 +112,12 @@ class LiftModelConfig(ConfigDict):
             steps of 1/24 (the spacing of the 25 training samples), in training and planning
             alike: dopri5 grew stiff on this field during training (50 to 260 evaluations per
             solve within 100 steps, 4 s a step on this machine) while Euler costs 24.
+        goals: The attractors given outright, for a task whose plans end at fixed places:
+            ``(x, y, z, gripper)`` rows, world frame, the gripper channel there (-1 open,
+            +1 closed; a ``"learned"`` gripper only). Empty (the default): the paper's five,
+            placed in the cube rectangle.
+        level: Hold the hand straight down at its reset heading, as the tasks' demonstrators
+            do (:func:`~.tracker.levelled`), instead of the reset pose's orientation.
         pos_scale: :math:`\\sigma_p`, metres per model unit.
         velocity_rms: RMS of the demos' velocity channels in model units (sets
             :math:`\\sigma_v`). The average Hausdorff distance weighs all channels alike; a
@@ -153,6 +155,8 @@ class LiftModelConfig(ConfigDict):
     rtol: float = 1e-3
     atol: float = 1e-4
     step_size: float | None = 1.0 / 24
+    goals: tuple[tuple[float, float, float, float], ...] = ()
+    level: bool = False
     pos_scale: float = 0.1
     velocity_rms: float = 0.25
 
@@ -168,6 +172,16 @@ class LiftModelConfig(ConfigDict):
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden", "channels", "strides"):
             high = 8 if name == "strides" else MAX_WIDTH
             object.__setattr__(self, name, check_widths(name, getattr(self, name), high=high))
+        goals = tuple(tuple(float(v) for v in row) for row in self.goals)
+        for row in goals:
+            if len(row) != 4 or not np.isfinite(row).all() or abs(row[3]) > 1:
+                raise ValueError(f"a goal is (x, y, z, gripper) with |gripper| <= 1, got {row}")
+        if len(goals) > 64:
+            raise ValueError(f"at most 64 goals, got {len(goals)}")
+        if goals and self.gripper != "learned":
+            raise ValueError("goals need gripper='learned': a goal sets the gripper's state")
+        object.__setattr__(self, "goals", goals)
+        object.__setattr__(self, "level", bool(self.level))
         object.__setattr__(self, "samples", check_int("samples", self.samples, 2, 10_000))
         object.__setattr__(self, "flow_layers", check_int("flow_layers", self.flow_layers, 1, 64))
         context = check_int("context_dims", self.context_dims, 0, 64)
@@ -235,7 +249,10 @@ class OutputNormalization:
 
 
 def attractor_positions(config: LiftModelConfig) -> np.ndarray:
-    """World positions of the five attractors, shape ``(5, 3)``: centre first, then corners."""
+    """World positions of the attractors, shape ``(n, 3)``: the ``goals``, else the paper's
+    five, centre first, then corners."""
+    if config.goals:
+        return np.array([row[:3] for row in config.goals])
     (x0, x1), (y0, y1) = config.x_range, config.y_range
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     ax = _ATTRACTOR_FRACTIONS[0] * (x1 - x0) / 2
@@ -249,7 +266,9 @@ def _attractors_model_units(config: LiftModelConfig, norm: OutputNormalization) 
     pos = attractor_positions(config)
     z = norm.encode(pos, np.zeros_like(pos))
     if config.gripper == "learned":
-        z = np.concatenate([z, np.ones((len(z), 1))], axis=1)  # gripper closed
+        closed = np.ones((len(z), 1))  # the paper's attractors: lifted, the gripper closed
+        grip = np.array([[row[3]] for row in config.goals]) if config.goals else closed
+        z = np.concatenate([z, grip], axis=1)
     return z
 
 
@@ -308,111 +327,3 @@ def restore_lift_model(
     if bad:
         raise RuntimeError(f"missing or unexpected weights {bad}")
     return model, config, norm
-
-
-def approach_end(gripper: np.ndarray, height: np.ndarray | None = None) -> int:
-    """Index of a demo's last approach step (``T - 1`` if the gripper never closes).
-
-    Without ``height``: the last open-gripper step before the gripper first closes. With the
-    hand's height ``height``: from there, on along the descent for as long as the hand still
-    goes down by more than :data:`DESCENT_STEP` a step. The fingers take several steps to
-    close, and a demonstrator may command them shut while the hand is still descending
-    (centimetres above the grasp); the hand's lowest point is where the grasp is.
-
-    Args:
-        gripper: a demo's gripper actions (-1 open, +1 close), shape ``(T,)``.
-        height: the end-effector's height, shape ``(T,)``.
-    """
-    closed = np.flatnonzero(np.asarray(gripper) > 0)
-    if not len(closed):
-        return len(gripper) - 1
-    end = max(int(closed[0]) - 1, 0)
-    if height is not None:
-        z = np.asarray(height, dtype=np.float64)
-        while end + 1 < len(z) and z[end + 1] < z[end] - DESCENT_STEP:
-            end += 1
-    return end
-
-
-def _segment(config: LiftModelConfig, gripper: np.ndarray, pos: np.ndarray) -> int:
-    """Number of steps of a demo the model learns."""
-    if config.gripper != "privileged":
-        return len(gripper)
-    return approach_end(gripper, np.asarray(pos)[:, 2]) + 1
-
-
-def fit_normalization(
-    config: LiftModelConfig, eef_pos: Sequence[np.ndarray], gripper: Sequence[np.ndarray]
-) -> OutputNormalization:
-    """The normalization for ``config`` and these demos (velocity RMS ``config.velocity_rms``)."""
-    (x0, x1), (y0, y1) = config.x_range, config.y_range
-    offset = ((x0 + x1) / 2, (y0 + y1) / 2, GRASP_HEIGHT)
-    lengths = [_segment(config, g, p) for g, p in zip(gripper, eef_pos, strict=True)]
-    if min(lengths) < 2:
-        raise ValueError(f"every demo needs >= 2 steps to learn; the shortest has {min(lengths)}")
-    norm = OutputNormalization(offset, config.pos_scale, 1.0, float(np.mean(lengths) - 1))
-    segments = zip(eef_pos, gripper, lengths, strict=True)
-    vel = np.concatenate([_resample(p[:n], g[:n], config.samples)[1] for p, g, n in segments])
-    rms = float(np.sqrt(np.mean((vel / config.pos_scale) ** 2)))
-    return dataclasses.replace(norm, vel_scale=rms / config.velocity_rms if rms > 0 else 1.0)
-
-
-def _resample(
-    pos: np.ndarray, grip: np.ndarray, n: int, share: float = 1.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``n`` samples uniform in time over a demo segment: positions, ODE-time velocities
-    (central differences, the segment spanning ODE time ``[0, share]``) and the gripper
-    channel."""
-    steps = np.arange(len(pos), dtype=np.float64)
-    tau = np.linspace(0.0, steps[-1], n)
-    p = np.stack([np.interp(tau, steps, pos[:, k]) for k in range(3)], axis=-1)
-    # dp/dtau with tau = share * step / (T - 1)
-    v = np.gradient(pos, axis=0) * (len(pos) - 1) / share
-    v = np.stack([np.interp(tau, steps, v[:, k]) for k in range(3)], axis=-1)
-    g = np.interp(tau, steps, grip)
-    return p, v, g
-
-
-def prepare_targets(
-    config: LiftModelConfig,
-    norm: OutputNormalization,
-    eef_pos: Sequence[np.ndarray],
-    gripper: Sequence[np.ndarray],
-    shares: Sequence[float] | None = None,
-) -> np.ndarray:
-    """Training trajectories in model units, shape ``(N, samples, dim)``.
-
-    Each demo's learned segment (see the module docstring) is resampled to ``samples``
-    points uniform in time. ``shares`` (default all 1): the share of ODE time ``[0, 1]``
-    each segment spans (a demo's rest from a later step, :func:`replan_starts`), which
-    scales its velocities.
-    """
-    out = []
-    shares = [1.0] * len(eef_pos) if shares is None else shares
-    for pos, grip, share in zip(eef_pos, gripper, shares, strict=True):
-        n = _segment(config, grip, pos)
-        if n < 2:
-            raise ValueError(f"a demo has {n} step(s) to learn; need >= 2")
-        pos, grip = np.asarray(pos[:n], np.float64), np.asarray(grip[:n])
-        p, v, g = _resample(pos, grip, config.samples, float(share))
-        z = norm.encode(p, v)
-        if config.gripper == "learned":
-            z = np.concatenate([z, g[:, None]], axis=-1)
-        out.append(z)
-    return np.stack(out)
-
-
-def replan_starts(gripper: np.ndarray, every: int, first: int = 0) -> list[int]:
-    """The steps from which a re-planning policy's training pairs start in one demo: ``first``
-    (0, or the step a pushed demo's cube moved), then every ``every`` steps, while the gripper
-    is still open (a policy re-plans only before it closes) and two steps remain.
-
-    A pair is the frame at step ``k`` and the demo's rest from ``k``, which spans the share
-    ``(T - 1 - k) / (T - 1)`` of the demo's ODE time (:func:`prepare_targets`'s ``shares``),
-    so a plan from a later frame keeps the demo's pace instead of stretching what is left over
-    a whole unit of time.
-    """
-    every = check_int("every", every, 1)
-    closed = np.flatnonzero(np.asarray(gripper) > 0)
-    end = min(int(closed[0]) if len(closed) else len(gripper), len(gripper) - 1)
-    return list(range(int(first), end, every))

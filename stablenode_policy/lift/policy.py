@@ -38,6 +38,7 @@ from ..checks import check_int, check_number
 from ..encoders import images_to_tensor
 from ..model import StableNODE
 from .model import LiftModelConfig, OutputNormalization, restore_lift_model
+from .rotations import levelled
 from .tracker import WaypointTracker
 
 __all__ = ["PLAN_HORIZON", "REPLAN_DISTANCE", "StableNODEPolicy", "closing_points"]
@@ -283,7 +284,10 @@ class StableNODEPolicy:
                 gripper = None
                 if tracker.mode == "learned":
                     gripper = np.where(plan[:, 6] > 0, 1.0, -1.0)
-                tracker.reset(plan[:, :3], gripper, tracker.orientation if replan else None)
+                held = tracker.orientation if replan else None
+                if held is None and self.config.level:
+                    held = levelled(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
+                tracker.reset(plan[:, :3], gripper, held)
                 self.last_plan, self._planned = plan, True
                 self.replans += replan
         self._calls += 1

@@ -20,6 +20,14 @@ option's own default (:data:`BASE`). Each recipe names the checkpoint it trained
 - ``paper``: the paper's model as published, one latent coordinate per output, the gripper's
   close read from the cube's true position (privileged), 1000 steps
   (``checkpoints/lift120.pt``).
+
+Recipes of robomimic's next tasks (``stablenode train --task can``), whose model has one
+attractor at the demos' end point
+(:func:`~stablenode_policy.datasets.training_data.task_training_data`):
+
+- ``can``: the image recipe's model and schedule, the whole pick-and-place learned with the
+  gripper's close and open, 49 samples per demo for its eight phases
+  (``checkpoints/can200_image.pt``).
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any
 
-__all__ = ["BASE", "DEFAULT_RECIPE", "LIFT_RECIPES", "LiftRecipe", "recipe_flag"]
+__all__ = ["BASE", "DEFAULT_RECIPE", "LIFT_RECIPES", "TASK_RECIPES", "LiftRecipe", "recipe_flag"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,13 +49,14 @@ class LiftRecipe:
         summary: One line for ``--help``.
         settings: ``stablenode train`` option dests and their values.
         checkpoint: The shipped checkpoint this recipe trained, or ``""``.
+        task: The task it trains for: ``"lift"``, ``"can"`` or ``"square"``.
 
     Example:
         :data:`LIFT_RECIPES` holds them by name:
 
         >>> from stablenode_policy import LIFT_RECIPES
         >>> list(LIFT_RECIPES)
-        ['image', 'wide', 'six-demo', 'reactive', 'paper']
+        ['image', 'wide', 'six-demo', 'reactive', 'paper', 'can']
         >>> paper = LIFT_RECIPES["paper"]
         >>> paper.checkpoint, paper.resolved()["augment"]  # augment: BASE's, as paper sets none
         ('lift120.pt', 0)
@@ -59,6 +68,7 @@ class LiftRecipe:
     summary: str
     settings: Mapping[str, Any]
     checkpoint: str = ""
+    task: str = "lift"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.settings) - set(BASE))
@@ -99,6 +109,7 @@ BASE: dict[str, Any] = {
     "augment_rect": None,
     "augment_map": "fitted",
     "replan_every": 0,
+    "samples": 25,
 }
 
 _IMAGE = {
@@ -140,8 +151,17 @@ LIFT_RECIPES: dict[str, LiftRecipe] = {
             {"gripper": "privileged", "context_dims": 0, "steps": 1000},
             "lift120.pt",
         ),
+        LiftRecipe(
+            "can",
+            "Can from pixels alone: one attractor over the bin, close and open learned",
+            {k: v for k, v in _IMAGE.items() if not k.startswith("augment")} | {"samples": 49},
+            "can200_image.pt",
+            task="can",
+        ),
     )
 }
 
 #: What ``stablenode train`` trains when no ``--recipe`` is given.
 DEFAULT_RECIPE = "image"
+#: What ``stablenode train --task T`` trains when no ``--recipe`` is given.
+TASK_RECIPES = {"lift": DEFAULT_RECIPE, "can": "can"}

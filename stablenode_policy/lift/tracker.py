@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from ..checks import check_int, check_number
+from .rotations import rotation_error
 
 __all__ = [
     "POSITION_SCALE",
@@ -29,8 +30,6 @@ __all__ = [
     "TRACKER_MODES",
     "TrackerConfig",
     "WaypointTracker",
-    "quat_multiply",
-    "rotation_error",
     "tracking_action",
 ]
 
@@ -104,41 +103,6 @@ class TrackerConfig:
 def _saturate(v: np.ndarray, limit: float) -> np.ndarray:
     peak = np.max(np.abs(v))
     return v * (limit / peak) if peak > limit else v
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of xyzw quaternions."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
-    )
-
-
-def rotation_error(target_quat: np.ndarray, quat: np.ndarray) -> np.ndarray:
-    """Axis-angle vector ``r`` (world frame, radians) with ``R(r) R(quat) = R(target_quat)``.
-
-    Args:
-        target_quat: xyzw quaternion with shape ``(4,)``.
-        quat: xyzw quaternion with shape ``(4,)``.
-
-    Returns:
-        Rotation vector with shape ``(3,)``, angle in ``[0, pi]``.
-    """
-    conj = np.array([-quat[0], -quat[1], -quat[2], quat[3]]) / np.dot(quat, quat)
-    q = quat_multiply(np.asarray(target_quat, dtype=np.float64), conj)
-    q /= np.linalg.norm(q)
-    if q[3] < 0:  # q and -q are the same rotation; take the short way round
-        q = -q
-    s = np.linalg.norm(q[:3])
-    if s < 1e-12:
-        return np.zeros(3)
-    return q[:3] * (2.0 * np.arctan2(s, q[3]) / s)
 
 
 def tracking_action(

@@ -71,6 +71,9 @@ class LiftTrainingData:
         info: The dataset's description kept in the checkpoint (``path``, ``names`` of the real
             demos, ``demos``, ``filter_key``, ``augment`` and what else made the set); a resumed
             run must be given the same.
+        goals: A task's attractors (:class:`~.model.LiftModelConfig`'s ``goals``), read from
+            its demos; the model then also levels the hand, as the tasks' demonstrators do.
+            Empty for Lift, whose attractors ``rect`` places.
     """
 
     frames: np.ndarray
@@ -81,6 +84,7 @@ class LiftTrainingData:
     rect: dict[str, tuple[float, float]]
     env_args: dict[str, Any]
     info: dict[str, Any]
+    goals: tuple[tuple[float, float, float, float], ...] = ()
 
 
 def dataset_rectangle(env_args: dict[str, Any]) -> dict[str, tuple[float, float]]:
@@ -225,9 +229,8 @@ def train_lift(
         LiftModelConfig,
         OutputNormalization,
         build_lift_model,
-        fit_normalization,
-        prepare_targets,
     )
+    from stablenode_policy.lift.targets import fit_normalization, prepare_targets
     from stablenode_policy.train import fit
 
     rank = rank_and_world()[0]
@@ -237,7 +240,8 @@ def train_lift(
     out = Path(out)
     path = check_out(out, resume, force)
 
-    config = LiftModelConfig(**{**data.rect, **(model_overrides or {})})
+    task = {"goals": data.goals, "level": True} if data.goals else {}
+    config = LiftModelConfig(**{**data.rect, **task, **(model_overrides or {})})
     w = data.whole
     norm = fit_normalization(config, data.eef_pos[:w], data.gripper[:w])
     targets = torch.as_tensor(
@@ -259,7 +263,8 @@ def train_lift(
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.
         saved = {
-            "model_config": ckpt["model_config"],
+            # through the class, so fields added since take their defaults
+            "model_config": LiftModelConfig.from_dict(ckpt["model_config"]).to_dict(),
             # fields added since a checkpoint was written take their (old behaviour) defaults
             "train_config": {**_TRAIN_DEFAULTS, **ckpt["train_config"], "steps": None},
             **_made_of(ckpt["dataset"]),
