@@ -3,7 +3,15 @@
 h5py and robosuite are imported only when a file is read or a scene is built.
 """
 
-from .robomimic import DemoFileError, Demos, RobomimicWriter, load_demos, load_frames, push_steps
+from .robomimic import (
+    DemoFileError,
+    Demos,
+    RobomimicWriter,
+    load_demos,
+    load_frames,
+    load_headings,
+    push_steps,
+)
 from .scripted import DemoStyle, ScriptedLiftExpert, plan_lift
 
 __all__ = [
@@ -14,6 +22,7 @@ __all__ = [
     "ScriptedLiftExpert",
     "load_demos",
     "load_frames",
+    "load_headings",
     "plan_lift",
     "push_steps",
 ]

@@ -32,7 +32,15 @@ import numpy as np
 
 from stablenode_policy.checks import check_int
 
-__all__ = ["DemoFileError", "Demos", "RobomimicWriter", "load_demos", "load_frames", "push_steps"]
+__all__ = [
+    "DemoFileError",
+    "Demos",
+    "RobomimicWriter",
+    "load_demos",
+    "load_frames",
+    "load_headings",
+    "push_steps",
+]
 
 
 class DemoFileError(ValueError):
@@ -289,6 +297,35 @@ def load_frames(
                 raise DemoFileError(f"{path}: {key} has {images.shape[0]} frames, no step {step}")
             out.append(np.asarray(images[step], dtype=np.uint8))
     return np.stack(out)
+
+
+def load_headings(
+    path: str | os.PathLike[str], names: Sequence[str], quat_key: str = "robot0_eef_quat"
+) -> list[np.ndarray]:
+    """Each demo's hand heading (radians about the world's vertical) from its first step's,
+    unwrapped, float64 ``(T_i,)``: what a model with the heading channel learns.
+
+    Raises:
+        DemoFileError: a demo without ``obs/<quat_key>`` of shape ``(T, 4)``, or a
+            non-finite quaternion.
+    """
+    import h5py
+
+    from stablenode_policy.lift.rotations import yaw_of
+
+    path = os.fspath(path)
+    out = []
+    with h5py.File(path, "r") as f:
+        for name in names:
+            key = f"data/{name}/obs/{quat_key}"
+            if key not in f:
+                raise DemoFileError(f"{path}: no {key}")
+            quat = np.asarray(f[key][()], dtype=np.float64)
+            if quat.ndim != 2 or quat.shape[1] != 4 or not np.isfinite(quat).all():
+                raise DemoFileError(f"{path}: {key} must be finite (T, 4), got {quat.shape}")
+            heading = np.unwrap([yaw_of(q) for q in quat])
+            out.append(heading - heading[0])
+    return out
 
 
 def push_steps(path: str | os.PathLike[str], names: Sequence[str]) -> list[int]:

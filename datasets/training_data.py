@@ -172,12 +172,14 @@ def task_training_data(
     path (approach, grasp, carry, release, leave) with its gripper channel.
 
     The plans end where the demos end, so the model's one attractor (``goals``) is the demos'
-    mean end point with the gripper open: for Can, over the can's quadrant of bin 2; for
-    Square, over the peg.
+    mean end point and gripper state: for Can, over the can's quadrant of bin 2, the gripper
+    open; for Square, around the peg, at the demos' mean final heading (robosuite counts the
+    nut placed once it is around the peg, still held, and a demo ends a few steps later).
+    Square's model also learns the hand's heading
+    (:func:`~stablenode_policy.datasets.robomimic.load_headings`).
 
     Raises:
-        ValueError: the file holds another task's demos, or too few; a demo that does not
-            end with the gripper open.
+        ValueError: the file holds another task's demos, or too few.
     """
     from stablenode_policy.datasets import load_demos
     from stablenode_policy.envs.tasks import TASKS
@@ -194,14 +196,14 @@ def task_training_data(
         )
     if n_demos is not None and len(demos) < n_demos:
         raise ValueError(f"--demos {n_demos}, but {dataset} holds only {len(demos)} demos")
-    open_at_end = [float(g[-1]) < 0 for g in demos.gripper]
-    if not all(open_at_end):
-        name = demos.names[open_at_end.index(False)]
-        raise ValueError(
-            f"{dataset}: demo {name} ends with the gripper closed; a {task} "
-            "demo ends with the object released"
-        )
-    goal = np.mean([np.asarray(p[-1], np.float64) for p in demos.eef_pos], axis=0)
+    end = np.mean([np.asarray(p[-1], np.float64) for p in demos.eef_pos], axis=0)
+    goal = [*end, float(np.mean([g[-1] for g in demos.gripper]))]
+    yaw = None
+    if task == "square":  # the hand turns to the handle, then the nut to the peg
+        from stablenode_policy.datasets import load_headings
+
+        yaw = load_headings(dataset, demos.names)
+        goal.append(float(np.mean([h[-1] for h in yaw])))
     return LiftTrainingData(
         frames=demos.first_frames,
         eef_pos=list(demos.eef_pos),
@@ -217,7 +219,8 @@ def task_training_data(
             "filter_key": filter_key,
             "task": task,
         },
-        goals=((*(round(float(v), 4) for v in goal), -1.0),),
+        goals=(tuple(round(float(v), 4) for v in goal),),
+        yaw=yaw,
     )
 
 

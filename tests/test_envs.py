@@ -577,3 +577,25 @@ def test_without_any_headless_gl_library_commands_say_what_to_install(tmp_path):
         assert "libegl1" in lines[0] and "libosmesa6" in lines[0], lines[0]
         assert "MUJOCO_GL" not in out.stdout
     assert not (tmp_path / "e").exists() and not (tmp_path / "d.hdf5").exists()
+
+
+def test_a_plans_heading_channel_turns_the_hand_about_the_vertical():
+    # The hand pointing straight down; a plan that stays put and turns by 0.1 rad a step.
+    down = np.array([1.0, 0.0, 0.0, 0.0])
+    obs = {"robot0_eef_pos": np.zeros(3), "robot0_eef_quat": down}
+    tracker = WaypointTracker("timed")
+    yaw = np.linspace(0.0, 0.4, 5)
+    tracker.reset(np.zeros((5, 3)), -np.ones(5), yaw=yaw)
+    first = tracker(obs)  # steers to waypoint 1 (lookahead 1): 0.1 rad about world z
+    from stablenode_policy.lift.tracker import ROTATION_SCALE
+
+    np.testing.assert_allclose(first[3:6], [0.0, 0.0, 0.1 / ROTATION_SCALE], atol=1e-12)
+    turned = quat_multiply(np.array([0.0, 0.0, np.sin(0.1), np.cos(0.1)]), down)  # 0.2 rad
+    second = tracker({**obs, "robot0_eef_quat": turned})  # at 0.2 of the plan's 0.2: on target
+    np.testing.assert_allclose(second[3:6], 0.0, atol=1e-12)
+    tracker.reset(np.zeros((5, 3)), -np.ones(5))  # no heading channel: the orientation held
+    np.testing.assert_allclose(tracker(obs)[3:6], 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="yaw must be finite"):
+        tracker.reset(np.zeros((5, 3)), -np.ones(5), yaw=np.zeros(4))
+    with pytest.raises(ValueError, match="plan-following mode"):
+        WaypointTracker("privileged").reset(np.zeros((5, 3)), yaw=yaw)

@@ -112,12 +112,21 @@ def test_the_demonstrator_succeeds_in_the_env_as_robosuite_judges(task):
         env.close()
 
 
-@pytest.fixture(scope="module")
-def can_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("can") / "can.hdf5"
-    argv = ["collect", "--task", "can", "--demos", "1", "--wrist-camera", "--out", str(path)]
+def _collect_one(tmp_path_factory, task, *extra):
+    path = tmp_path_factory.mktemp(task) / f"{task}.hdf5"
+    argv = ["collect", "--task", task, "--demos", "1", *extra, "--out", str(path)]
     assert cli_main([*argv, "--no-progress"]) == 0
     return path
+
+
+@pytest.fixture(scope="module")
+def can_file(tmp_path_factory):
+    return _collect_one(tmp_path_factory, "can", "--wrist-camera")
+
+
+@pytest.fixture(scope="module")
+def square_file(tmp_path_factory):
+    return _collect_one(tmp_path_factory, "square")
 
 
 @pytest.mark.sim
@@ -196,26 +205,37 @@ TINY = ["--hidden", "16", "16", "--icnn-hidden", "8", "--flow-hidden", "16",
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_a_tiny_can_model_trains_plans_to_its_goal_and_runs_a_trial(can_file, tmp_path, capsys):
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
+    task, request, tmp_path, capsys
+):
     import torch
 
     from stablenode_policy.checkpoint import load_checkpoint
-    from stablenode_policy.datasets import load_demos
+    from stablenode_policy.datasets import load_demos, load_headings
     from stablenode_policy.encoders import images_to_tensor
     from stablenode_policy.eval.success.evaluate import load_records
     from stablenode_policy.lift.model import restore_lift_model
 
-    out = tmp_path / "can_model"
-    argv = ["train", "--task", "can", "--dataset", str(can_file), "--out", str(out), *TINY]
+    data = request.getfixturevalue(f"{task}_file")
+    out = tmp_path / "model"
+    argv = ["train", "--task", task, "--dataset", str(data), "--out", str(out), *TINY]
     assert cli_main([*argv, "--steps", "3"]) == 0
     ckpt = load_checkpoint(out / "model.pt", kind="lift")
     model, config, norm = restore_lift_model(ckpt)
-    demo = load_demos(can_file)
-    # one attractor: where the demo ends, the gripper open; the hand held level
+    demo = load_demos(data)
+    # one attractor: where the demo ends, the gripper as there (Can: released; Square: the
+    # nut still held, around the peg); the hand held level
     (goal,) = config.goals
     np.testing.assert_allclose(goal[:3], demo.eef_pos[0][-1], atol=1e-4)
-    assert goal[3] == -1.0 and config.level and config.gripper == "learned"
-    assert ckpt["dataset"]["task"] == "can" and ckpt["model_config"]["context_dims"] == 4
+    assert goal[3] == {"can": -1.0, "square": 1.0}[task]
+    assert config.level and config.gripper == "learned"
+    assert ckpt["dataset"]["task"] == task and ckpt["model_config"]["context_dims"] == 4
+    # Square's model has the heading channel, its goal the demo's last heading
+    assert config.yaw == (task == "square") and config.dim == 7 + config.yaw
+    if task == "square":
+        (heading,) = load_headings(data, demo.names)
+        assert goal[4] == pytest.approx(heading[-1], abs=1e-4) and abs(heading[-1]) > 0.1
     # a long plan from the demo's frame ends in Theorem 1's set E = {V <= 1 / (s alpha)}
     # around it, a few centimetres across for this untrained field
     with torch.no_grad():
@@ -226,14 +246,14 @@ def test_a_tiny_can_model_trains_plans_to_its_goal_and_runs_a_trial(can_file, tm
     assert V_end <= 1 / (config.s * config.alpha) * (1 + 1e-4)
     assert np.linalg.norm(end - np.array(goal[:3])) < 0.1
     # evaluate runs it on the task's trials (one here), and refuses another task's recipe
-    trials = tmp_path / "can_eval"
-    run = ["evaluate", "--task", "can", "--policy", "checkpoint", "--checkpoint",
+    trials = tmp_path / "eval"
+    run = ["evaluate", "--task", task, "--policy", "checkpoint", "--checkpoint",
            str(out / "model.pt"), "--trials", "1", "--workers", "1"]  # fmt: skip
-    run += ["--out", str(trials)]
+    run += ["--horizon", "60", "--out", str(trials)]
     assert cli_main([*run, "--no-progress"]) == 0
     (record,) = load_records(trials / "checkpoint" / "trials.jsonl")
     assert record["steps"] > 0 and record["error"] is None and len(record["planned"]) > 1
     assert cli_main([*argv, "--recipe", "image", "--force"]) == 2
-    assert "--recipe image trains lift, not --task can" in capsys.readouterr().err
+    assert f"--recipe image trains lift, not --task {task}" in capsys.readouterr().err
     assert cli_main([*argv, "--augment", "10", "--force"]) == 2
-    assert "--augment: Lift's options, not --task can's" in capsys.readouterr().err
+    assert f"--augment: Lift's options, not --task {task}'s" in capsys.readouterr().err

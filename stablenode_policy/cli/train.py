@@ -63,8 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--task",
         choices=tuple(TASK_RECIPES),
-        help="lift, or robomimic's next tasks: can (PickPlaceCan), whose model's one attractor "
-        "is the demos' end point over the bin (default: --recipe's task, else lift)",
+        help="lift, or robomimic's next tasks: can (PickPlaceCan) and square "
+        "(NutAssemblySquare, the hand's heading learned too), whose model's one attractor is "
+        "the demos' end point (default: --recipe's task, else lift)",
     )
     p.add_argument(
         "--dataset",

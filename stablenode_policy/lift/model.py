@@ -117,7 +117,10 @@ class LiftModelConfig(ConfigDict):
             +1 closed; a ``"learned"`` gripper only). Empty (the default): the paper's five,
             placed in the cube rectangle.
         level: Hold the hand straight down at its reset heading, as the tasks' demonstrators
-            do (:func:`~.tracker.levelled`), instead of the reset pose's orientation.
+            do (:func:`~.rotations.levelled`), instead of the reset pose's orientation.
+        yaw: An output channel for the hand's heading (radians about the world's vertical,
+            from the reset heading) after the gripper's, for a task that turns the hand
+            (Square); a goal then also gives it, ``(x, y, z, gripper, yaw)``.
         pos_scale: :math:`\\sigma_p`, metres per model unit.
         velocity_rms: RMS of the demos' velocity channels in model units (sets
             :math:`\\sigma_v`). The average Hausdorff distance weighs all channels alike; a
@@ -157,6 +160,7 @@ class LiftModelConfig(ConfigDict):
     step_size: float | None = 1.0 / 24
     goals: tuple[tuple[float, float, float, float], ...] = ()
     level: bool = False
+    yaw: bool = False
     pos_scale: float = 0.1
     velocity_rms: float = 0.25
 
@@ -172,10 +176,14 @@ class LiftModelConfig(ConfigDict):
         for name in ("nominal_hidden", "icnn_hidden", "flow_hidden", "channels", "strides"):
             high = 8 if name == "strides" else MAX_WIDTH
             object.__setattr__(self, name, check_widths(name, getattr(self, name), high=high))
+        object.__setattr__(self, "yaw", bool(self.yaw))
+        if self.yaw and self.gripper != "learned":
+            raise ValueError("yaw needs gripper='learned': the heading follows the plan")
         goals = tuple(tuple(float(v) for v in row) for row in self.goals)
+        width, names = (5, "(x, y, z, gripper, yaw)") if self.yaw else (4, "(x, y, z, gripper)")
         for row in goals:
-            if len(row) != 4 or not np.isfinite(row).all() or abs(row[3]) > 1:
-                raise ValueError(f"a goal is (x, y, z, gripper) with |gripper| <= 1, got {row}")
+            if len(row) != width or not np.isfinite(row).all() or abs(row[3]) > 1:
+                raise ValueError(f"a goal is {names} with |gripper| <= 1, got {row}")
         if len(goals) > 64:
             raise ValueError(f"at most 64 goals, got {len(goals)}")
         if goals and self.gripper != "learned":
@@ -194,8 +202,8 @@ class LiftModelConfig(ConfigDict):
 
     @property
     def dim(self) -> int:
-        """Output dimension: 6, or 7 with the learned gripper channel."""
-        return 7 if self.gripper == "learned" else 6
+        """Output dimension: 6, 7 with the learned gripper channel, 8 with the heading."""
+        return (7 if self.gripper == "learned" else 6) + self.yaw
 
     @property
     def latent_dim(self) -> int:
@@ -267,8 +275,8 @@ def _attractors_model_units(config: LiftModelConfig, norm: OutputNormalization) 
     z = norm.encode(pos, np.zeros_like(pos))
     if config.gripper == "learned":
         closed = np.ones((len(z), 1))  # the paper's attractors: lifted, the gripper closed
-        grip = np.array([[row[3]] for row in config.goals]) if config.goals else closed
-        z = np.concatenate([z, grip], axis=1)
+        grip = np.array([row[3:] for row in config.goals]) if config.goals else closed
+        z = np.concatenate([z, grip], axis=1)  # and a goal's heading, with yaw
     return z
 
 

@@ -212,8 +212,8 @@ class StableNODEPolicy:
 
         Returns:
             float64 ``(B, plan_steps + 1, 3)`` world-frame positions in metres; with ``full``,
-            ``(B, plan_steps + 1, d)``: positions, velocities in metres per control step, and
-            (``"learned"``) the gripper channel.
+            ``(B, plan_steps + 1, d)``: positions, velocities in metres per control step,
+            (``"learned"``) the gripper channel and (``config.yaw``) the heading, radians.
 
         Raises:
             ValueError: a frame of the wrong shape or dtype.
@@ -287,7 +287,8 @@ class StableNODEPolicy:
                 held = tracker.orientation if replan else None
                 if held is None and self.config.level:
                     held = levelled(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
-                tracker.reset(plan[:, :3], gripper, held)
+                yaw = plan[:, 7] if self.config.yaw else None
+                tracker.reset(plan[:, :3], gripper, held, yaw)
                 self.last_plan, self._planned = plan, True
                 self.replans += replan
         self._calls += 1

@@ -27,7 +27,9 @@ attractor at the demos' end point
 
 - ``can``: the image recipe's model and schedule, the whole pick-and-place learned with the
   gripper's close and open, 49 samples per demo for its eight phases
-  (``checkpoints/can200_image.pt``).
+  (``checkpoints/can200_image.pt``);
+- ``square``: Can's recipe; the model also learns the hand's heading (an eighth output), which
+  the tracker turns the hand by (``checkpoints/square200_image.pt``).
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ class LiftRecipe:
 
         >>> from stablenode_policy import LIFT_RECIPES
         >>> list(LIFT_RECIPES)
-        ['image', 'wide', 'six-demo', 'reactive', 'paper', 'can']
+        ['image', 'wide', 'six-demo', 'reactive', 'paper', 'can', 'square']
         >>> paper = LIFT_RECIPES["paper"]
         >>> paper.checkpoint, paper.resolved()["augment"]  # augment: BASE's, as paper sets none
         ('lift120.pt', 0)
@@ -158,10 +160,17 @@ LIFT_RECIPES: dict[str, LiftRecipe] = {
             "can200_image.pt",
             task="can",
         ),
+        LiftRecipe(
+            "square",
+            "Square from pixels alone: Can's recipe, the hand's heading learned too",
+            {k: v for k, v in _IMAGE.items() if not k.startswith("augment")} | {"samples": 49},
+            "square200_image.pt",
+            task="square",
+        ),
     )
 }
 
 #: What ``stablenode train`` trains when no ``--recipe`` is given.
 DEFAULT_RECIPE = "image"
 #: What ``stablenode train --task T`` trains when no ``--recipe`` is given.
-TASK_RECIPES = {"lift": DEFAULT_RECIPE, "can": "can"}
+TASK_RECIPES = {"lift": DEFAULT_RECIPE, "can": "can", "square": "square"}

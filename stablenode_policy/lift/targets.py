@@ -100,17 +100,21 @@ def prepare_targets(
     eef_pos: Sequence[np.ndarray],
     gripper: Sequence[np.ndarray],
     shares: Sequence[float] | None = None,
+    yaw: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Training trajectories in model units, shape ``(N, samples, dim)``.
 
     Each demo's learned segment (see the module docstring) is resampled to ``samples``
     points uniform in time. ``shares`` (default all 1): the share of ODE time ``[0, 1]``
     each segment spans (a demo's rest from a later step, :func:`replan_starts`), which
-    scales its velocities.
+    scales its velocities. ``yaw``: each demo's heading, radians, ``(T_i,)``, for a model
+    with the heading channel (``config.yaw``), resampled as the gripper's is.
     """
+    if config.yaw and (yaw is None or len(yaw) != len(eef_pos)):
+        raise ValueError("a model with the heading channel needs each demo's yaw")
     out = []
     shares = [1.0] * len(eef_pos) if shares is None else shares
-    for pos, grip, share in zip(eef_pos, gripper, shares, strict=True):
+    for i, (pos, grip, share) in enumerate(zip(eef_pos, gripper, shares, strict=True)):
         n = _segment(config, grip, pos)
         if n < 2:
             raise ValueError(f"a demo has {n} step(s) to learn; need >= 2")
@@ -119,6 +123,10 @@ def prepare_targets(
         z = norm.encode(p, v)
         if config.gripper == "learned":
             z = np.concatenate([z, g[:, None]], axis=-1)
+        if config.yaw:
+            heading = np.asarray(yaw[i][:n], np.float64)
+            _, _, h = _resample(pos, heading, config.samples, float(share))
+            z = np.concatenate([z, h[:, None]], axis=-1)
         out.append(z)
     return np.stack(out)
 

@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 
 from ..checks import check_int, check_number
-from .rotations import rotation_error
+from .rotations import quat_multiply, rotation_error, yaw_quat
 
 __all__ = [
     "POSITION_SCALE",
@@ -186,6 +186,7 @@ class WaypointTracker:
         self.config = config or TrackerConfig()
         self._waypoints: np.ndarray | None = None
         self._gripper: np.ndarray | None = None
+        self._yaw: np.ndarray | None = None
         self._orientation: np.ndarray | None = None
         self._t = 0
         self._phase = "track"
@@ -199,6 +200,7 @@ class WaypointTracker:
         waypoints: np.ndarray,
         gripper: np.ndarray | None = None,
         orientation: np.ndarray | None = None,
+        yaw: np.ndarray | None = None,
     ) -> None:
         """Starts an episode on a new plan.
 
@@ -209,8 +211,11 @@ class WaypointTracker:
                 ``"learned"`` and ``"timed"`` mode.
             orientation: xyzw quaternion to hold, shape ``(4,)``; default: the end-effector's
                 orientation at the first call.
+            yaw: The plan's heading channel, radians about the world's vertical from
+                ``orientation``, shape ``(T,)``: the hand is turned by ``yaw[i]`` when it
+                steers to waypoint ``i``. Default: the orientation is held.
         """
-        self.set_plan(waypoints, gripper)
+        self.set_plan(waypoints, gripper, yaw)
         if orientation is not None:
             orientation = np.asarray(orientation, dtype=np.float64)
             if orientation.shape != (4,) or not np.isfinite(orientation).all():
@@ -227,7 +232,12 @@ class WaypointTracker:
         self._resume = 0
         self._distances = []
 
-    def set_plan(self, waypoints: np.ndarray, gripper: np.ndarray | None = None) -> None:
+    def set_plan(
+        self,
+        waypoints: np.ndarray,
+        gripper: np.ndarray | None = None,
+        yaw: np.ndarray | None = None,
+    ) -> None:
         """Replaces the plan mid-episode, keeping the step count and the grasp phase.
 
         Shapes as in :meth:`reset`; a replanning policy calls this every step.
@@ -248,8 +258,17 @@ class WaypointTracker:
                 raise ValueError("gripper must hold finite values in [-1, 1]")
         elif self.mode != "privileged":
             raise ValueError(f"gripper is required in {self.mode!r} mode, got None")
+        if yaw is not None:
+            yaw = np.asarray(yaw, dtype=np.float64)
+            if yaw.shape != (len(waypoints),) or not np.isfinite(yaw).all():
+                raise ValueError(
+                    f"yaw must be finite with shape (T,) = ({len(waypoints)},), got {yaw.shape}"
+                )
+            if self.mode == "privileged":
+                raise ValueError("yaw needs a plan-following mode ('learned' or 'timed')")
         self._waypoints = waypoints
         self._gripper = gripper
+        self._yaw = yaw
         closing = () if gripper is None else np.flatnonzero(gripper > 0)
         self._close_index = int(closing[0]) if len(closing) else None
 
@@ -302,17 +321,23 @@ class WaypointTracker:
         if self._orientation is None:
             self._orientation = eef_quat / np.linalg.norm(eef_quat)
         last = len(self._waypoints) - 1
-        target = self._waypoints[min(self._t + self.config.lookahead, last)]
+        index = min(self._t + self.config.lookahead, last)
+        target = self._waypoints[index]
         if self.mode == "privileged":
             target, gripper = self._grasp_rule(eef_pos, target, _obs_array(obs, "cube_pos", 3))
         elif self.mode == "learned" and self._close_index is not None:
-            target, gripper = self._closing_point_rule(eef_pos)
+            index, gripper = self._closing_point_rule(eef_pos)
+            target = self._waypoints[index]
         else:
             gripper = float(self._gripper[min(self._t, last)])
         self._t += 1
-        return tracking_action(eef_pos, eef_quat, target, self._orientation, gripper, self.config)
+        orientation = self._orientation
+        if self._yaw is not None:  # the plan's heading at the waypoint steered to
+            orientation = quat_multiply(yaw_quat(self._yaw[index]), orientation)
+        return tracking_action(eef_pos, eef_quat, target, orientation, gripper, self.config)
 
-    def _closing_point_rule(self, eef_pos: np.ndarray) -> tuple[np.ndarray, float]:
+    def _closing_point_rule(self, eef_pos: np.ndarray) -> tuple[int, float]:
+        """The waypoint steered to (its index) and the gripper command."""
         k, last, ahead = self._close_index, len(self._waypoints) - 1, self.config.lookahead
         point = self._waypoints[k]
         if self._phase == "track":
@@ -320,16 +345,16 @@ class WaypointTracker:
             if self._t < k or (
                 distance >= self.config.grasp_distance and not self._stalled(distance)
             ):
-                return self._waypoints[min(self._t + ahead, k)], -1.0
+                return min(self._t + ahead, k), -1.0
             self._phase = "close"
         if self._phase == "close":
             self._closing += 1
             if self._closing <= self.config.close_steps:
-                return point, 1.0
+                return k, 1.0
             # The rest of the plan starts from the closing point now, whatever the clock says.
             self._phase, self._resume = "lift", self._t - k
         i = self._t - self._resume
-        return self._waypoints[min(i + ahead, last)], float(self._gripper[min(i, last)])
+        return min(i + ahead, last), float(self._gripper[min(i, last)])
 
     def _stalled(self, distance: float) -> bool:
         """Whether the hand, waiting for the closing point, has stopped coming closer."""

@@ -74,6 +74,8 @@ class LiftTrainingData:
         goals: A task's attractors (:class:`~.model.LiftModelConfig`'s ``goals``), read from
             its demos; the model then also levels the hand, as the tasks' demonstrators do.
             Empty for Lift, whose attractors ``rect`` places.
+        yaw: ``N`` headings, ``(T_i,)`` radians from each demo's first, for a task that turns
+            the hand (the model then has the heading channel); ``None`` for the rest.
     """
 
     frames: np.ndarray
@@ -84,7 +86,8 @@ class LiftTrainingData:
     rect: dict[str, tuple[float, float]]
     env_args: dict[str, Any]
     info: dict[str, Any]
-    goals: tuple[tuple[float, float, float, float], ...] = ()
+    goals: tuple[tuple[float, ...], ...] = ()
+    yaw: list[np.ndarray] | None = None
 
 
 def dataset_rectangle(env_args: dict[str, Any]) -> dict[str, tuple[float, float]]:
@@ -240,12 +243,12 @@ def train_lift(
     out = Path(out)
     path = check_out(out, resume, force)
 
-    task = {"goals": data.goals, "level": True} if data.goals else {}
+    task = {"goals": data.goals, "level": True, "yaw": data.yaw is not None} if data.goals else {}
     config = LiftModelConfig(**{**data.rect, **task, **(model_overrides or {})})
     w = data.whole
     norm = fit_normalization(config, data.eef_pos[:w], data.gripper[:w])
     targets = torch.as_tensor(
-        prepare_targets(config, norm, data.eef_pos, data.gripper, data.shares),
+        prepare_targets(config, norm, data.eef_pos, data.gripper, data.shares, data.yaw),
         dtype=torch.float32,
     )
     images = images_to_tensor(data.frames)
