@@ -167,9 +167,13 @@ def task_training_data(
     n_demos: int | None = None,
     *,
     filter_key: str | None = None,
+    augment: int = 0,
+    seed: int = 0,
 ) -> LiftTrainingData:
     """Reads the training set of a Can or Square model: each demo's first frame and its whole
-    path (approach, grasp, carry, release, leave) with its gripper channel.
+    path (approach, grasp, carry, release, leave) with its gripper channel, and ``augment``
+    synthetic demos made from them, the object moved and rendered again
+    (:func:`~stablenode_policy.datasets.augment_tasks.task_augment`, seeded by ``seed``).
 
     The plans end where the demos end, so the model's one attractor (``goals``) is the demos'
     mean end point and gripper state: for Can, over the can's quadrant of bin 2, the gripper
@@ -204,11 +208,24 @@ def task_training_data(
 
         yaw = load_headings(dataset, demos.names)
         goal.append(float(np.mean([h[-1] for h in yaw])))
+    frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
+    augment = check_int("--augment", augment, 0)
+    if augment:
+        import h5py
+
+        from stablenode_policy.datasets.augment_tasks import task_augment
+
+        with h5py.File(dataset, "r") as f:
+            states = [f[f"data/{name}/states"][0] for name in demos.names]
+        made = task_augment(task, states, eef_pos, gripper, augment, seed, yaw)
+        frames = np.concatenate([frames, made["frames"]])
+        eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
+        yaw = None if yaw is None else yaw + made["yaw"]
     return LiftTrainingData(
-        frames=demos.first_frames,
-        eef_pos=list(demos.eef_pos),
-        gripper=list(demos.gripper),
-        whole=len(demos.eef_pos),
+        frames=frames,
+        eef_pos=eef_pos,
+        gripper=gripper,
+        whole=len(eef_pos),
         shares=None,
         rect={},
         env_args=demos.env_args,
@@ -218,6 +235,7 @@ def task_training_data(
             "demos": len(demos.names),
             "filter_key": filter_key,
             "task": task,
+            "augment": augment,
         },
         goals=(tuple(round(float(v), 4) for v in goal),),
         yaw=yaw,
@@ -261,7 +279,6 @@ def train_lift_from_file(
     check_out(out, resume, force)  # before the data is read
     if task != "lift":
         lift_only = {
-            "--augment": augment,
             "--augment-rect": augment_rect,
             "--augment-map": augment_map != "fitted",
             "--rect": rect,
@@ -271,7 +288,14 @@ def train_lift_from_file(
         given = [flag for flag, value in lift_only.items() if value]
         if given:
             raise ValueError(f"{', '.join(given)}: Lift's options, not --task {task}'s")
-        data = task_training_data(dataset, task, n_demos, filter_key=filter_key)
+        data = task_training_data(
+            dataset,
+            task,
+            n_demos,
+            filter_key=filter_key,
+            augment=augment,
+            seed=(train_config or LIFT_TRAIN).seed,
+        )
     else:
         data = lift_training_data(
             dataset,

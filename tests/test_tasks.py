@@ -220,8 +220,10 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     data = request.getfixturevalue(f"{task}_file")
     out = tmp_path / "model"
     argv = ["train", "--task", task, "--dataset", str(data), "--out", str(out), *TINY]
-    assert cli_main([*argv, "--steps", "3"]) == 0
+    extra = ["--augment", "2"] if task == "can" else []  # synthetic demos: the object moved
+    assert cli_main([*argv, "--steps", "3", *extra]) == 0
     ckpt = load_checkpoint(out / "model.pt", kind="lift")
+    assert ckpt["dataset"]["augment"] == len(extra) and ckpt["dataset"]["demos"] == 1
     model, config, norm = restore_lift_model(ckpt)
     demo = load_demos(data)
     # one attractor: where the demo ends, the gripper as there (Can: released; Square: the
@@ -255,5 +257,32 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     assert record["steps"] > 0 and record["error"] is None and len(record["planned"]) > 1
     assert cli_main([*argv, "--recipe", "image", "--force"]) == 2
     assert f"--recipe image trains lift, not --task {task}" in capsys.readouterr().err
-    assert cli_main([*argv, "--augment", "10", "--force"]) == 2
-    assert f"--augment: Lift's options, not --task {task}'s" in capsys.readouterr().err
+    assert cli_main([*argv, "--augment-rect", "0.05", "0.05", "--force"]) == 2
+    assert f"--augment-rect: Lift's options, not --task {task}'s" in capsys.readouterr().err
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_synthetic_demo_moves_the_object_in_its_frame_and_bends_the_path_to_it(can_file):
+    from stablenode_policy.datasets import load_demos
+    from stablenode_policy.datasets.augment_tasks import bend_weights, task_augment
+    from stablenode_policy.lift.targets import approach_end
+
+    demo = load_demos(can_file)
+    pos, grip = demo.eef_pos[0], demo.gripper[0]
+    with h5py.File(can_file, "r") as f:
+        state = f["data/demo_0/states"][0]
+        can = f["data/demo_0/obs/object"][1, 7:10]  # robosuite's Can_pos
+    w = bend_weights(pos, grip)
+    grasp = approach_end(grip, pos[:, 2])
+    # the start and the placement are the demo's own; the grasp moves with the object
+    assert w[0] == 0 and w[grasp] == 1 and w[-1] == 0 and np.all((w >= 0) & (w <= 1))
+    made = task_augment("can", [state], [pos], [grip], 3, seed=0)
+    assert made["frames"].shape == (3, 84, 84, 3) and list(made["source"]) == [0, 0, 0]
+    for path, xy, frame in zip(made["eef_pos"], made["objects"], made["frames"], strict=True):
+        np.testing.assert_allclose(path[grasp, :2] - xy, pos[grasp, :2] - can[:2], atol=2e-3)
+        np.testing.assert_allclose(path[[0, -1]], pos[[0, -1]])
+        np.testing.assert_allclose(path[:, 2], pos[:, 2])  # heights, the descent: unchanged
+        # the can is drawn elsewhere: the frames differ where it was and where it is now
+        assert np.abs(frame.astype(int) - demo.first_frames[0]).sum(axis=-1).max() > 100
+    assert np.ptp(made["objects"], axis=0).min() > 0.01  # drawn over the placement region

@@ -26,8 +26,8 @@ attractor at the demos' end point
 (:func:`~stablenode_policy.datasets.training_data.task_training_data`):
 
 - ``can``: the image recipe's model and schedule, the whole pick-and-place learned with the
-  gripper's close and open, 49 samples per demo for its eight phases
-  (``checkpoints/can200_image.pt``);
+  gripper's close and open, 49 samples per demo for its eight phases, and 1000 synthetic
+  demos, the can moved and rendered again (``checkpoints/can200_image.pt``);
 - ``square``: Can's recipe; the model also learns the hand's heading (an eighth output), which
   the tracker turns the hand by (``checkpoints/square200_image.pt``).
 """
@@ -123,6 +123,13 @@ _IMAGE = {
     "lr_end": 3e-4,
 }
 
+# The tasks' (Can, Square): the image recipe's model and schedule, 49 samples per demo for
+# their phases, and 1000 synthetic demos with the object moved (datasets.augment_tasks).
+_TASK = {k: v for k, v in _IMAGE.items() if not k.startswith("augment")} | {
+    "samples": 49,
+    "augment": 1000,
+}
+
 #: Every named recipe, the default first.
 LIFT_RECIPES: dict[str, LiftRecipe] = {
     r.name: r
@@ -156,14 +163,14 @@ LIFT_RECIPES: dict[str, LiftRecipe] = {
         LiftRecipe(
             "can",
             "Can from pixels alone: one attractor over the bin, close and open learned",
-            {k: v for k, v in _IMAGE.items() if not k.startswith("augment")} | {"samples": 49},
+            _TASK,
             "can200_image.pt",
             task="can",
         ),
         LiftRecipe(
             "square",
             "Square from pixels alone: Can's recipe, the hand's heading learned too",
-            {k: v for k, v in _IMAGE.items() if not k.startswith("augment")} | {"samples": 49},
+            _TASK,
             "square200_image.pt",
             task="square",
         ),

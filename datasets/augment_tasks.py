@@ -1,0 +1,151 @@
+r"""Synthetic Can and Square demonstrations (``stablenode train --task T --augment N``): the
+object moved in a real demo's first scene, rendered by the simulator, and the demo's path bent
+to reach it.
+
+A synthetic demo starts from a real one, demo :math:`j` with its object at :math:`c_j`, and a
+new object position :math:`c'` drawn uniformly from robosuite's placement region for the
+object (its sampler's ranges). Its first frame is the demo's first MuJoCo state with the
+object's free joint moved to :math:`c'` (height and orientation kept), rendered from the
+camera the model plans from. Its path moves the hand by the offset in the plane,
+
+.. math:: p'(t) = p(t) + w(t)\,(c' - c_j)_{xy},
+
+with :math:`w` rising from 0 at the start (the arm starts where it starts) to 1 where the
+demo's hand stops moving sideways above the object (:math:`k_h`), 1 through the descent, the
+grasp and the lift, and falling back to 0 by where the carry arrives over the goal
+(:math:`k_e`), so the rest of the demo (the placement, the same for every object position) is
+unchanged. Both ramps are minimum-jerk. The descent and the lift stay vertical, as the
+demonstrator makes them. The grasp's offset from the object, the gripper channel and the
+hand's heading are the demo's own: a nut keeps its yaw, and the hand turns as it did.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from stablenode_policy.checks import check_int
+from stablenode_policy.lift.targets import approach_end
+
+__all__ = ["SIDEWAYS", "bend_weights", "task_augment"]
+
+#: Metres of sideways distance that count as the hand moving in the plane (:func:`bend_weights`).
+SIDEWAYS = 0.005
+
+
+def _smooth(tau: np.ndarray) -> np.ndarray:
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+
+def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """The weight :math:`w(t)` of the object's offset along one demo, ``(T,)`` in ``[0, 1]``
+    (the module docstring).
+
+    Args:
+        pos: The demo's end-effector path, ``(T, 3)``.
+        gripper: Its gripper actions, ``(T,)``.
+    """
+    pos = np.asarray(pos, dtype=np.float64)
+    steps = np.arange(len(pos), dtype=np.float64)
+    grasp = approach_end(gripper, pos[:, 2])
+    xy = pos[:, :2]
+    away = np.linalg.norm(xy - xy[grasp], axis=1) > SIDEWAYS
+    before = np.flatnonzero(away[: grasp + 1])
+    hover = int(before[-1]) if len(before) else 0  # the descent starts after it
+    after = np.flatnonzero(away[grasp:])
+    carry = grasp + int(after[0]) if len(after) else len(pos) - 1  # the carry starts here
+    near_end = np.linalg.norm(xy - xy[-1], axis=1) < 2 * SIDEWAYS
+    arrived = np.flatnonzero(near_end[carry:])
+    arrive = carry + int(arrived[0]) if len(arrived) else len(pos) - 1
+    rise = _smooth(steps / max(hover, 1))
+    fall = 1.0 - _smooth((steps - carry) / max(arrive - carry, 1))
+    return np.where(steps <= grasp, rise, fall)
+
+
+def _placement(sim_env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The low and high corners (world x, y) of robosuite's placement region for the task's
+    object: its sampler's ranges around the sampler's reference point."""
+    sampler = sim_env.placement_initializer
+    first = next(iter(sampler.samplers.values()))  # the task's object's own
+    ref = np.asarray(first.reference_pos, dtype=np.float64)[:2]
+    return ref + [first.x_range[0], first.y_range[0]], ref + [first.x_range[1], first.y_range[1]]
+
+
+def task_augment(
+    task: str,
+    first_states: Sequence[np.ndarray],
+    eef_pos: Sequence[np.ndarray],
+    gripper: Sequence[np.ndarray],
+    n: int,
+    seed: int,
+    yaw: Sequence[np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """``n`` synthetic demos of ``task`` made from real ones (the module docstring).
+
+    Args:
+        task: ``"can"`` or ``"square"``.
+        first_states: Each real demo's first flattened MuJoCo state (the object's position is
+            read from it).
+        eef_pos: Each real demo's path, ``(T_i, 3)``.
+        gripper: Each real demo's gripper actions, ``(T_i,)``.
+        n: Synthetic demos to make.
+        seed: Seeds the choice of demos and of object positions.
+        yaw: Each real demo's heading (copied to its synthetic ones), or ``None``.
+
+    Returns:
+        ``{"frames": uint8 (n, 84, 84, 3), "eef_pos": [...], "gripper": [...], "yaw": [...] or
+        None, "source": (n,) real demo indices, "objects": (n, 2) new object positions}``.
+
+    Raises:
+        ValueError: a state that does not fit the task's simulator (another scene's demos).
+    """
+    from stablenode_policy.envs.scene import close_sim_env, render_frame
+    from stablenode_policy.envs.tasks import TASKS, TaskConfig, make_task_env
+
+    n = check_int("--augment", n, 1)
+    config = TaskConfig(task)
+    sim_env = make_task_env(config)
+    try:
+        sim_env.reset()
+        sim = sim_env.sim
+        size = sim.get_state().flatten().size
+        bad = [i for i, s in enumerate(first_states) if np.asarray(s).size != size]
+        if bad:
+            raise ValueError(
+                f"demo {bad[0]}'s state has {np.asarray(first_states[bad[0]]).size} values; "
+                f"{task}'s simulator has {size}: demos of another scene"
+            )
+        low, high = _placement(sim_env)
+        joint = f"{TASKS[task].object}_joint0"
+        rng = np.random.default_rng([seed, 11])
+        source = rng.integers(len(first_states), size=n)
+        where = rng.uniform(low, high, size=(n, 2))
+        frames = np.empty((n, config.image_size, config.image_size, 3), np.uint8)
+        paths, grips, headings = [], [], []
+        weights = [bend_weights(p, g) for p, g in zip(eef_pos, gripper, strict=True)]
+        for i, (j, xy) in enumerate(zip(source, where, strict=True)):
+            sim.set_state_from_flattened(np.asarray(first_states[j], dtype=np.float64))
+            qpos = np.array(sim.data.get_joint_qpos(joint))  # free joint: position, quaternion
+            shift = np.zeros(3)
+            shift[:2] = xy - qpos[:2]
+            qpos[:2] = xy
+            sim.data.set_joint_qpos(joint, qpos)
+            sim.forward()
+            frames[i] = render_frame(sim_env, config.camera, config.image_size)
+            paths.append(np.asarray(eef_pos[j], np.float64) + weights[j][:, None] * shift)
+            grips.append(np.asarray(gripper[j]))
+            if yaw is not None:
+                headings.append(np.asarray(yaw[j]))
+    finally:
+        close_sim_env(sim_env)
+    return {
+        "frames": frames,
+        "eef_pos": paths,
+        "gripper": grips,
+        "yaw": headings if yaw is not None else None,
+        "source": source,
+        "objects": where,
+    }
