@@ -220,10 +220,10 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     data = request.getfixturevalue(f"{task}_file")
     out = tmp_path / "model"
     argv = ["train", "--task", task, "--dataset", str(data), "--out", str(out), *TINY]
-    extra = ["--augment", "2"] if task == "can" else []  # synthetic demos: the object moved
-    assert cli_main([*argv, "--steps", "3", *extra]) == 0
+    # two synthetic demos, the object moved (the recipes make 1000)
+    assert cli_main([*argv, "--steps", "3", "--augment", "2"]) == 0
     ckpt = load_checkpoint(out / "model.pt", kind="lift")
-    assert ckpt["dataset"]["augment"] == len(extra) and ckpt["dataset"]["demos"] == 1
+    assert ckpt["dataset"]["augment"] == 2 and ckpt["dataset"]["demos"] == 1
     model, config, norm = restore_lift_model(ckpt)
     demo = load_demos(data)
     # one attractor: where the demo ends, the gripper as there (Can: released; Square: the
