@@ -3,7 +3,7 @@
 ``python -m stablenode_policy.eval.success.animate --checkpoint checkpoints/lift120.pt --dataset
 datasets/lift_scripted.hdf5 --seed 3 --out docs/lift120_rollout.webp`` writes one animation
 (WebP, or GIF by the extension) in three parts, each seen through the ``agentview`` camera the
-model plans from (left) and robosuite's ``sideview`` closer in (right):
+model plans from (left) and robosuite's ``sideview`` closer in (right; a task's ``frontview``):
 
 1. **demonstration**: the dataset's demo whose cube lay nearest this trial's, replayed from its
    recorded MuJoCo states, its end-effector path drawn as it goes (green);
@@ -88,13 +88,22 @@ def _frame(views: list[_View], sim_env: Any, paths: list, text: str) -> np.ndarr
 
 
 def _nearest_demo(dataset: Path, cube: np.ndarray) -> tuple[str, np.ndarray, np.ndarray]:
-    """The demo whose first cube position is nearest ``cube``: its name, states, eef path."""
+    """The demo whose grasp (the hand where it closes on the object,
+    :func:`~stablenode_policy.lift.targets.approach_end`) is nearest ``cube`` in the plane:
+    its name, states, eef path. (The grasp, not the object's recorded state: robosuite orders
+    ``object-state`` differently per task.)"""
     import h5py
+
+    from stablenode_policy.lift.targets import approach_end
 
     with h5py.File(dataset, "r") as f:
         names = list(f["data"])
-        cubes = np.array([f[f"data/{name}/obs/object"][0, :3] for name in names])
-        name = names[int(np.argmin(np.linalg.norm(cubes[:, :2] - cube[:2], axis=1)))]
+        grasps = []
+        for name in names:
+            pos, grip = f[f"data/{name}/obs/robot0_eef_pos"][()], f[f"data/{name}/actions"][:, -1]
+            grasps.append(pos[approach_end(grip, pos[:, 2])])
+        grasps = np.array(grasps)
+        name = names[int(np.argmin(np.linalg.norm(grasps[:, :2] - cube[:2], axis=1)))]
         demo = f[f"data/{name}"]
         return name, demo["states"][()], demo["obs/robot0_eef_pos"][()]
 
@@ -138,10 +147,13 @@ def animate_rollout(
         obs, _ = env.reset(seed=seed)
         cube, first_state = obs[key].copy(), sim.get_state().flatten()
         # what the model sees, and a side view closer in, centred above the cube
-        views = [
-            _View(sim, env.config.camera, size),
-            _View(sim, SIDE_CAMERA, size, zoom=2, centre=cube + [0.0, 0.0, 0.12]),
-        ]
+        # a task's path spans its scene (Can: both bins), seen whole from the front
+        side = (
+            _View(sim, "frontview", size)
+            if task in TASKS
+            else _View(sim, SIDE_CAMERA, size, zoom=2, centre=cube + [0.0, 0.0, 0.12])
+        )
+        views = [_View(sim, env.config.camera, size), side]
 
         name, states, demo_path = _nearest_demo(Path(dataset), cube)
         demonstration = []
