@@ -247,6 +247,9 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
         end = norm.positions(model.decode(x)[0, -1, : config.dim].double().numpy())
     assert V_end <= 1 / (config.s * config.alpha) * (1 + 1e-4)
     assert np.linalg.norm(end - np.array(goal[:3])) < 0.1
+    # Theorem 1's certificate holds for it (any weights): verify passes, the heading included
+    small = ["--samples", "40", "--grid", "2", "--no-progress", "--out", str(tmp_path / "v")]
+    assert cli_main(["verify", "--checkpoint", str(out / "model.pt"), *small]) == 0
     # evaluate runs it on the task's trials (one here), and refuses another task's recipe
     trials = tmp_path / "eval"
     run = ["evaluate", "--task", task, "--policy", "checkpoint", "--checkpoint",

@@ -152,7 +152,6 @@ def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
     )
 
     model, config, norm = restore_lift_model(ckpt, encoder=False)
-    d = config.dim
     attractors = attractor_positions(config)
     height = GRASP_HEIGHT + (config.lift_height if config.gripper == "learned" else 0.0)
     home = np.asarray(LIFT_HOME)
@@ -164,12 +163,19 @@ def _lift_subject(ckpt: dict[str, Any], grid: int | None) -> Subject:
             home + _LIFT_START_RADIUS,
         ]
     )
+    if config.goals:  # a task: from the reset pose to the goal, and as far the other way
+        offset = np.asarray(norm.offset)
+        start = [home - _LIFT_START_RADIUS, home + _LIFT_START_RADIUS]
+        corners = np.vstack([*start, attractors, 2 * offset - attractors])
     lo, hi = corners.min(0) - _LIFT_PAD, corners.max(0) + _LIFT_PAD
 
     def outputs(pos: np.ndarray, vel: np.ndarray, grip: np.ndarray) -> np.ndarray:
         z = norm.encode(pos, np.zeros_like(pos))
         z[:, 3:6] = vel
-        z = np.concatenate([z, grip[:, None]], 1) if d == 7 else z
+        if config.gripper == "learned":
+            z = np.concatenate([z, grip[:, None]], 1)
+        if config.yaw:  # the reset heading
+            z = np.concatenate([z, np.zeros((len(z), 1))], 1)
         return np.pad(z, ((0, 0), (0, config.context_dims)))  # context coordinates 0
 
     n = 10 if grid is None else grid
