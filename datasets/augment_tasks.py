@@ -65,15 +65,6 @@ def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     return np.where(steps <= grasp, rise, fall)
 
 
-def _placement(sim_env: Any) -> tuple[np.ndarray, np.ndarray]:
-    """The low and high corners (world x, y) of robosuite's placement region for the task's
-    object: its sampler's ranges around the sampler's reference point."""
-    sampler = sim_env.placement_initializer
-    first = next(iter(sampler.samplers.values()))  # the task's object's own
-    ref = np.asarray(first.reference_pos, dtype=np.float64)[:2]
-    return ref + [first.x_range[0], first.y_range[0]], ref + [first.x_range[1], first.y_range[1]]
-
-
 def task_augment(
     task: str,
     first_states: Sequence[np.ndarray],
@@ -103,7 +94,7 @@ def task_augment(
         ValueError: a state that does not fit the task's simulator (another scene's demos).
     """
     from stablenode_policy.envs.scene import close_sim_env, render_frame
-    from stablenode_policy.envs.tasks import TASKS, TaskConfig, make_task_env
+    from stablenode_policy.envs.tasks import TASKS, TaskConfig, make_task_env, placement_region
 
     n = check_int("--augment", n, 1)
     config = TaskConfig(task)
@@ -118,7 +109,7 @@ def task_augment(
                 f"demo {bad[0]}'s state has {np.asarray(first_states[bad[0]]).size} values; "
                 f"{task}'s simulator has {size}: demos of another scene"
             )
-        low, high = _placement(sim_env)
+        low, high = placement_region(sim_env)
         joint = f"{TASKS[task].object}_joint0"
         rng = np.random.default_rng([seed, 11])
         source = rng.integers(len(first_states), size=n)

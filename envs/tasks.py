@@ -39,6 +39,7 @@ __all__ = [
     "TaskConfig",
     "TaskEnv",
     "make_task_env",
+    "placement_region",
 ]
 
 
@@ -125,6 +126,14 @@ class TaskConfig:
         """Keyword arguments of ``robosuite.make(TASKS[task].env_name, ...)``, JSON-safe
         (robosuite's own placement of the object)."""
         return robosuite_kwargs(self)
+
+
+def placement_region(sim_env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The low and high corners (world x, y) of robosuite's placement region for a task's
+    object: its own sampler's ranges around the sampler's reference point."""
+    first = next(iter(sim_env.placement_initializer.samplers.values()))  # the object's own
+    ref = np.asarray(first.reference_pos, dtype=np.float64)[:2]
+    return ref + [first.x_range[0], first.y_range[0]], ref + [first.x_range[1], first.y_range[1]]
 
 
 def make_task_env(config: TaskConfig | None = None, **changes: Any) -> Any:

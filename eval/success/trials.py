@@ -82,10 +82,10 @@ class TaskScriptedPolicy:
         self.env = env
 
     def _placement_centre(self) -> np.ndarray:
-        sampler = self.env.sim_env.placement_initializer
-        first = next(iter(sampler.samplers.values()))  # the task's object's own
-        ref = np.asarray(first.reference_pos, dtype=np.float64)
-        return ref[:2] + [sum(first.x_range) / 2, sum(first.y_range) / 2]
+        from stablenode_policy.envs.tasks import placement_region
+
+        low, high = placement_region(self.env.sim_env)
+        return (low + high) / 2
 
     def _reading(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if not self.blind:
