@@ -15,24 +15,38 @@ demo's hand stops moving sideways above the object (:math:`k_h`), 1 through the 
 grasp and the lift, and falling back to 0 by where the carry arrives over the goal
 (:math:`k_e`), so the rest of the demo (the placement, the same for every object position) is
 unchanged. Both ramps are minimum-jerk. The descent and the lift stay vertical, as the
-demonstrator makes them. The grasp's offset from the object, the gripper channel and the
-hand's heading are the demo's own: a nut keeps its yaw, and the hand turns as it did.
+demonstrator makes them. The gripper channel is the demo's own.
+
+Square's nut is also turned about the vertical through its centre by :math:`\Delta`, drawn
+uniformly within :data:`TURN`. The grasp point :math:`g_j` turns with it, so the offset is
+that of the grasp, :math:`c' + R(\Delta)(g_j - c_j) - g_j`, and the heading is bent by the
+same weight, :math:`\psi'(t) = \psi(t) + w(t)\,\Delta`: the hand grasps the handle turned by
+:math:`\Delta` and is back on the demo's heading (the nut on the peg as in the demo) where the
+carry arrives. A turn is kept only where the demonstrator would have chosen the same grasp and
+the same placing turn for the turned nut (:func:`~.task_experts.grasp_turn`,
+:func:`~.task_experts.placing_turn`), so that no synthetic demo contradicts a real one; else
+it is drawn again, and after ten draws the nut is only moved.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from stablenode_policy.checks import check_int
+from stablenode_policy.lift.rotations import quat_multiply, yaw_of, yaw_quat
 from stablenode_policy.lift.targets import approach_end
 
-__all__ = ["SIDEWAYS", "bend_weights", "task_augment"]
+__all__ = ["SIDEWAYS", "TURN", "bend_weights", "task_augment"]
 
 #: Metres of sideways distance that count as the hand moving in the plane (:func:`bend_weights`).
 SIDEWAYS = 0.005
+
+#: The largest turn of Square's nut in a synthetic demo, radians (30 degrees).
+TURN = math.pi / 6
 
 
 def _smooth(tau: np.ndarray) -> np.ndarray:
@@ -65,6 +79,28 @@ def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     return np.where(steps <= grasp, rise, fall)
 
 
+def _draw_turn(sim_env: Any, rng: np.random.Generator) -> float:
+    """A turn of Square's nut in the scene ``sim_env`` holds (a demo's first state) that
+    leaves the demonstrator's choices as they were (the module docstring); 0.0 if ten draws
+    found none."""
+    from stablenode_policy.datasets.task_experts import _wrap, grasp_turn, placing_turn
+
+    sim = sim_env.sim
+    nut = np.array(sim.data.body_xpos[sim.model.body_name2id("SquareNut_main")])
+    handle = np.array(sim.data.site_xpos[sim.model.site_name2id("SquareNut_handle_site")])
+    heading = math.atan2(*(handle - nut)[1::-1])
+    start = yaw_of(sim_env._get_observations(force_update=True)["robot0_eef_quat"])
+    grasp = grasp_turn(heading - start)
+    place = placing_turn(heading, grasp)
+    for _ in range(10):
+        turn = float(rng.uniform(-TURN, TURN))
+        same_grasp = abs(grasp_turn(heading + turn - start) - (grasp + turn)) < 1e-9
+        turned = placing_turn(heading + turn, grasp + turn)
+        if same_grasp and abs(_wrap(turned - (place - turn), 2 * math.pi)) < 1e-9:
+            return turn
+    return 0.0
+
+
 def task_augment(
     task: str,
     first_states: Sequence[np.ndarray],
@@ -84,11 +120,12 @@ def task_augment(
         gripper: Each real demo's gripper actions, ``(T_i,)``.
         n: Synthetic demos to make.
         seed: Seeds the choice of demos and of object positions.
-        yaw: Each real demo's heading (copied to its synthetic ones), or ``None``.
+        yaw: Each real demo's heading (Square's: the nut is turned too), or ``None``.
 
     Returns:
         ``{"frames": uint8 (n, 84, 84, 3), "eef_pos": [...], "gripper": [...], "yaw": [...] or
-        None, "source": (n,) real demo indices, "objects": (n, 2) new object positions}``.
+        None, "source": (n,) real demo indices, "objects": (n, 2) new object positions,
+        "turns": (n,) the nut's turns, radians (zeros without ``yaw``)}``.
 
     Raises:
         ValueError: a state that does not fit the task's simulator (another scene's demos).
@@ -116,12 +153,26 @@ def task_augment(
         where = rng.uniform(low, high, size=(n, 2))
         frames = np.empty((n, config.image_size, config.image_size, 3), np.uint8)
         paths, grips, headings = [], [], []
-        weights = [bend_weights(p, g) for p, g in zip(eef_pos, gripper, strict=True)]
+        demos = list(zip(eef_pos, gripper, strict=True))
+        weights = [bend_weights(p, g) for p, g in demos]
+        grasps = [approach_end(g, np.asarray(p)[:, 2]) for p, g in demos]
+        turns = np.zeros(n)
         for i, (j, xy) in enumerate(zip(source, where, strict=True)):
             sim.set_state_from_flattened(np.asarray(first_states[j], dtype=np.float64))
-            qpos = np.array(sim.data.get_joint_qpos(joint))  # free joint: position, quaternion
+            sim.forward()
+            qpos = np.array(sim.data.get_joint_qpos(joint))  # free joint: position, wxyz
+            grasp = np.asarray(eef_pos[j], np.float64)[grasps[j], :2]
             shift = np.zeros(3)
-            shift[:2] = xy - qpos[:2]
+            shift[:2] = xy - grasp  # the grasp point moved with the object...
+            if yaw is not None:  # ...and turned with Square's nut about its centre
+                turns[i] = _draw_turn(sim_env, rng)
+                c, s = math.cos(turns[i]), math.sin(turns[i])
+                arm = grasp - qpos[:2]
+                shift[:2] += np.array([[c, -s], [s, c]]) @ arm
+                quat = quat_multiply(yaw_quat(turns[i]), qpos[[4, 5, 6, 3]])
+                qpos[3:] = quat[[3, 0, 1, 2]]
+            else:
+                shift[:2] += grasp - qpos[:2]
             qpos[:2] = xy
             sim.data.set_joint_qpos(joint, qpos)
             sim.forward()
@@ -129,7 +180,7 @@ def task_augment(
             paths.append(np.asarray(eef_pos[j], np.float64) + weights[j][:, None] * shift)
             grips.append(np.asarray(gripper[j]))
             if yaw is not None:
-                headings.append(np.asarray(yaw[j]))
+                headings.append(np.asarray(yaw[j], np.float64) + weights[j] * turns[i])
     finally:
         close_sim_env(sim_env)
     return {
@@ -139,4 +190,5 @@ def task_augment(
         "yaw": headings if yaw is not None else None,
         "source": source,
         "objects": where,
+        "turns": turns,
     }

@@ -33,6 +33,8 @@ __all__ = [
     "Phase",
     "PhaseExpert",
     "can_phases",
+    "grasp_turn",
+    "placing_turn",
     "square_phases",
 ]
 
@@ -175,6 +177,29 @@ def can_phases(rng: np.random.Generator) -> list[Phase]:
 YAW_WINDOW = (-1.8, 3.8)
 
 
+def grasp_turn(want: float) -> float:
+    """Square's turn of the hand from its reset heading, radians, to grasp a handle that lies
+    ``want`` from that heading: along the handle either way round (the levelled hand is
+    symmetric under half a turn), the smaller turn that stays 0.4 rad inside
+    :data:`YAW_WINDOW`."""
+    lo, hi = YAW_WINDOW
+    turns = [_wrap(want, math.pi) + k * math.pi for k in (0, -1, 1)]
+    return next((y for y in turns if lo + 0.4 <= y <= hi - 0.4), turns[0])
+
+
+def placing_turn(heading: float, yaw: float) -> float:
+    """Square's turn of the held nut over the peg, radians: to one of the peg's orientations
+    (a quarter turn apart) with the handle (world heading ``heading``) towards the robot or
+    sideways, never away (the hand could not reach beyond the peg), by the smallest turn that
+    keeps the hand's heading (``yaw`` from its reset heading) inside :data:`YAW_WINDOW`."""
+    lo, hi = YAW_WINDOW
+    turns = sorted(
+        (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi, math.pi / 2, -math.pi / 2)),
+        key=abs,
+    )
+    return next((d for d in turns if lo <= yaw + d <= hi), turns[0])
+
+
 def square_phases(rng: np.random.Generator) -> list[Phase]:
     """The Square demonstration's phases, durations and heights drawn from ``rng``.
 
@@ -192,12 +217,7 @@ def square_phases(rng: np.random.Generator) -> list[Phase]:
         return math.atan2(radial[1], radial[0])
 
     def turned(obs, scene):
-        # along the handle either way round (the levelled hand is symmetric under half a
-        # turn): the smaller turn that stays reachable
-        want = handle_heading(obs, scene) - scene["start_yaw"]
-        lo, hi = YAW_WINDOW
-        turns = [_wrap(want, math.pi) + k * math.pi for k in (0, -1, 1)]
-        state["yaw"] = next((y for y in turns if lo + 0.4 <= y <= hi - 0.4), turns[0])
+        state["yaw"] = grasp_turn(handle_heading(obs, scene) - scene["start_yaw"])
         return np.asarray(obs["robot0_eef_pos"], dtype=np.float64), state["yaw"]
 
     def above_handle(obs, scene):
@@ -213,16 +233,8 @@ def square_phases(rng: np.random.Generator) -> list[Phase]:
         return np.array([*obs["robot0_eef_pos"][:2], carry]), state["yaw"]
 
     def over_peg(obs, scene):
-        # turn the nut (with the hand) to one of the peg's orientations (a quarter turn apart)
-        # with its handle towards the robot or sideways, never away (the hand could not reach
-        # beyond the peg), by the smallest turn that keeps the hand's heading reachable
-        heading = handle_heading(obs, scene)
-        lo, hi = YAW_WINDOW
-        turns = sorted(
-            (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi, math.pi / 2, -math.pi / 2)),
-            key=abs,
-        )
-        dyaw = next((d for d in turns if lo <= state["yaw"] + d <= hi), turns[0])
+        # turn the nut (with the hand) to the peg's orientation, then carry it over the peg
+        dyaw = placing_turn(handle_heading(obs, scene), state["yaw"])
         offset = (np.asarray(obs["robot0_eef_pos"]) - np.asarray(obs["object_pos"]))[:2]
         c, s = math.cos(dyaw), math.sin(dyaw)
         offset = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])

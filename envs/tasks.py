@@ -129,11 +129,24 @@ class TaskConfig:
 
 
 def placement_region(sim_env: Any) -> tuple[np.ndarray, np.ndarray]:
-    """The low and high corners (world x, y) of robosuite's placement region for a task's
-    object: its own sampler's ranges around the sampler's reference point."""
-    first = next(iter(sim_env.placement_initializer.samplers.values()))  # the object's own
-    ref = np.asarray(first.reference_pos, dtype=np.float64)[:2]
-    return ref + [first.x_range[0], first.y_range[0]], ref + [first.x_range[1], first.y_range[1]]
+    """The low and high corners (world x, y) of the region where robosuite puts the centre of
+    a task's object: its own sampler's ranges around the sampler's reference point, shrunk by
+    the object's horizontal radius where the sampler keeps the whole object inside them
+    (``ensure_object_boundary_in_range``, as for Can's bin; Square's nut is not held in)."""
+    name = next(t.object for t in TASKS.values() if t.env_name == type(sim_env).__name__)
+    for sampler in sim_env.placement_initializer.samplers.values():
+        objects = {o.name: o for o in sampler.mujoco_objects}
+        if name in objects:
+            break
+    else:
+        raise ValueError(f"no placement sampler places {name!r}")
+    ref = np.asarray(sampler.reference_pos, dtype=np.float64)[:2]
+    low = ref + [sampler.x_range[0], sampler.y_range[0]]
+    high = ref + [sampler.x_range[1], sampler.y_range[1]]
+    if sampler.ensure_object_boundary_in_range:
+        radius = float(objects[name].horizontal_radius)
+        low, high = low + radius, high - radius
+    return low, high
 
 
 def make_task_env(config: TaskConfig | None = None, **changes: Any) -> Any:

@@ -34,6 +34,11 @@ def test_it_picks_the_first_checkpoint_after_each_cpu_hour_and_the_last(tmp_path
     # 1800 -> 3500; 3600 -> 3700; 5400 and 7200 -> 7300 (one checkpoint serves both marks);
     # 9000 -> 12000
     assert picked == [3500, 3700, 7300, 12000]
+    # a point evaluated before (then the last checkpoint) stays on the curve, in its place
+    done = tmp_path / "curve" / "bc_rnn_image"
+    (done / "model_step_0004000").mkdir(parents=True)
+    picked = [meta["cpu_s"] for _, meta in peer_curve.pick_checkpoints(run, 1.0, done)]
+    assert picked == [3700, 5300, 7300, 12000]
     with pytest.raises(ValueError, match="holds no checkpoints"):
         peer_curve.pick_checkpoints(tmp_path / "empty", 1.0)
 

@@ -74,6 +74,24 @@ def test_a_seeded_reset_places_the_object_again_and_seeds_differ(task_env):
 
 
 @pytest.mark.sim
+def test_the_placement_region_is_where_robosuite_puts_the_objects_centre(task_env):
+    from stablenode_policy.envs.scene import seed_episode_rng
+    from stablenode_policy.envs.tasks import placement_region
+
+    low, high = placement_region(task_env.sim_env)
+    key = f"{TASKS[task_env.config.task].object}_pos"
+    placed = []
+    for seed in range(60):  # robosuite's own resets, without rendering a frame
+        seed_episode_rng(task_env.sim_env, np.random.default_rng(seed))
+        placed.append(task_env.sim_env.reset()[key][:2])
+    placed = np.array(placed)
+    assert (placed >= low - 1e-9).all() and (placed <= high + 1e-9).all()
+    # and it is no larger: the centres reach within 1 cm of each side (Can's is robosuite's
+    # range less the can's radius, 2.5 cm, for the bin's walls)
+    assert (placed.min(axis=0) - low < 0.01).all() and (high - placed.max(axis=0) < 0.01).all()
+
+
+@pytest.mark.sim
 def test_standing_still_never_succeeds(task_env):
     task_env.reset(seed=0)
     for _ in range(20):
@@ -289,3 +307,40 @@ def test_a_synthetic_demo_moves_the_object_in_its_frame_and_bends_the_path_to_it
         # the can is drawn elsewhere: the frames differ where it was and where it is now
         assert np.abs(frame.astype(int) - demo.first_frames[0]).sum(axis=-1).max() > 100
     assert np.ptp(made["objects"], axis=0).min() > 0.01  # drawn over the placement region
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_synthetic_square_demo_turns_the_nut_and_the_grasp_and_heading_with_it(square_file):
+    from stablenode_policy.datasets import load_demos, load_headings
+    from stablenode_policy.datasets.augment_tasks import TURN, bend_weights, task_augment
+    from stablenode_policy.envs.tasks import TaskConfig, make_task_env
+    from stablenode_policy.lift.targets import approach_end
+
+    demo = load_demos(square_file)
+    pos, grip = demo.eef_pos[0], demo.gripper[0]
+    (heading,) = load_headings(square_file, demo.names)
+    with h5py.File(square_file, "r") as f:
+        state = f["data/demo_0/states"][0]
+    made = task_augment("square", [state], [pos], [grip], 6, seed=0, yaw=[heading])
+    grasp, w = approach_end(grip, pos[:, 2]), bend_weights(pos, grip)
+    turns = made["turns"]
+    assert np.all(np.abs(turns) <= TURN) and np.count_nonzero(turns) >= 4
+    sim_env = make_task_env(TaskConfig("square"))
+    sim_env.reset()
+    sim_env.sim.set_state_from_flattened(state)
+    sim_env.sim.forward()
+    centre = np.array(sim_env.sim.data.get_joint_qpos("SquareNut_joint0")[:2])
+    sim_env.close()
+    arm = pos[grasp, :2] - centre  # the grasp point from the nut's centre in the demo
+    for path, yaw, xy, turn, frame in zip(
+        made["eef_pos"], made["yaw"], made["objects"], turns, made["frames"], strict=True
+    ):
+        # the grasp point turned with the nut about its centre, now at xy; the heading bent
+        # by the same turn, from none at the start to none where the carry arrives
+        c, s = np.cos(turn), np.sin(turn)
+        np.testing.assert_allclose(path[grasp, :2], xy + [[c, -s], [s, c]] @ arm, atol=1e-9)
+        np.testing.assert_allclose(yaw, heading + w * turn)
+        np.testing.assert_allclose(path[[0, -1]], pos[[0, -1]])
+        np.testing.assert_allclose(yaw[[0, -1]], heading[[0, -1]])
+        assert np.abs(frame.astype(int) - demo.first_frames[0]).sum(axis=-1).max() > 100

@@ -29,9 +29,13 @@ import numpy as np
 __all__ = ["pick_checkpoints", "stablenode_cost", "training_curve"]
 
 
-def pick_checkpoints(run: Path, every_cpu_hours: float) -> list[tuple[Path, dict[str, Any]]]:
+def pick_checkpoints(
+    run: Path, every_cpu_hours: float, done: Path | None = None
+) -> list[tuple[Path, dict[str, Any]]]:
     """A BC-RNN run's checkpoints to evaluate: the first at or after each multiple of
-    ``every_cpu_hours`` of training CPU time, and the last; with their sidecar records."""
+    ``every_cpu_hours`` of training CPU time, and the last; with their sidecar records. Those
+    with a folder in ``done`` (evaluated before, when another was the last) stay on the
+    curve."""
     saved = []
     for path in sorted(run.glob("models/model_step_*.pth")):
         sidecar = path.with_suffix(".json")
@@ -47,6 +51,10 @@ def pick_checkpoints(run: Path, every_cpu_hours: float) -> list[tuple[Path, dict
                 mark += every_cpu_hours * 3600
     if picked[-1][0] != saved[-1][0]:
         picked.append(saved[-1])
+    if done is not None:
+        chosen = {path for path, _ in picked}
+        picked += [(p, m) for p, m in saved if p not in chosen and (done / p.stem).is_dir()]
+        picked.sort(key=lambda pm: pm[1]["cpu_s"])
     return picked
 
 
@@ -109,7 +117,7 @@ def training_curve(
         meta = json.loads((run / "meta.json").read_text())
         label = f"BC-RNN {meta['kind']}" + (f" ({meta['backbone']})" if meta["backbone"] else "")
         points = []
-        for path, saved in pick_checkpoints(run, every_cpu_hours):
+        for path, saved in pick_checkpoints(run, every_cpu_hours, out / run.name):
             point = _point(out, f"{run.name}/{path.stem}", path, trials, workers)
             points.append({"step": saved["step"], "cpu_s": saved["cpu_s"], **point})
             print(f"{label} step {saved['step']}: {point['successes']}/{point['trials']}")
