@@ -71,7 +71,10 @@ AFTER_SUCCESS = 5
 def run_task_attempt(sim_env: Any, task: str, seed: int, horizon: int) -> dict[str, Any] | None:
     """One scripted episode of ``task``; its record, or ``None`` if it did not succeed."""
     seed_episode_rng(sim_env, np.random.default_rng(seed))
-    raw = sim_env.reset()
+    sim_env.reset()
+    # robosuite's reset leaves PickPlace's hand-relative object readings at zero; the first
+    # step is recorded as a rollout (robomimic's agent, ours) reads it
+    raw = sim_env._get_observations(force_update=True)
     name = TASKS[task].object
     expert = PhaseExpert()
     expert.reset(

@@ -159,6 +159,11 @@ def test_collected_can_demos_read_back_by_both_readers(can_file):
     with h5py.File(can_file, "r") as f:
         obs = f["data/demo_0/obs"]
         assert obs["object"].shape[1] == 14  # robosuite's object-state, robomimic's "object"
+        # its first row is the reset scene's, the can seen from the hand (in the hand's frame)
+        # included: as far from the hand as the can's and the hand's positions say
+        first = obs["object"][0]
+        reach = np.linalg.norm(first[7:10] - obs["robot0_eef_pos"][0])
+        assert np.linalg.norm(first[:3]) == pytest.approx(reach, abs=2e-3) and reach > 0.05
         np.testing.assert_array_equal(demos.first_frames[0], obs["agentview_image"][0])
         # the demo ends in success, held: robosuite's check on its last recorded state
         assert f["data/demo_0/rewards"][-1] == 1.0
