@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from stablenode_policy.cli import main as cli_main
+from stablenode_policy.records import read_jsonl
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]
 
@@ -162,6 +163,8 @@ def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tm
     assert bar.search(capsys.readouterr().out)  # robomimic's own progress bar, on stdout
     with pytest.raises(ValueError, match="already holds a run"):
         train_bc_rnn(wrist_demo, out, "image", steps=4)
+    with open(out / "log.jsonl", "a") as log:  # a line logged after the last save, then killed
+        log.write(json.dumps({"step": 3, "loss": 0.0}) + "\n")
     train_bc_rnn(
         wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9, resume=True,
         progress=False,
@@ -170,6 +173,8 @@ def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tm
     a = torch.load(image_run / "resume.pt", weights_only=False)
     b = torch.load(out / "resume.pt", weights_only=False)
     assert a["step"] == b["step"] == 4
+    # the log has each step once: what the stopped run logged after its save is dropped
+    assert [r["step"] for r in read_jsonl(out / "log.jsonl")] == [2, 4]
     for key, value in a["model"].items():
         torch.testing.assert_close(b["model"][key], value, rtol=0, atol=0, msg=key)
 

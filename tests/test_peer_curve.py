@@ -34,6 +34,8 @@ def test_it_picks_the_first_checkpoint_after_each_cpu_hour_and_the_last(tmp_path
     # 1800 -> 3500; 3600 -> 3700; 5400 and 7200 -> 7300 (one checkpoint serves both marks);
     # 9000 -> 12000
     assert picked == [3500, 3700, 7300, 12000]
+    # a run shorter than the first mark: its last checkpoint
+    assert [m["cpu_s"] for _, m in peer_curve.pick_checkpoints(run, 4.0)] == [12000]
     # a point evaluated before (then the last checkpoint) stays on the curve, in its place
     done = tmp_path / "curve" / "bc_rnn_image"
     (done / "model_step_0004000").mkdir(parents=True)

@@ -49,7 +49,7 @@ def pick_checkpoints(
             picked.append((path, meta))
             while mark <= meta["cpu_s"]:
                 mark += every_cpu_hours * 3600
-    if picked[-1][0] != saved[-1][0]:
+    if not picked or picked[-1][0] != saved[-1][0]:
         picked.append(saved[-1])
     if done is not None:
         chosen = {path for path, _ in picked}

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.records import append_jsonl, open_jsonl, write_json
+from stablenode_policy.records import append_jsonl, open_jsonl, read_jsonl, write_json
 
 __all__ = [
     "KINDS",
@@ -344,6 +344,10 @@ def train_bc_rnn(
             if sched is not None:
                 sched.load_state_dict(state["lr_schedulers"][k])
         step, cpu_s, wall_s = state["step"], state["cpu_s"], state["wall_s"]
+        # the lines a stopped run logged after its last save are trained and logged again:
+        # drop them (and what earlier stops left twice: the retrained line stands)
+        kept = {r["step"]: r for r in read_jsonl(out / "log.jsonl") if r["step"] <= step}
+        (out / "log.jsonl").write_text("".join(json.dumps(kept[k]) + "\n" for k in sorted(kept)))
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])  # noqa: NPY002
     else:
