@@ -273,6 +273,14 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     # Theorem 1's certificate holds for it (any weights): verify passes, the heading included
     small = ["--samples", "40", "--grid", "2", "--no-progress", "--out", str(tmp_path / "v")]
     assert cli_main(["verify", "--checkpoint", str(out / "model.pt"), *small]) == 0
+    # its fit to its own demo: the closing point against the demo's grasp (and the heading)
+    from stablenode_policy.eval.success import plan_errors
+
+    capsys.readouterr()
+    assert plan_errors.main(["--checkpoint", str(out / "model.pt"), "--dataset", str(data)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("1 plans: lateral error") and "against the demo's grasp" in printed
+    assert ("heading at the closing point" in printed) == (task == "square")
     # evaluate runs it on the task's trials (one here), and refuses another task's recipe
     trials = tmp_path / "eval"
     run = ["evaluate", "--task", task, "--policy", "checkpoint", "--checkpoint",

@@ -11,6 +11,12 @@ height against the cube's centre, and the share of plans that close within 10 an
 laterally. No step is simulated: 1000 trials cost about a minute of one core with soft resets,
 against half an hour to run them. With ``--trials-file`` (an evaluation's ``trials.jsonl`` on
 the same seeds) it also prints the success rate per band of lateral error.
+
+With ``--dataset D`` it plans from the demos' own first frames instead and measures each
+closing point against that demo's grasp (the hand at its last approach step,
+:func:`~stablenode_policy.lift.targets.approach_end`), and, for a model with the heading
+channel, the planned heading there against the demo's: how well a checkpoint fits what it was
+trained on, for Lift and for the tasks (Can, Square) alike.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 
 from stablenode_policy.lift.policy import closing_points
 
-__all__ = ["closing_points", "main", "plan_errors"]
+__all__ = ["closing_points", "demo_errors", "main", "plan_errors"]
 
 #: Lateral error bands (mm) reported with their success rates.
 BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, np.inf)
@@ -89,7 +95,55 @@ def plan_errors(
     ]
 
 
-def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) -> str:
+def demo_errors(
+    checkpoint: str | Path, dataset: str | Path, batch: int = 50
+) -> list[dict[str, Any]]:
+    """One record per demo of ``dataset``: ``demo``, ``cube`` (here: the demo's grasp point),
+    ``closing``, ``lateral_mm``, ``height_mm``, ``closing_step`` as :func:`plan_errors` has
+    them, and ``heading_deg`` (the planned heading at the closing point against the demo's
+    heading at its grasp) for a model with the heading channel."""
+    import torch
+
+    from stablenode_policy.datasets import load_demos, load_headings
+    from stablenode_policy.lift.policy import StableNODEPolicy
+    from stablenode_policy.lift.targets import approach_end
+
+    torch.set_num_threads(1)
+    policy = StableNODEPolicy.load(checkpoint)
+    if policy.config.gripper != "learned":
+        raise ValueError(f"{checkpoint}: only a --gripper learned checkpoint has a closing point")
+    demos = load_demos(dataset)
+    frames = demos.first_frames
+    plans = np.concatenate(
+        [policy.plan(frames[i : i + batch], full=True) for i in range(0, len(frames), batch)]
+    )
+    closing, index = closing_points(plans)
+    pairs = zip(demos.eef_pos, demos.gripper, strict=True)
+    grasp = [approach_end(g, np.asarray(p)[:, 2]) for p, g in pairs]
+    target = np.array([np.asarray(p)[k] for p, k in zip(demos.eef_pos, grasp, strict=True)])
+    headings = load_headings(dataset, demos.names) if policy.config.yaw else None
+    records = []
+    for i, name in enumerate(demos.names):
+        record = {
+            "demo": name,
+            "cube": np.round(target[i], 5).tolist(),
+            "closing": np.round(closing[i], 5).tolist(),
+            "lateral_mm": round(float(np.linalg.norm(closing[i, :2] - target[i, :2]) * 1000), 2),
+            "height_mm": round(float((closing[i, 2] - target[i, 2]) * 1000), 2),
+            "closing_step": int(index[i]),
+        }
+        if headings is not None:
+            error = plans[i, index[i], 7] - headings[i][grasp[i]]
+            record["heading_deg"] = round(float(np.degrees(abs(error))), 2)
+        records.append(record)
+    return records
+
+
+def _summary(
+    records: list[dict[str, Any]], outcomes: dict[int, bool] | None, target: str = "cube"
+) -> str:
+    """The printed summary; ``target`` names what ``cube`` holds (``"grasp"``: a demo's)."""
+    against = "the cube's centre" if target == "cube" else "the demo's grasp"
     lateral = np.array([r["lateral_mm"] for r in records])
     height = np.array([r["height_mm"] for r in records])
     q = np.percentile(lateral, [50, 95, 99])
@@ -97,9 +151,15 @@ def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) ->
         f"{len(records)} plans: lateral error of the closing point median {q[0]:.1f} mm, "
         f"95th percentile {q[1]:.1f} mm, 99th {q[2]:.1f} mm, max {lateral.max():.1f} mm",
         f"within 10 mm: {np.mean(lateral <= 10):.1%}; within 15 mm: {np.mean(lateral <= 15):.1%}",
-        f"height against the cube's centre: median {np.median(height):+.1f} mm, "
+        f"height against {against}: median {np.median(height):+.1f} mm, "
         f"below -20 mm: {np.mean(height < -20):.1%}, above +20 mm: {np.mean(height > 20):.1%}",
     ]
+    if all("heading_deg" in r for r in records):
+        heading = np.array([r["heading_deg"] for r in records])
+        lines.append(
+            f"heading at the closing point: median {np.median(heading):.1f} degrees, "
+            f"90th percentile {np.percentile(heading, 90):.1f}"
+        )
     if all("closing_step" in r for r in records):
         steps = np.array([r["closing_step"] for r in records])
         lines.append(f"closing step of the plan: median {np.median(steps):.0f}, max {steps.max()}")
@@ -110,8 +170,8 @@ def _summary(records: list[dict[str, Any]], outcomes: dict[int, bool] | None) ->
             fit = np.polyfit(cube[:, axis], closing[:, axis], 1)
             spread = np.std(closing[:, axis] - np.polyval(fit, cube[:, axis])) * 1000
             lines.append(
-                f"{name}: closing {name} = {fit[0]:.2f} cube {name} {fit[1] * 1000:+.1f} mm, "
-                f"scatter about it {spread:.1f} mm (a slope of 1: the plan follows the cube)"
+                f"{name}: closing {name} = {fit[0]:.2f} {target} {name} {fit[1] * 1000:+.1f} mm, "
+                f"scatter about it {spread:.1f} mm (a slope of 1: the plan follows the {target})"
             )
     if outcomes:
         lines.append("lateral band (mm)   trials   success")
@@ -138,9 +198,18 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="an evaluation's trials.jsonl on the same seeds: success per error band",
     )
+    p.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="plan from these demos' first frames, against their grasps (Lift or a task)",
+    )
     p.add_argument("--out", type=Path, default=None, help="write the records here (JSONL)")
     args = p.parse_args(argv)
-    records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
+    if args.dataset is not None:
+        records = demo_errors(args.checkpoint, args.dataset)
+    else:
+        records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
     outcomes = None
     if args.trials_file is not None:
         from stablenode_policy.records import read_jsonl
@@ -152,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("".join(json.dumps(r) + "\n" for r in records))
-    print(_summary(records, outcomes))
+    print(_summary(records, outcomes, "cube" if args.dataset is None else "grasp"))
     return 0
 
 

@@ -25,11 +25,14 @@ Recipes of robomimic's next tasks (``stablenode train --task can``), whose model
 attractor at the demos' end point
 (:func:`~stablenode_policy.datasets.training_data.task_training_data`):
 
-- ``can``: the image recipe's model and schedule, the whole pick-and-place learned with the
-  gripper's close and open, 49 samples per demo for its eight phases, and 1000 synthetic
-  demos, the can moved and rendered again (``checkpoints/can200_image.pt``);
+- ``can``: the image recipe's model, the whole pick-and-place learned with the gripper's close
+  and open, 49 samples per demo for its eight phases, 1000 synthetic demos, the can moved and
+  rendered again, and 6000 steps, twice the image recipe's: at 3000 the plans were still
+  several millimetres off at the bin's far edge (``checkpoints/can200_image.pt``);
 - ``square``: Can's recipe; the model also learns the hand's heading (an eighth output), which
-  the tracker turns the hand by (``checkpoints/square200_image.pt``).
+  the tracker turns the hand by, the synthetic nuts are turned as well as moved, and it trains
+  for 12000 steps: at 3000 its plans missed the handle by a median 33 mm on the training
+  frames themselves, at 12000 by 5 mm (``checkpoints/square200_image.pt``).
 """
 
 from __future__ import annotations
@@ -123,11 +126,13 @@ _IMAGE = {
     "lr_end": 3e-4,
 }
 
-# The tasks' (Can, Square): the image recipe's model and schedule, 49 samples per demo for
-# their phases, and 1000 synthetic demos with the object moved (datasets.augment_tasks).
+# The tasks' (Can, Square): the image recipe's model and its schedule twice as long, 49
+# samples per demo for their phases, and 1000 synthetic demos with the object moved
+# (datasets.augment_tasks).
 _TASK = {k: v for k, v in _IMAGE.items() if not k.startswith("augment")} | {
     "samples": 49,
     "augment": 1000,
+    "steps": 6000,
 }
 
 #: Every named recipe, the default first.
@@ -170,7 +175,7 @@ LIFT_RECIPES: dict[str, LiftRecipe] = {
         LiftRecipe(
             "square",
             "Square from pixels alone: Can's recipe, the hand's heading learned too",
-            _TASK,
+            _TASK | {"steps": 12000},
             "square200_image.pt",
             task="square",
         ),
