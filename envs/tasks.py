@@ -133,7 +133,9 @@ def placement_region(sim_env: Any) -> tuple[np.ndarray, np.ndarray]:
     a task's object: its own sampler's ranges around the sampler's reference point, shrunk by
     the object's horizontal radius where the sampler keeps the whole object inside them
     (``ensure_object_boundary_in_range``, as for Can's bin; Square's nut is not held in)."""
-    name = next(t.object for t in TASKS.values() if t.env_name == type(sim_env).__name__)
+    name = next((t.object for t in TASKS.values() if t.env_name == type(sim_env).__name__), None)
+    if name is None:
+        raise ValueError(f"{type(sim_env).__name__} is not one of the tasks {sorted(TASKS)}")
     for sampler in sim_env.placement_initializer.samplers.values():
         objects = {o.name: o for o in sampler.mujoco_objects}
         if name in objects:
