@@ -162,17 +162,15 @@ def task_augment(
             sim.forward()
             qpos = np.array(sim.data.get_joint_qpos(joint))  # free joint: position, wxyz
             grasp = np.asarray(eef_pos[j], np.float64)[grasps[j], :2]
-            shift = np.zeros(3)
-            shift[:2] = xy - grasp  # the grasp point moved with the object...
-            if yaw is not None:  # ...and turned with Square's nut about its centre
+            arm = grasp - qpos[:2]  # the grasp point from the object's centre
+            if yaw is not None:  # Square's nut turns about its centre, the grasp with it
                 turns[i] = _draw_turn(sim_env, rng)
                 c, s = math.cos(turns[i]), math.sin(turns[i])
-                arm = grasp - qpos[:2]
-                shift[:2] += np.array([[c, -s], [s, c]]) @ arm
+                arm = np.array([[c, -s], [s, c]]) @ arm
                 quat = quat_multiply(yaw_quat(turns[i]), qpos[[4, 5, 6, 3]])
                 qpos[3:] = quat[[3, 0, 1, 2]]
-            else:
-                shift[:2] += grasp - qpos[:2]
+            shift = np.zeros(3)
+            shift[:2] = xy + arm - grasp  # where the grasp point is now, less where it was
             qpos[:2] = xy
             sim.data.set_joint_qpos(joint, qpos)
             sim.forward()
