@@ -6,9 +6,9 @@ phase starts, tracked with the Lift tracker's control law
 - **Can**: above the can, down around it, close, up out of bin 1, over the can's quadrant of
   bin 2, down, open, up (the hand must end away from the can). The can is symmetric about its
   axis, so the hand keeps its start yaw.
-- **Square**: turn the hand to the handle's yaw above it, down, close, up; turn the nut to the
-  square peg's orientation (its yaw modulo a quarter turn) while carrying it over the peg,
-  centred by the live nut position; down around the peg, open, up.
+- **Square**: turn the hand along the handle, down, close, up; turn the nut to the square
+  peg's orientation with the handle to the side (at most a quarter turn) while carrying it
+  over the peg, centred by the live nut position; down around the peg, open, up.
 
 A demonstrator knows the true scene (the object's pose from the observation, the goal from the
 simulator, as robomimic's human operators see it) and is seeded per episode for variety: each
@@ -29,6 +29,7 @@ from stablenode_policy.lift.tracker import TrackerConfig, tracking_action
 
 __all__ = [
     "EXPERTS",
+    "PLACED_YAW",
     "YAW_WINDOW",
     "Phase",
     "PhaseExpert",
@@ -177,27 +178,31 @@ def can_phases(rng: np.random.Generator) -> list[Phase]:
 YAW_WINDOW = (-1.8, 3.8)
 
 
+#: Square's hand heading once the nut is placed, radians from the reset heading: along a handle
+#: that points to the side (the peg's orientations with the handle left or right of it).
+PLACED_YAW = math.pi / 2
+
+
 def grasp_turn(want: float) -> float:
     """Square's turn of the hand from its reset heading, radians, to grasp a handle that lies
     ``want`` from that heading: along the handle either way round (the levelled hand is
-    symmetric under half a turn), the smaller turn that stays 0.4 rad inside
-    :data:`YAW_WINDOW`."""
-    lo, hi = YAW_WINDOW
-    turns = [_wrap(want, math.pi) + k * math.pi for k in (0, -1, 1)]
-    return next((y for y in turns if lo + 0.4 <= y <= hi - 0.4), turns[0])
+    symmetric under half a turn), the one within a quarter turn of :data:`PLACED_YAW`, so in
+    ``[0, pi)``, well inside :data:`YAW_WINDOW`.
+
+    Of the rules that keep the hand inside the window, this one changes its choice at the
+    fewest nut headings (two, where the handle points straight away from or towards the
+    robot), and the carry then turns the nut at most a quarter turn."""
+    return _wrap(want - PLACED_YAW, math.pi) + PLACED_YAW
 
 
 def placing_turn(heading: float, yaw: float) -> float:
-    """Square's turn of the held nut over the peg, radians: to one of the peg's orientations
-    (a quarter turn apart) with the handle (world heading ``heading``) towards the robot or
-    sideways, never away (the hand could not reach beyond the peg), by the smallest turn that
-    keeps the hand's heading (``yaw`` from its reset heading) inside :data:`YAW_WINDOW`."""
-    lo, hi = YAW_WINDOW
-    turns = sorted(
-        (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi, math.pi / 2, -math.pi / 2)),
-        key=abs,
-    )
-    return next((d for d in turns if lo <= yaw + d <= hi), turns[0])
+    """Square's turn of the held nut over the peg, radians: to the peg's orientation with the
+    handle (world heading ``heading``) to the side, left or right, whichever leaves the hand
+    (``yaw`` from its reset heading) nearest :data:`PLACED_YAW`. Never away from the robot
+    (the hand could not reach beyond the peg); after :func:`grasp_turn` the turn is at most a
+    quarter turn and the hand ends at :data:`PLACED_YAW` (to the reset heading's yaw)."""
+    turns = (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi / 2, -math.pi / 2))
+    return min(turns, key=lambda d: abs(yaw + d - PLACED_YAW))
 
 
 def square_phases(rng: np.random.Generator) -> list[Phase]:

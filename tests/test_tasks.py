@@ -4,6 +4,7 @@ this package's reader and by robomimic's own SequenceDataset."""
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 
@@ -39,6 +40,40 @@ def test_yaw_of_reads_the_heading_about_the_vertical():
 
     half = 0.7
     assert yaw_of([0.0, 0.0, math.sin(half / 2), math.cos(half / 2)]) == pytest.approx(half)
+
+
+def test_square_demonstrator_grasps_along_the_handle_and_places_it_to_the_side():
+    """Round the whole circle of nut headings: the grasp heading lies along the handle inside
+    the hand's reach, the carry turns the nut at most a quarter turn to a peg orientation with
+    the handle to the side, the hand ends at PLACED_YAW, and the choices change at exactly two
+    headings (the handle straight away from the robot and straight towards it)."""
+    from stablenode_policy.datasets.task_experts import (
+        PLACED_YAW,
+        YAW_WINDOW,
+        _wrap,
+        grasp_turn,
+        placing_turn,
+    )
+
+    switches, previous = [], None
+    for heading in np.linspace(-math.pi, math.pi, 3601)[:-1]:
+        for start in (-0.05, 0.0, 0.05):  # the hand's heading at reset, world frame
+            grasp = grasp_turn(heading - start)
+            assert YAW_WINDOW[0] + 0.4 <= grasp <= YAW_WINDOW[1] - 0.4
+            assert abs(_wrap(start + grasp - heading, math.pi)) < 1e-9  # along the handle
+            turn = placing_turn(heading, grasp)
+            assert abs(turn) <= math.pi / 2 + 0.05 + 1e-9
+            placed = _wrap(heading + turn, 2 * math.pi)
+            assert min(abs(placed - math.pi / 2), abs(placed + math.pi / 2)) < 1e-9
+            assert grasp + turn == pytest.approx(PLACED_YAW - start, abs=1e-9)
+        choice = (grasp_turn(heading), placing_turn(heading, grasp_turn(heading)))
+        if (
+            previous is not None
+            and max(abs(a - b) for a, b in zip(choice, previous, strict=True)) > 0.5
+        ):
+            switches.append(round(math.degrees(heading)))
+        previous = choice
+    assert switches == [0]  # and at +-180, where the sweep starts and ends
 
 
 @pytest.fixture(scope="module", params=TASK_NAMES)
@@ -281,6 +316,19 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     printed = capsys.readouterr().out
     assert printed.startswith("1 plans: lateral error") and "against the demo's grasp" in printed
     assert ("heading at the closing point" in printed) == (task == "square")
+    # and on the task's own scenes, against where the demonstrator grasps there
+    errors = tmp_path / "errors.jsonl"
+    scenes = ["--checkpoint", str(out / "model.pt"), "--task", task, "--trials", "2"]
+    assert plan_errors.main([*scenes, "--seed", "7", "--out", str(errors)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("2 plans: lateral error") and "the demonstrator's grasp" in printed
+    records = [json.loads(line) for line in errors.read_text().splitlines()]
+    assert [r["seed"] for r in records] == [7, 8]
+    assert all(("heading_deg" in r) == (task == "square") for r in records)
+    assert all(0 <= r.get("heading_deg", 0) <= 90 for r in records)  # modulo half a turn
+    other = {"can": "square", "square": "can"}[task]
+    with pytest.raises(ValueError, match="not --task"):
+        plan_errors.main(["--checkpoint", str(out / "model.pt"), "--task", other])
     # evaluate runs it on the task's trials (one here), and refuses another task's recipe
     trials = tmp_path / "eval"
     run = ["evaluate", "--task", task, "--policy", "checkpoint", "--checkpoint",
@@ -357,3 +405,31 @@ def test_a_synthetic_square_demo_turns_the_nut_and_the_grasp_and_heading_with_it
         np.testing.assert_allclose(path[[0, -1]], pos[[0, -1]])
         np.testing.assert_allclose(yaw[[0, -1]], heading[[0, -1]])
         assert np.abs(frame.astype(int) - demo.first_frames[0]).sum(axis=-1).max() > 100
+
+
+def test_a_square_summary_counts_success_by_the_nuts_heading(tmp_path):
+    """Trial records with a heading each: the bins count them where their heading lies (the
+    bin edges included, -180 and +180 the same heading), the table and figure are written."""
+    import json
+
+    from stablenode_policy.eval.success.report import heading_bins, summarize
+
+    degrees = [-180, -179, -150.5, -1, 0, 29.9, 30, 90, 179.9, 180]
+    success = [1, 0, 1, 1, 0, 1, 1, 0, 1, 1]
+    records = [
+        {"trial": i, "seed": i, "object": [0, 0, 0.9], "object_yaw": math.radians(a)}
+        | {"success": bool(s), "steps": 100, "failure": None if s else "missed grasp"}
+        for i, (a, s) in enumerate(zip(degrees, success, strict=True))
+    ]
+    bins = heading_bins(records)
+    assert len(bins) == 12 and sum(n for _, n in bins) == len(records)
+    assert bins[0] == [3, 4]  # -180, -179, -150.5 and +180
+    assert bins[5] == [1, 1] and bins[6] == [1, 2] and bins[7] == [1, 1] and bins[9] == [0, 1]
+    (tmp_path / "checkpoint").mkdir()
+    lines = "".join(json.dumps(r) + "\n" for r in records)
+    (tmp_path / "checkpoint" / "trials.jsonl").write_text(lines)
+    rows = summarize(tmp_path, ["checkpoint"], len(records), by_heading=True)
+    assert rows["checkpoint"]["by_heading"] == bins
+    assert "| checkpoint | 3/4 | 0/0 |" in (tmp_path / "summary.md").read_text()
+    assert (tmp_path / "success_by_heading.png").stat().st_size > 0
+    assert "by_heading" not in summarize(tmp_path, ["checkpoint"], len(records))["checkpoint"]

@@ -164,7 +164,8 @@ def _run_task(args: argparse.Namespace, policies: list[str]) -> int:
             task=args.task,
             task_config={} if args.horizon is None else {"horizon": args.horizon},
         )
-    rows = summarize(args.out, policies, args.trials)
+    # Square's nut has a heading that decides the grasp; Can's can is round
+    rows = summarize(args.out, policies, args.trials, by_heading=args.task == "square")
     print((args.out / "summary.md").read_text(), end="")
     for policy, row in rows.items():
         lo, hi = row["wilson95"]

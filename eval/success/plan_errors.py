@@ -17,6 +17,12 @@ closing point against that demo's grasp (the hand at its last approach step,
 :func:`~stablenode_policy.lift.targets.approach_end`), and, for a model with the heading
 channel, the planned heading there against the demo's: how well a checkpoint fits what it was
 trained on, for Lift and for the tasks (Can, Square) alike.
+
+With ``--task can|square`` it resets that task's scenes (trial ``i`` with seed ``--seed + i``,
+as ``stablenode evaluate --task`` does) and measures each closing point against where the
+task's demonstrator would grasp in that scene (the can's centre, the nut's handle site) and,
+for Square, the planned heading against the demonstrator's grasp heading, either way round
+along the handle: how well a task checkpoint plans on scenes it was not trained on.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import numpy as np
 
 from stablenode_policy.lift.policy import closing_points
 
-__all__ = ["closing_points", "demo_errors", "main", "plan_errors"]
+__all__ = ["closing_points", "demo_errors", "main", "plan_errors", "task_errors"]
 
 #: Lateral error bands (mm) reported with their success rates.
 BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, np.inf)
@@ -139,11 +145,81 @@ def demo_errors(
     return records
 
 
+def task_errors(
+    checkpoint: str | Path, task: str, trials: int = 1000, seed: int = 0, batch: int = 50
+) -> list[dict[str, Any]]:
+    """One record per scene of ``task`` (trial ``i`` on seed ``seed + i``): ``trial``, ``seed``,
+    ``cube`` (here: where the demonstrator grasps), ``closing``, ``lateral_mm``, ``height_mm``,
+    ``closing_step`` as :func:`plan_errors` has them, ``object_yaw`` (radians) and, for a model
+    with the heading channel, ``heading_deg``: the planned heading at the closing point against
+    the demonstrator's grasp heading, modulo half a turn (the hand is symmetric under it)."""
+    import math
+
+    import torch
+
+    from stablenode_policy.datasets.collect_tasks import scene_facts
+    from stablenode_policy.datasets.task_experts import _wrap, grasp_turn
+    from stablenode_policy.envs.tasks import TaskEnv
+    from stablenode_policy.eval.success.scene import check_task_checkpoint
+    from stablenode_policy.lift.policy import StableNODEPolicy
+    from stablenode_policy.lift.rotations import yaw_of
+
+    check_task_checkpoint(checkpoint, task)
+    torch.set_num_threads(1)
+    policy = StableNODEPolicy.load(checkpoint)
+    if policy.config.gripper != "learned":
+        raise ValueError(f"{checkpoint}: only a --gripper learned checkpoint has a closing point")
+    env = TaskEnv(task=task)
+    frames, grasps, headings, yaws = [], [], [], []
+    try:
+        for i in range(trials):
+            obs, _ = env.reset(seed=seed + i)
+            frames.append(obs["agentview_image"])
+            yaws.append(yaw_of(obs["object_quat"]))
+            facts = scene_facts(task, env.sim_env, obs)
+            if "handle" in facts:  # Square: the handle site, the hand along the handle
+                handle = facts["handle"](obs)
+                radial = (handle - obs["object_pos"])[:2]
+                want = math.atan2(radial[1], radial[0]) - facts["start_yaw"]
+                grasps.append(handle)
+                headings.append(grasp_turn(want))
+            else:  # Can: the can's centre
+                grasps.append(np.asarray(obs["object_pos"], dtype=np.float64))
+    finally:
+        env.close()
+    plans = np.concatenate(
+        [policy.plan(np.stack(frames[i : i + batch]), full=True) for i in range(0, trials, batch)]
+    )
+    closing, index = closing_points(plans)
+    target = np.array(grasps)
+    records = []
+    for i in range(trials):
+        record = {
+            "trial": i,
+            "seed": seed + i,
+            "cube": np.round(target[i], 5).tolist(),
+            "closing": np.round(closing[i], 5).tolist(),
+            "lateral_mm": round(float(np.linalg.norm(closing[i, :2] - target[i, :2]) * 1000), 2),
+            "height_mm": round(float((closing[i, 2] - target[i, 2]) * 1000), 2),
+            "closing_step": int(index[i]),
+            "object_yaw": round(float(yaws[i]), 6),
+        }
+        if policy.config.yaw and headings:
+            error = _wrap(float(plans[i, index[i], 7]) - headings[i], math.pi)
+            record["heading_deg"] = round(math.degrees(abs(error)), 2)
+        records.append(record)
+    return records
+
+
 def _summary(
     records: list[dict[str, Any]], outcomes: dict[int, bool] | None, target: str = "cube"
 ) -> str:
-    """The printed summary; ``target`` names what ``cube`` holds (``"grasp"``: a demo's)."""
-    against = "the cube's centre" if target == "cube" else "the demo's grasp"
+    """The printed summary; ``target`` names what ``cube`` holds (``"grasp"``: a demo's,
+    ``"scene"``: the demonstrator's grasp in the scene)."""
+    against = {"cube": "the cube's centre", "grasp": "the demo's grasp"}.get(
+        target, "the demonstrator's grasp"
+    )
+    target = "cube" if target == "cube" else "grasp"
     lateral = np.array([r["lateral_mm"] for r in records])
     height = np.array([r["height_mm"] for r in records])
     q = np.percentile(lateral, [50, 95, 99])
@@ -204,10 +280,20 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="plan from these demos' first frames, against their grasps (Lift or a task)",
     )
+    p.add_argument(
+        "--task",
+        choices=("can", "square"),
+        default=None,
+        help="plan on this task's scenes, against where its demonstrator grasps",
+    )
     p.add_argument("--out", type=Path, default=None, help="write the records here (JSONL)")
     args = p.parse_args(argv)
+    if args.dataset is not None and args.task is not None:
+        p.error("--dataset and --task: one or the other")
     if args.dataset is not None:
         records = demo_errors(args.checkpoint, args.dataset)
+    elif args.task is not None:
+        records = task_errors(args.checkpoint, args.task, args.trials, args.seed)
     else:
         records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
     outcomes = None
@@ -221,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("".join(json.dumps(r) + "\n" for r in records))
-    print(_summary(records, outcomes, "cube" if args.dataset is None else "grasp"))
+    target = "grasp" if args.dataset else "scene" if args.task else "cube"
+    print(_summary(records, outcomes, target))
     return 0
 
 

@@ -2,9 +2,10 @@
 
 Holds :func:`wilson_interval` (the 95% interval of a success rate) and :func:`summarize`, which
 writes ``OUT/summary.json``, ``OUT/summary.md``, ``OUT/success_map.png`` (outcomes over the
-cube rectangle, or over where pushed cubes ended up) and ``OUT/paths.png`` (planned against
-executed end-effector paths). Reads the records with
-:func:`~stablenode_policy.eval.success.evaluate.load_records` and takes
+cube rectangle, or over where pushed cubes ended up), ``OUT/paths.png`` (planned against
+executed end-effector paths) and, for trials that record the object's heading (Square's nut),
+the success rate by that heading (``OUT/success_by_heading.png`` and a table). Reads the
+records with :func:`~stablenode_policy.eval.success.evaluate.load_records` and takes
 :data:`~stablenode_policy.eval.success.trials.PATH_TRIALS` from the worker side; matplotlib is
 imported only when the figures are drawn.
 """
@@ -23,7 +24,7 @@ from stablenode_policy.eval.success.evaluate import load_records
 from stablenode_policy.eval.success.trials import PATH_TRIALS
 from stablenode_policy.records import save_figure
 
-__all__ = ["summarize", "wilson_interval"]
+__all__ = ["heading_bins", "summarize", "wilson_interval"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -36,8 +37,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str, Any]:
-    """Writes ``summary.json``, ``summary.md`` and the figures; returns the summary."""
+def summarize(
+    out: str | Path, policies: Sequence[str], trials: int, by_heading: bool = False
+) -> dict[str, Any]:
+    """Writes ``summary.json``, ``summary.md`` and the figures; returns the summary.
+    ``by_heading``: also the success rate by the object's recorded heading."""
     out = Path(out)
     rows = {}
     for policy in policies:
@@ -62,6 +66,8 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
         failures = [r["failure"] for r in records if r.get("failure")]
         if failures:  # a task's trials (Can, Square) say how they failed
             rows[policy]["failures"] = {f: failures.count(f) for f in sorted(set(failures))}
+        if by_heading and records and all("object_yaw" in r for r in records):
+            rows[policy]["by_heading"] = heading_bins(records)
     (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
     lines = [
         "| policy | trials | success | 95% Wilson | median steps to success | errors |",
@@ -78,9 +84,62 @@ def summarize(out: str | Path, policies: Sequence[str], trials: int) -> dict[str
         if "failures" in row:
             counts = ", ".join(f"{k} {v}" for k, v in row["failures"].items())
             lines.append(f"\n{policy}'s failures: {counts}")
+    headed = [policy for policy, row in rows.items() if "by_heading" in row]
+    if headed:
+        lines += [
+            "",
+            f"success by the object's heading ({HEADING_BIN} degree bins, successes/trials):",
+            "",
+        ]
+        starts = range(-180, 180, HEADING_BIN)
+        lines.append("| policy | " + " | ".join(f"{a}..{a + HEADING_BIN}" for a in starts) + " |")
+        lines.append("|---|" + "---|" * len(starts))
+        for policy in headed:
+            cells = (f"{k}/{n}" for k, n in rows[policy]["by_heading"])
+            lines.append(f"| {policy} | " + " | ".join(cells) + " |")
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     _figures(out, policies, trials)
+    if headed:
+        _heading_figure(out, {policy: rows[policy]["by_heading"] for policy in headed})
     return rows
+
+
+#: The width of :func:`heading_bins`'s bins, degrees (a divisor of 360).
+HEADING_BIN = 30
+
+
+def heading_bins(records: Sequence[dict[str, Any]], width: int = HEADING_BIN) -> list[list[int]]:
+    """``[successes, trials]`` in each ``width``-degree bin of the records' ``object_yaw``
+    (radians), from -180 degrees up."""
+    counts = [[0, 0] for _ in range(360 // width)]
+    for r in records:
+        degrees = (math.degrees(r["object_yaw"]) + 180.0) % 360.0
+        cell = counts[min(int(degrees // width), len(counts) - 1)]
+        cell[0] += bool(r["success"])
+        cell[1] += 1
+    return counts
+
+
+def _heading_figure(out: Path, rows: dict[str, list[list[int]]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    for policy, counts in rows.items():
+        width = 360 // len(counts)
+        centres = np.arange(-180 + width / 2, 180, width)
+        rate = np.array([k / n if n else np.nan for k, n in counts])
+        bands = np.array([wilson_interval(k, n) for k, n in counts])
+        ax.plot(centres, 100 * rate, "o-", ms=4, label=policy)
+        ax.fill_between(centres, 100 * bands[:, 0], 100 * bands[:, 1], alpha=0.15)
+    ax.set(xlabel="object heading at reset (degrees)", ylabel="success (%)", ylim=(0, 102))
+    ax.set_xticks(range(-180, 181, 45))
+    ax.set_title("success by the object's heading (95% Wilson bands)")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    save_figure(fig, out / "success_by_heading.png", dpi=120)
 
 
 def _cube_xy(record: dict[str, Any]) -> list[float]:
