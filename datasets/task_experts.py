@@ -7,7 +7,7 @@ phase starts, tracked with the Lift tracker's control law
   bin 2, down, open, up (the hand must end away from the can). The can is symmetric about its
   axis, so the hand keeps its start yaw.
 - **Square**: turn the hand along the handle, down, close, up; turn the nut to the square
-  peg's orientation with the handle to the side (at most a quarter turn) while carrying it
+  peg's orientation with the handle to the side while carrying it
   over the peg, centred by the live nut position; down around the peg, open, up.
 
 A demonstrator knows the true scene (the object's pose from the observation, the goal from the
@@ -29,6 +29,7 @@ from stablenode_policy.lift.tracker import TrackerConfig, tracking_action
 
 __all__ = [
     "EXPERTS",
+    "GRASP_YAW",
     "PLACED_YAW",
     "YAW_WINDOW",
     "Phase",
@@ -182,25 +183,31 @@ YAW_WINDOW = (-1.8, 3.8)
 #: that points to the side (the peg's orientations with the handle left or right of it).
 PLACED_YAW = math.pi / 2
 
+#: The middle of Square's grasp headings, radians from the reset heading: :func:`grasp_turn`
+#: keeps within a quarter turn of it, so in ``[-0.57, 2.57)``. Measured with a rule that turned
+#: the hand up to pi (234 trials): 8 of the 35 grasps with the hand turned more than 2.82 rad
+#: missed (the handle pointing at the robot, the hand near the arm's base), none of the 199
+#: below; the first rule's 1000 trials, turning it from -1.4 to 1.74, missed none.
+GRASP_YAW = 1.0
+
 
 def grasp_turn(want: float) -> float:
     """Square's turn of the hand from its reset heading, radians, to grasp a handle that lies
     ``want`` from that heading: along the handle either way round (the levelled hand is
-    symmetric under half a turn), the one within a quarter turn of :data:`PLACED_YAW`, so in
-    ``[0, pi)``, well inside :data:`YAW_WINDOW`.
+    symmetric under half a turn), the one within a quarter turn of :data:`GRASP_YAW`.
 
-    Of the rules that keep the hand inside the window, this one changes its choice at the
-    fewest nut headings (two, where the handle points straight away from or towards the
-    robot), and the carry then turns the nut at most a quarter turn."""
-    return _wrap(want - PLACED_YAW, math.pi) + PLACED_YAW
+    Of the rules that keep the hand where it grasps, this one changes its choice at the fewest
+    nut headings (two, half a turn apart), and the carry then turns the nut at most
+    ``pi - GRASP_YAW`` (to :data:`PLACED_YAW`)."""
+    return _wrap(want - GRASP_YAW, math.pi) + GRASP_YAW
 
 
 def placing_turn(heading: float, yaw: float) -> float:
     """Square's turn of the held nut over the peg, radians: to the peg's orientation with the
     handle (world heading ``heading``) to the side, left or right, whichever leaves the hand
     (``yaw`` from its reset heading) nearest :data:`PLACED_YAW`. Never away from the robot
-    (the hand could not reach beyond the peg); after :func:`grasp_turn` the turn is at most a
-    quarter turn and the hand ends at :data:`PLACED_YAW` (to the reset heading's yaw)."""
+    (the hand could not reach beyond the peg); after :func:`grasp_turn` the hand ends at
+    :data:`PLACED_YAW` (to the reset heading's yaw)."""
     turns = (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi / 2, -math.pi / 2))
     return min(turns, key=lambda d: abs(yaw + d - PLACED_YAW))
 

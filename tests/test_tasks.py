@@ -44,10 +44,11 @@ def test_yaw_of_reads_the_heading_about_the_vertical():
 
 def test_square_demonstrator_grasps_along_the_handle_and_places_it_to_the_side():
     """Round the whole circle of nut headings: the grasp heading lies along the handle inside
-    the hand's reach, the carry turns the nut at most a quarter turn to a peg orientation with
-    the handle to the side, the hand ends at PLACED_YAW, and the choices change at exactly two
-    headings (the handle straight away from the robot and straight towards it)."""
+    the hand's reach, the carry turns the nut to a peg orientation with the handle to the side,
+    the hand ends at PLACED_YAW, and the choices change at exactly two headings, half a turn
+    apart."""
     from stablenode_policy.datasets.task_experts import (
+        GRASP_YAW,
         PLACED_YAW,
         YAW_WINDOW,
         _wrap,
@@ -59,10 +60,10 @@ def test_square_demonstrator_grasps_along_the_handle_and_places_it_to_the_side()
     for heading in np.linspace(-math.pi, math.pi, 3601)[:-1]:
         for start in (-0.05, 0.0, 0.05):  # the hand's heading at reset, world frame
             grasp = grasp_turn(heading - start)
-            assert YAW_WINDOW[0] + 0.4 <= grasp <= YAW_WINDOW[1] - 0.4
+            assert YAW_WINDOW[0] + 0.4 <= grasp <= 2.6  # where the hand was measured to grasp
             assert abs(_wrap(start + grasp - heading, math.pi)) < 1e-9  # along the handle
             turn = placing_turn(heading, grasp)
-            assert abs(turn) <= math.pi / 2 + 0.05 + 1e-9
+            assert abs(turn) <= math.pi - GRASP_YAW + 0.05 + 1e-9
             placed = _wrap(heading + turn, 2 * math.pi)
             assert min(abs(placed - math.pi / 2), abs(placed + math.pi / 2)) < 1e-9
             assert grasp + turn == pytest.approx(PLACED_YAW - start, abs=1e-9)
@@ -73,7 +74,8 @@ def test_square_demonstrator_grasps_along_the_handle_and_places_it_to_the_side()
         ):
             switches.append(round(math.degrees(heading)))
         previous = choice
-    assert switches == [0]  # and at +-180, where the sweep starts and ends
+    edge = math.degrees(GRASP_YAW - math.pi / 2)
+    assert switches == [round(edge), round(edge + 180)]
 
 
 @pytest.fixture(scope="module", params=TASK_NAMES)
