@@ -20,9 +20,10 @@ trained on, for Lift and for the tasks (Can, Square) alike.
 
 With ``--task can|square`` it resets that task's scenes (trial ``i`` with seed ``--seed + i``,
 as ``stablenode evaluate --task`` does) and measures each closing point against where the
-task's demonstrator would grasp in that scene (the can's centre, the nut's handle site) and,
-for Square, the planned heading against the demonstrator's grasp heading, either way round
-along the handle: how well a task checkpoint plans on scenes it was not trained on.
+task's demonstrator aims its grasp in that scene (the can's centre, the nut's handle site; the
+height is against the site's) and, for Square, the planned heading against the demonstrator's
+grasp heading, either way round along the handle: how well a task checkpoint plans on scenes
+it was not trained on.
 """
 
 from __future__ import annotations
@@ -217,7 +218,7 @@ def _summary(
     """The printed summary; ``target`` names what ``cube`` holds (``"grasp"``: a demo's,
     ``"scene"``: the demonstrator's grasp in the scene)."""
     against = {"cube": "the cube's centre", "grasp": "the demo's grasp"}.get(
-        target, "the demonstrator's grasp"
+        target, "the demonstrator's grasp site"
     )
     target = "cube" if target == "cube" else "grasp"
     lateral = np.array([r["lateral_mm"] for r in records])
