@@ -495,3 +495,48 @@ def test_evaluate_hands_the_stall_rule_to_the_learned_tracker(capsys):
     assert _make_policy(spec).policy.tracker.config.stall_steps == 0
     assert cli_main(["evaluate", "--policy", "blind", "--stall-steps", "-1"]) == 2
     assert "--stall-steps" in capsys.readouterr().err
+
+
+def test_the_heading_channels_scale_is_a_unit_only(tmp_path):
+    """``yaw_scale`` changes how much the heading weighs in the loss, nothing a user sees: the
+    targets carry the heading times the scale, the attractor is the goal's heading in the
+    channel's units, and the policy's plans give the heading back in radians."""
+    paths, grippers, _ = synthetic_demos(2)
+    headings = [np.linspace(0.0, 1.2, len(p)) for p in paths]
+    goal = (0.0, 0.0, 0.95, -1.0, 1.2)
+    targets = {}
+    for scale in (1.0, 0.25):
+        config = LiftModelConfig(
+            gripper="learned", goals=(goal,), yaw=True, yaw_scale=scale, samples=20, **TINY
+        )
+        norm = fit_normalization(config, paths, grippers)
+        targets[scale] = z = prepare_targets(config, norm, paths, grippers, yaw=headings)
+        assert z.shape == (2, 20, 8) and np.ptp(z[..., 7]) > 0.1 * scale
+        torch.manual_seed(0)
+        model = build_lift_model(config, norm)
+        with torch.no_grad():
+            for p in model.flow.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+            model.sync_attractors()
+            x_star = model.latent_attractors()
+            np.testing.assert_allclose(model.decode(x_star)[0, 7].item(), 1.2 * scale, atol=1e-5)
+        path = tmp_path / f"yaw{scale}.pt"
+        save_checkpoint(
+            path,
+            "lift",
+            model_config=config.to_dict(),
+            state_dict=model.state_dict(),
+            normalization=norm.to_dict(),
+        )
+        policy = StableNODEPolicy.load(path)
+        frame = np.random.default_rng(0).integers(0, 256, (1, 84, 84, 3), dtype=np.uint8)
+        with torch.no_grad():
+            from stablenode_policy.encoders import images_to_tensor
+
+            z0 = model.decode(model.encode(images_to_tensor(frame)))[0, 7].item()
+        plan = policy.plan(frame, full=True)[0]
+        assert plan[0, 7] == pytest.approx(z0 / scale, abs=1e-5)  # radians
+    np.testing.assert_allclose(targets[0.25][..., :7], targets[1.0][..., :7])
+    np.testing.assert_allclose(targets[0.25][..., 7], 0.25 * targets[1.0][..., 7], atol=1e-12)
+    with pytest.raises(ValueError, match="yaw_scale"):
+        LiftModelConfig(gripper="learned", yaw=True, yaw_scale=0.0)

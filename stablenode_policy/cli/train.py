@@ -49,6 +49,7 @@ _MODEL_FIELDS = (
     "icnn_hidden",
     "flow_hidden",
     "context_dims",
+    "yaw_scale",
 )
 _MODEL_FLAGS = {"encoder_head": "--encoder", "nominal_hidden": "--hidden"}
 
@@ -124,6 +125,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(0: the paper's model, whose latent start the flow ties to the path's start)",
         "channels": "the encoder's conv widths (default: 32 32 64 64, or 16 16 16 16 with "
         "--encoder keypoints)",
+        "yaw_scale": "model units per radian of the heading channel (--task square); a unit "
+        "of position is 10 cm, and the loss weighs every channel alike",
     }
     add_config_options(
         p,

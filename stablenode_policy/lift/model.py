@@ -121,6 +121,11 @@ class LiftModelConfig(ConfigDict):
         yaw: An output channel for the hand's heading (radians about the world's vertical,
             from the reset heading) after the gripper's, for a task that turns the hand
             (Square); a goal then also gives it, ``(x, y, z, gripper, yaw)``.
+        yaw_scale: Model units per radian of the heading channel (``yaw``). The average
+            Hausdorff distance weighs all channels alike, and a model unit of position is
+            ``pos_scale`` metres: at 1.0 a radian of heading weighs as much as 10 cm of the
+            hand's path, so a demonstrator that turns the hand far makes the heading crowd
+            the grasp's position out of the match.
         pos_scale: :math:`\\sigma_p`, metres per model unit.
         velocity_rms: RMS of the demos' velocity channels in model units (sets
             :math:`\\sigma_v`). The average Hausdorff distance weighs all channels alike; a
@@ -161,6 +166,7 @@ class LiftModelConfig(ConfigDict):
     goals: tuple[tuple[float, float, float, float], ...] = ()
     level: bool = False
     yaw: bool = False
+    yaw_scale: float = 1.0
     pos_scale: float = 0.1
     velocity_rms: float = 0.25
 
@@ -195,6 +201,7 @@ class LiftModelConfig(ConfigDict):
         context = check_int("context_dims", self.context_dims, 0, 64)
         object.__setattr__(self, "context_dims", context)
         positive = ("eps", "s", "alpha", "lift_height", "pos_scale", "velocity_rms", "input_scale")
+        positive += ("yaw_scale",)
         for name in positive:
             check_number(name, getattr(self, name), 0, strict=True, finite=True)
         # Fail here, not at the first solve.
@@ -276,7 +283,9 @@ def _attractors_model_units(config: LiftModelConfig, norm: OutputNormalization) 
     if config.gripper == "learned":
         closed = np.ones((len(z), 1))  # the paper's attractors: lifted, the gripper closed
         grip = np.array([row[3:] for row in config.goals]) if config.goals else closed
-        z = np.concatenate([z, grip], axis=1)  # and a goal's heading, with yaw
+        if config.yaw:  # a goal's heading, in the channel's units
+            grip = grip * [1.0, config.yaw_scale]
+        z = np.concatenate([z, grip], axis=1)
     return z
 
 

@@ -232,7 +232,10 @@ class StableNODEPolicy:
         if not full:
             return pos
         vel = z[..., 3:6] * self.norm.vel_scale * self.norm.pos_scale / self.norm.steps_per_time
-        return np.concatenate([pos, vel, z[..., 6:]], axis=-1)
+        rest = z[..., 6:].copy()
+        if self.config.yaw:  # the heading in radians
+            rest[..., 1] /= self.config.yaw_scale
+        return np.concatenate([pos, vel, rest], axis=-1)
 
     def reset(self) -> None:
         """Forgets the plan; the next call plans from its observation's image."""

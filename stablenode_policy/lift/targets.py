@@ -126,7 +126,7 @@ def prepare_targets(
         if config.yaw:
             heading = np.asarray(yaw[i][:n], np.float64)
             _, _, h = _resample(pos, heading, config.samples, float(share))
-            z = np.concatenate([z, h[:, None]], axis=-1)
+            z = np.concatenate([z, config.yaw_scale * h[:, None]], axis=-1)
         out.append(z)
     return np.stack(out)
 
