@@ -207,16 +207,18 @@ def test_keypoints_find_a_peak():
 # ------------------------------------------------------------------ checkpoints
 
 
-def tiny_checkpoint(path, gripper="privileged"):
-    config = LiftModelConfig(gripper=gripper, **TINY)
-    torch.manual_seed(0)
-    model = build_lift_model(config, NORM)
+def tiny_checkpoint(path, gripper="privileged", config=None, norm=NORM, model=None):
+    """Saves ``model`` (default: a fresh one of ``config``, default tiny) as a checkpoint."""
+    config = config or LiftModelConfig(gripper=gripper, **TINY)
+    if model is None:
+        torch.manual_seed(0)
+        model = build_lift_model(config, norm)
     save_checkpoint(
         path,
         "lift",
         model_config=config.to_dict(),
         state_dict=model.state_dict(),
-        normalization=NORM.to_dict(),
+        normalization=norm.to_dict(),
     )
     return model
 
@@ -521,13 +523,7 @@ def test_the_heading_channels_scale_is_a_unit_only(tmp_path):
             x_star = model.latent_attractors()
             np.testing.assert_allclose(model.decode(x_star)[0, 7].item(), 1.2 * scale, atol=1e-5)
         path = tmp_path / f"yaw{scale}.pt"
-        save_checkpoint(
-            path,
-            "lift",
-            model_config=config.to_dict(),
-            state_dict=model.state_dict(),
-            normalization=norm.to_dict(),
-        )
+        tiny_checkpoint(path, config=config, norm=norm, model=model)
         policy = StableNODEPolicy.load(path)
         frame = np.random.default_rng(0).integers(0, 256, (1, 84, 84, 3), dtype=np.uint8)
         with torch.no_grad():

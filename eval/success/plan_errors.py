@@ -102,6 +102,18 @@ def plan_errors(
     ]
 
 
+def _closing_record(target: np.ndarray, closing: np.ndarray, index: int) -> dict[str, Any]:
+    """A plan's closing point against ``target`` (world, metres): the record fields
+    :func:`demo_errors` and :func:`task_errors` share."""
+    return {
+        "cube": np.round(target, 5).tolist(),
+        "closing": np.round(closing, 5).tolist(),
+        "lateral_mm": round(float(np.linalg.norm(closing[:2] - target[:2]) * 1000), 2),
+        "height_mm": round(float((closing[2] - target[2]) * 1000), 2),
+        "closing_step": int(index),
+    }
+
+
 def demo_errors(
     checkpoint: str | Path, dataset: str | Path, batch: int = 50
 ) -> list[dict[str, Any]]:
@@ -131,14 +143,7 @@ def demo_errors(
     headings = load_headings(dataset, demos.names) if policy.config.yaw else None
     records = []
     for i, name in enumerate(demos.names):
-        record = {
-            "demo": name,
-            "cube": np.round(target[i], 5).tolist(),
-            "closing": np.round(closing[i], 5).tolist(),
-            "lateral_mm": round(float(np.linalg.norm(closing[i, :2] - target[i, :2]) * 1000), 2),
-            "height_mm": round(float((closing[i, 2] - target[i, 2]) * 1000), 2),
-            "closing_step": int(index[i]),
-        }
+        record = {"demo": name, **_closing_record(target[i], closing[i], index[i])}
         if headings is not None:
             error = plans[i, index[i], 7] - headings[i][grasp[i]]
             record["heading_deg"] = round(float(np.degrees(abs(error))), 2)
@@ -198,11 +203,7 @@ def task_errors(
         record = {
             "trial": i,
             "seed": seed + i,
-            "cube": np.round(target[i], 5).tolist(),
-            "closing": np.round(closing[i], 5).tolist(),
-            "lateral_mm": round(float(np.linalg.norm(closing[i, :2] - target[i, :2]) * 1000), 2),
-            "height_mm": round(float((closing[i, 2] - target[i, 2]) * 1000), 2),
-            "closing_step": int(index[i]),
+            **_closing_record(target[i], closing[i], index[i]),
             "object_yaw": round(float(yaws[i]), 6),
         }
         if policy.config.yaw and headings:
