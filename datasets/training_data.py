@@ -169,11 +169,16 @@ def task_training_data(
     filter_key: str | None = None,
     augment: int = 0,
     seed: int = 0,
+    replan_every: int = 0,
 ) -> LiftTrainingData:
     """Reads the training set of a Can or Square model: each demo's first frame and its whole
     path (approach, grasp, carry, release, leave) with its gripper channel, and ``augment``
     synthetic demos made from them, the object moved and rendered again
     (:func:`~stablenode_policy.datasets.augment_tasks.task_augment`, seeded by ``seed``).
+    With ``replan_every``, also pairs of a later frame of each real demo and the demo's rest,
+    every ``replan_every`` steps of the approach (before the first close), as for Lift
+    (:func:`lift_training_data`); a rest's heading stays measured from the demo's first step,
+    the orientation a re-planning policy keeps holding.
 
     The plans end where the demos end, so the model's one attractor (``goals``) is the demos'
     mean end point and gripper state: for Can, over the can's quadrant of bin 2, the gripper
@@ -185,12 +190,14 @@ def task_training_data(
     Raises:
         ValueError: the file holds another task's demos, or too few.
     """
-    from stablenode_policy.datasets import load_demos
+    from stablenode_policy.datasets import load_demos, load_frames
     from stablenode_policy.envs.tasks import TASKS
+    from stablenode_policy.lift.targets import replan_starts
 
     if task not in TASKS:
         raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
     n_demos = None if n_demos is None else check_int("--demos", n_demos, 1)
+    replan_every = check_int("--replan-every", replan_every, 0)
     demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
     env_name = demos.env_args.get("env_name")
     if env_name != TASKS[task].env_name:
@@ -221,22 +228,40 @@ def task_training_data(
         frames = np.concatenate([frames, made["frames"]])
         eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
         yaw = None if yaw is None else yaw + made["yaw"]
+    whole, shares = len(eef_pos), None
+    info = {
+        "path": str(dataset),
+        "names": list(demos.names),
+        "demos": len(demos.names),
+        "filter_key": filter_key,
+        "task": task,
+        "augment": augment,
+    }
+    if replan_every:
+        picks, shares = [], [1.0] * whole
+        rows = zip(demos.names, demos.eef_pos, demos.gripper, strict=True)  # the real demos
+        for i, (name, pos, grip) in enumerate(rows):
+            for k in replan_starts(grip, replan_every):
+                if k == 0:
+                    continue  # the first frame's pair is the whole demo, already in
+                picks.append((name, k))
+                eef_pos.append(pos[k:])
+                gripper.append(grip[k:])
+                shares.append((len(pos) - 1 - k) / (len(pos) - 1))
+                if yaw is not None:
+                    yaw.append(yaw[i][k:])
+        if picks:
+            frames = np.concatenate([frames, load_frames(dataset, picks)])
+        info.update(replan_every=replan_every, pairs=len(frames))  # recorded only when set
     return LiftTrainingData(
         frames=frames,
         eef_pos=eef_pos,
         gripper=gripper,
-        whole=len(eef_pos),
-        shares=None,
+        whole=whole,
+        shares=shares,
         rect={},
         env_args=demos.env_args,
-        info={
-            "path": str(dataset),
-            "names": list(demos.names),
-            "demos": len(demos.names),
-            "filter_key": filter_key,
-            "task": task,
-            "augment": augment,
-        },
+        info=info,
         goals=(tuple(round(float(v), 4) for v in goal),),
         yaw=yaw,
     )
@@ -282,7 +307,6 @@ def train_lift_from_file(
             "--augment-rect": augment_rect,
             "--augment-map": augment_map != "fitted",
             "--rect": rect,
-            "--replan-every": replan_every,
             "--replan-data": replan_data,
         }
         given = [flag for flag, value in lift_only.items() if value]
@@ -295,6 +319,7 @@ def train_lift_from_file(
             filter_key=filter_key,
             augment=augment,
             seed=(train_config or LIFT_TRAIN).seed,
+            replan_every=replan_every,
         )
     else:
         data = lift_training_data(

@@ -347,6 +347,49 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
 
 @pytest.mark.sim
 @pytest.mark.slow
+def test_a_square_model_trains_on_later_frames_and_replans_from_live_ones(square_file, tmp_path):
+    from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.datasets import load_demos, load_headings
+    from stablenode_policy.datasets.training_data import task_training_data
+    from stablenode_policy.eval.success.evaluate import load_records
+    from stablenode_policy.lift.targets import replan_starts
+
+    demo = load_demos(square_file)
+    (heading,) = load_headings(square_file, demo.names)
+    data = task_training_data(square_file, "square", replan_every=10)
+    starts = replan_starts(demo.gripper[0], 10)[1:]  # the first frame's pair is the demo itself
+    assert len(starts) >= 3 and data.whole == 1 and len(data.frames) == 1 + len(starts)
+    with h5py.File(square_file, "r") as f:
+        stored = f["data/demo_0/obs/agentview_image"]
+        for j, k in enumerate(starts, 1):  # each pair: the frame at k and the rest from k
+            np.testing.assert_array_equal(data.frames[j], stored[k])
+            np.testing.assert_array_equal(data.eef_pos[j], demo.eef_pos[0][k:])
+            # the heading still from the demo's first step: the orientation the policy holds
+            np.testing.assert_array_equal(data.yaw[j], heading[k:])
+            T = len(demo.eef_pos[0])
+            assert data.shares[j] == pytest.approx((T - 1 - k) / (T - 1))
+    assert max(demo.gripper[0][: starts[-1] + 1]) < 0  # all before the grasp closes
+    out = tmp_path / "model"
+    argv = ["train", "--task", "square", "--dataset", str(square_file), "--out", str(out)]
+    assert cli_main([*argv, *TINY, "--steps", "2", "--augment", "2", "--replan-every", "10"]) == 0
+    ckpt = load_checkpoint(out / "model.pt", kind="lift")  # two synthetic demos, then the pairs
+    assert ckpt["dataset"]["replan_every"] == 10 and ckpt["dataset"]["pairs"] == 3 + len(starts)
+    # evaluate re-plans it from live frames, rendered every 5 steps
+    trials = tmp_path / "eval"
+    run = ["evaluate", "--task", "square", "--policy", "checkpoint", "--checkpoint",
+           str(out / "model.pt"), "--trials", "1", "--workers", "1", "--horizon", "30"]  # fmt: skip
+    assert cli_main([*run, "--replan", "5", "--out", str(trials), "--no-progress"]) == 0
+    settings = json.loads((trials / "checkpoint" / "run.json").read_text())
+    assert settings["task_config"]["later_frames"] == "live"
+    assert settings["task_config"]["frame_every"] == 5 and settings["replan"] == 5
+    (record,) = load_records(trials / "checkpoint" / "trials.jsonl")
+    assert record["error"] is None and record["plans"] >= 1 + record["replans"]
+    # an untrained model's plans wander: some re-plan must have been made after the first
+    assert record["plans"] > 1
+
+
+@pytest.mark.sim
+@pytest.mark.slow
 def test_a_synthetic_demo_moves_the_object_in_its_frame_and_bends_the_path_to_it(can_file):
     from stablenode_policy.datasets import load_demos
     from stablenode_policy.datasets.augment_tasks import bend_weights, task_augment

@@ -156,6 +156,7 @@ def _run_task(args: argparse.Namespace, policies: list[str]) -> int:
             checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             stall_steps=args.stall_steps,
             replan=args.replan,
+            replan_distance=args.replan_distance,
             video=args.video,
             progress=not args.no_progress,
             backend=args.backend,

@@ -169,8 +169,8 @@ def evaluate(
     if task != "lift":
         from stablenode_policy.envs.tasks import TaskConfig
 
-        if push or replan is not None or gripper is not None:
-            raise ValueError("--push, --replan and --gripper are Lift's options")
+        if push or gripper is not None:
+            raise ValueError("--push and --gripper are Lift's options")
         config = TaskConfig(task, **(task_config or {}))  # validates
         spec = {
             "policy": policy,
@@ -178,10 +178,19 @@ def evaluate(
             "task_config": {"task": task, "horizon": config.horizon},
             "seed": seed,
         }
+        if replan is not None:
+            check_int("--replan", replan, 1, what="an int >= 1")
+            check_number("--replan-distance", replan_distance, 0, finite=True)
         if policy == "checkpoint":
             check_task_checkpoint(checkpoint, task)
             spec.update(checkpoint=str(checkpoint), gripper=None, stall_steps=stall_steps)
-            LearnedPolicy(checkpoint, None, stall_steps=stall_steps)  # fail here, not per worker
+            if replan is not None:  # the scene renders a live frame every `replan` steps
+                spec["task_config"].update(later_frames="live", frame_every=replan)
+                spec.update(replan=replan, replan_distance=replan_distance)
+            LearnedPolicy(  # fail here, not per worker
+                checkpoint, None, stall_steps=stall_steps, replan_every=replan,
+                replan_distance=replan_distance,
+            )  # fmt: skip
         return _run_spec(out, policy, spec, trials, seed, workers, video, progress, backend,
                          address, trials_per_task, faults, compile)  # fmt: skip
     lift_config = dict(lift_config or {})
