@@ -390,6 +390,32 @@ def test_a_square_model_trains_on_later_frames_and_replans_from_live_ones(square
 
 @pytest.mark.sim
 @pytest.mark.slow
+def test_robomimics_bc_rnn_trains_on_can_demos_and_runs_on_can_trials(can_file, tmp_path, capsys):
+    from stablenode_policy.baselines.bc_rnn import train_bc_rnn
+    from stablenode_policy.eval.success.evaluate import load_records
+
+    run = tmp_path / "bc"
+    train_bc_rnn(can_file, run, "image", steps=2, log_steps=2, save_minutes=1e-9)
+    (checkpoint,) = sorted(run.glob("models/*.pth"))[-1:]
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--task", "can", "--checkpoint", str(checkpoint), "--policy", "checkpoint"]
+    argv += ["--trials", "1", "--workers", "1", "--horizon", "8", "--no-progress"]
+    assert cli_main([*argv, "--out", str(out)]) == 0
+    spec = json.loads((out / "checkpoint" / "run.json").read_text())
+    assert spec["agent"] == "robomimic" and spec["task_config"]["task"] == "can"
+    (record,) = load_records(out / "checkpoint" / "trials.jsonl")
+    assert record["error"] is None and record["steps"] == 8 and record["policy_ms"] > 0
+    path = np.array(record["executed"])  # closed loop: the hand moves as the agent acts
+    assert path.shape == (9, 3) and np.abs(path[-1] - path[0]).max() > 1e-4
+    # a Can agent is refused on Square's trials, and StableNODE's options are refused by name
+    assert cli_main([*argv, "--task", "square", "--out", str(tmp_path / "sq")]) == 2
+    assert "not --task square's" in capsys.readouterr().err
+    assert cli_main([*argv, "--replan", "5", "--out", str(tmp_path / "r")]) == 2
+    assert "closed-loop agent" in capsys.readouterr().err
+
+
+@pytest.mark.sim
+@pytest.mark.slow
 def test_a_synthetic_demo_moves_the_object_in_its_frame_and_bends_the_path_to_it(can_file):
     from stablenode_policy.datasets import load_demos
     from stablenode_policy.datasets.augment_tasks import bend_weights, task_augment

@@ -1,4 +1,5 @@
-"""A robomimic checkpoint (any algorithm robomimic saved) as a closed-loop policy in our Lift env.
+"""A robomimic checkpoint (any algorithm robomimic saved) as a closed-loop policy in our envs
+(Lift, Can, Square).
 
 robomimic's ``FileUtils.policy_from_checkpoint`` rebuilds the agent and wraps it in its
 ``RolloutPolicy``; :class:`RobomimicAgent` feeds it, at every control step, the observations
@@ -115,7 +116,8 @@ class RobomimicAgent:
         self.last_plan: np.ndarray | None = None  # closed loop: no plan to draw
 
     def bind(self, env: Any) -> None:
-        """Reads live observations from ``env`` (a :class:`~stablenode_policy.envs.LiftEnv`)."""
+        """Reads live observations from ``env`` (a :class:`~stablenode_policy.envs.LiftEnv` or
+        a task's :class:`~stablenode_policy.envs.tasks.TaskEnv`)."""
         self.env = env
 
     def observation(self) -> dict[str, np.ndarray]:

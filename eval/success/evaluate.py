@@ -181,7 +181,17 @@ def evaluate(
         if replan is not None:
             check_int("--replan", replan, 1, what="an int >= 1")
             check_number("--replan-distance", replan_distance, 0, finite=True)
-        if policy == "checkpoint":
+        if policy == "checkpoint" and is_robomimic_checkpoint(checkpoint):
+            check_task_checkpoint(checkpoint, task)
+            if replan is not None or compile:
+                raise ValueError(
+                    f"{checkpoint} is a robomimic checkpoint, a closed-loop agent fed live "
+                    "frames at every step: --replan and --compile apply to StableNODE "
+                    "checkpoints only"
+                )
+            spec.update(agent="robomimic", checkpoint=str(checkpoint))
+            RobomimicAgent(checkpoint)  # fail here, not in every worker
+        elif policy == "checkpoint":
             check_task_checkpoint(checkpoint, task)
             spec.update(checkpoint=str(checkpoint), gripper=None, stall_steps=stall_steps)
             if replan is not None:  # the scene renders a live frame every `replan` steps

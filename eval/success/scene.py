@@ -113,14 +113,17 @@ def scene_of(
 
 
 def check_task_checkpoint(checkpoint: str | Path, task: str) -> None:
-    """Refuses a checkpoint trained on another task's demos (its ``env_args``)."""
+    """Refuses a checkpoint, StableNODE's or robomimic's, trained on another task's demos
+    (the ``env_args`` it carries)."""
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.tasks import TASKS
-    from stablenode_policy.eval.peers.robomimic_agent import is_robomimic_checkpoint
+    from stablenode_policy.eval.peers.robomimic_agent import read_robomimic_checkpoint
 
-    if is_robomimic_checkpoint(checkpoint):
-        raise ValueError(f"--task {task}: robomimic checkpoints run on Lift only so far")
-    env_name = load_checkpoint(checkpoint, kind="lift").get("env_args", {}).get("env_name")
+    robomimic = read_robomimic_checkpoint(checkpoint)
+    if robomimic is not None:
+        env_name = (robomimic["env_metadata"] or {}).get("env_name")
+    else:
+        env_name = load_checkpoint(checkpoint, kind="lift").get("env_args", {}).get("env_name")
     if env_name != TASKS[task].env_name:
         raise ValueError(
             f"{checkpoint} was trained on {env_name or 'unnamed'} demos, not --task {task}'s "
