@@ -62,7 +62,8 @@ def test_the_curve_writes_its_records_table_and_figure(tmp_path, monkeypatch):
     run = fake_run(tmp_path, [1800, 3700, 7300])
     evaluated = []
 
-    def point(out, name, checkpoint, trials, workers):
+    def point(out, name, checkpoint, trials, workers, task, horizon):
+        assert (task, horizon) == ("lift", None)
         evaluated.append(name)
         k = {"model_step_0002000": 10, "model_step_0003000": 30}.get(checkpoint.stem, 49)
         return {"checkpoint": str(checkpoint), "trials": trials, "successes": k,

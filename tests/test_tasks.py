@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -16,6 +17,7 @@ from stablenode_policy.cli import main as cli_main
 from stablenode_policy.envs.tasks import TASKS, TaskConfig, TaskEnv
 
 TASK_NAMES = tuple(TASKS)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_registered_ids_use_each_tasks_horizon():
@@ -412,6 +414,17 @@ def test_robomimics_bc_rnn_trains_on_can_demos_and_runs_on_can_trials(can_file, 
     assert "not --task square's" in capsys.readouterr().err
     assert cli_main([*argv, "--replan", "5", "--out", str(tmp_path / "r")]) == 2
     assert "closed-loop agent" in capsys.readouterr().err
+    # its curve beside the shipped Can checkpoint's, on the same (shortened) Can trials
+    curve = ["baseline", "curve", "--task", "can", "--run", str(run), "--trials", "1"]
+    curve += ["--stablenode", str(ROOT / "checkpoints" / "can200_image.pt"), "--horizon", "8"]
+    assert cli_main([*curve, "--out", str(tmp_path / "curve")]) == 0
+    made = json.loads((tmp_path / "curve" / "curve.json").read_text())
+    assert made["task"] == "can" and len(made["stablenode"]) == 1
+    (point,) = made["peers"]["bc"]["points"]
+    assert point["trials"] == 1 and point["errors"] == 0 and point["cpu_s"] > 0
+    assert "median steps to success" in (tmp_path / "curve" / "curve.md").read_text()
+    assert (tmp_path / "curve" / "curve.png").stat().st_size > 0
+    assert cli_main([*curve, "--task", "square", "--out", str(tmp_path / "c2")]) == 2
 
 
 @pytest.mark.sim

@@ -85,6 +85,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="evaluate a run's checkpoint after each this many training CPU-hours",
     )
+    c.add_argument(
+        "--task",
+        choices=("lift", "can", "square"),
+        default="lift",
+        help="whose seeded trials: Lift's, or robomimic's Can or Square (the checkpoints "
+        "trained on that task's demos)",
+    )
+    c.add_argument(
+        "--horizon",
+        type=integer(1),
+        help="control steps per trial (default: the scene's or the task's own)",
+    )
     add_options(c, "trials", "workers", trials=50, workers=1)
     OPTIONS["out"].add(c, default=Path("runs/curve"), help="folder for records and the figure")
     c.set_defaults(_agent_run=_curve)
@@ -106,6 +118,8 @@ def _curve(args: argparse.Namespace) -> int:
         trials=args.trials,
         every_cpu_hours=args.every_cpu_hours,
         workers=args.workers,
+        task=args.task,
+        horizon=args.horizon,
     )
     print((args.out / "curve.md").read_text(), end="")
     print(f"figure: {args.out / 'curve.png'}")

@@ -70,20 +70,32 @@ def stablenode_cost(checkpoint: Path) -> float | None:
     return float(ckpt["train_seconds"]) if one_thread else None
 
 
-def _point(out: Path, name: str, checkpoint: Path, trials: int, workers: int) -> dict[str, Any]:
+def _point(
+    out: Path,
+    name: str,
+    checkpoint: Path,
+    trials: int,
+    workers: int,
+    task: str,
+    horizon: int | None,
+) -> dict[str, Any]:
     from stablenode_policy.eval.success.evaluate import evaluate
     from stablenode_policy.eval.success.report import wilson_interval
     from stablenode_policy.eval.success.scene import scene_of
 
+    if task == "lift":
+        where: dict[str, Any] = {"lift_config": scene_of(checkpoint, horizon=horizon)}
+    else:
+        where = {"task": task, "task_config": {} if horizon is None else {"horizon": horizon}}
     records = evaluate(
         out / name,
         "checkpoint",
         trials,
         seed=0,
         workers=workers,
-        lift_config=scene_of(checkpoint),
         checkpoint=str(checkpoint),
         progress=False,
+        **where,
     )
     k = sum(bool(r["success"]) for r in records)
     ms = [r["policy_ms"] for r in records if "policy_ms" in r]
@@ -108,24 +120,31 @@ def training_curve(
     trials: int = 50,
     every_cpu_hours: float = 1.0,
     workers: int = 1,
+    task: str = "lift",
+    horizon: int | None = None,
 ) -> dict[str, Any]:
-    """Evaluates (or resumes) the curve's points and writes its records and figure."""
+    """Evaluates (or resumes) the curve's points and writes its records and figure: on
+    ``task``'s seeded trials (``"lift"``, ``"can"``, ``"square"``), each checkpoint refused
+    unless trained on that task's demos; ``horizon`` shortens the episodes (default: the
+    scene's or the task's own)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     curve: dict[str, Any] = {"trials": trials, "seed": 0, "peers": {}, "stablenode": []}
+    if task != "lift":  # recorded only off Lift, so Lift's curves read as they were
+        curve["task"] = task
     for run in map(Path, runs):
         meta = json.loads((run / "meta.json").read_text())
         label = f"BC-RNN {meta['kind']}" + (f" ({meta['backbone']})" if meta["backbone"] else "")
         points = []
         for path, saved in pick_checkpoints(run, every_cpu_hours, out / run.name):
-            point = _point(out, f"{run.name}/{path.stem}", path, trials, workers)
+            point = _point(out, f"{run.name}/{path.stem}", path, trials, workers, task, horizon)
             points.append({"step": saved["step"], "cpu_s": saved["cpu_s"], **point})
             print(f"{label} step {saved['step']}: {point['successes']}/{point['trials']}")
         curve["peers"][run.name] = {"label": label, "meta": meta, "points": points}
     for checkpoint in map(Path, stablenode):
         cost = stablenode_cost(checkpoint)
         point = _point(out, f"stablenode/{checkpoint.parent.name}_{checkpoint.stem}", checkpoint,
-                       trials, workers)  # fmt: skip
+                       trials, workers, task, horizon)  # fmt: skip
         curve["stablenode"].append({"cpu_s": cost, **point})
         print(f"StableNODE {checkpoint}: {point['successes']}/{point['trials']}")
     (out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
@@ -139,8 +158,8 @@ def _table(curve: dict[str, Any]) -> str:
         f"Success on trials 0-{curve['trials'] - 1} (seeds 0-{curve['trials'] - 1}) against "
         "training CPU time.",
         "",
-        "| agent | checkpoint | training CPU-h | success | 95% Wilson | median steps to lift "
-        "| ms per step | checkpoint MB | errors |",
+        f"| agent | checkpoint | training CPU-h | success | 95% Wilson | median steps to "
+        f"{'success' if 'task' in curve else 'lift'} | ms per step | checkpoint MB | errors |",
         "|---|---|---:|---:|---|---:|---:|---:|---:|",
     ]
     rows = [(p["label"], pt) for p in curve["peers"].values() for pt in p["points"]]
@@ -191,5 +210,6 @@ def _figure(curve: dict[str, Any], path: Path) -> None:
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     ax.legend(loc="center right")
-    ax.set_title("Lift, same demos and trials: success against training cost")
+    task = curve.get("task", "lift").capitalize()
+    ax.set_title(f"{task}, same demos and trials: success against training cost")
     save_figure(fig, path)
