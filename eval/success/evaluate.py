@@ -166,6 +166,17 @@ def evaluate(
         check_int(f"--{name}", value, least, what=f"an int >= {least}")
     if policy == "checkpoint" and checkpoint is None:
         raise ValueError("--policy checkpoint needs --checkpoint PATH")
+    learned = policy == "checkpoint"
+    robomimic = learned and is_robomimic_checkpoint(checkpoint)
+    if robomimic and (replan is not None or gripper is not None or compile):
+        raise ValueError(
+            f"{checkpoint} is a robomimic checkpoint, a closed-loop agent fed live frames at "
+            "every step: --replan, --gripper and --compile apply to StableNODE checkpoints only"
+        )
+    if replan is not None:
+        check_int("--replan", replan, 1, what="an int >= 1")
+        check_number("--replan-distance", replan_distance, 0, finite=True)
+    replan = replan if learned else None
     if task != "lift":
         from stablenode_policy.envs.tasks import TaskConfig
 
@@ -178,29 +189,18 @@ def evaluate(
             "task_config": {"task": task, "horizon": config.horizon},
             "seed": seed,
         }
-        if replan is not None:
-            check_int("--replan", replan, 1, what="an int >= 1")
-            check_number("--replan-distance", replan_distance, 0, finite=True)
-        if policy == "checkpoint" and is_robomimic_checkpoint(checkpoint):
+        if robomimic:
             check_task_checkpoint(checkpoint, task)
-            if replan is not None or compile:
-                raise ValueError(
-                    f"{checkpoint} is a robomimic checkpoint, a closed-loop agent fed live "
-                    "frames at every step: --replan and --compile apply to StableNODE "
-                    "checkpoints only"
-                )
             spec.update(agent="robomimic", checkpoint=str(checkpoint))
             RobomimicAgent(checkpoint)  # fail here, not in every worker
-        elif policy == "checkpoint":
+        elif learned:
             check_task_checkpoint(checkpoint, task)
             spec.update(checkpoint=str(checkpoint), gripper=None, stall_steps=stall_steps)
             if replan is not None:  # the scene renders a live frame every `replan` steps
                 spec["task_config"].update(later_frames="live", frame_every=replan)
                 spec.update(replan=replan, replan_distance=replan_distance)
-            LearnedPolicy(  # fail here, not per worker
-                checkpoint, None, stall_steps=stall_steps, replan_every=replan,
-                replan_distance=replan_distance,
-            )  # fmt: skip
+            LearnedPolicy(checkpoint, None, stall_steps=stall_steps, replan_every=replan,
+                          replan_distance=replan_distance)  # fail here, not per worker # fmt: skip
         return _run_spec(out, policy, spec, trials, seed, workers, video, progress, backend,
                          address, trials_per_task, faults, compile)  # fmt: skip
     lift_config = dict(lift_config or {})
@@ -212,19 +212,8 @@ def evaluate(
         sum(scene.y_range) / 2,
         GRASP_HEIGHT,
     )
-    learned = policy == "checkpoint"
-    robomimic = learned and is_robomimic_checkpoint(checkpoint)
-    if robomimic and (replan is not None or gripper is not None or compile):
-        raise ValueError(
-            f"{checkpoint} is a robomimic checkpoint, a closed-loop agent fed live frames at "
-            "every step: --replan, --gripper and --compile apply to StableNODE checkpoints only"
-        )
-    if replan is not None:
-        check_int("--replan", replan, 1, what="an int >= 1")
-    replan = replan if learned else None
     if replan is not None:
         lift_config.update(later_frames="live", frame_every=replan)
-        check_number("--replan-distance", replan_distance, 0, finite=True)
     if robomimic or (learned and stall_steps and (gripper or _gripper_of(checkpoint)) != "learned"):
         stall_steps = 0  # a rule of the learned gripper alone
     spec = {  # what decides a trial's outcome; the baselines' do not name the checkpoint
