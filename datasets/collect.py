@@ -13,8 +13,8 @@ the same demos.
 
 Example::
 
-    stablenode collect --demos 120 --out datasets/lift_scripted.hdf5 --seed 0
-    stablenode collect --demos 120 --out datasets/lift_wide.hdf5 --rect 0.08 0.08
+    stablenode collect --demos 120 --out runs/datasets/lift_scripted.hdf5 --seed 0
+    stablenode collect --demos 120 --out runs/datasets/lift_wide.hdf5 --rect 0.08 0.08
 
 Why one module: the command end to end, from one seeded attempt to the file (styles, pushes,
 workers, replaying frames, writing), each step small and used only here.
@@ -259,10 +259,8 @@ def collect_demos(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``stablenode collect`` options."""
-    parser.add_argument(
-        "--task",
-        choices=("lift", "can", "square"),
-        default="lift",
+    OPTIONS["task"].add(
+        parser,
         help="lift (the options below all apply), or robomimic's next tasks: can "
         "(PickPlaceCan), square (NutAssemblySquare), with robosuite's own placement",
     )

@@ -114,6 +114,9 @@ def _option(flag: str, **kwargs: Any) -> Option:
     return Option(flag, kwargs)
 
 
+#: The robot tasks, Lift first (``stablenode_policy.envs.tasks`` has the others).
+TASK_NAMES = ("lift", "can", "square")
+
 #: The flags several commands share. ``add_options(parser, "seed", out=Path(...))`` adds them.
 OPTIONS: dict[str, Option] = {
     o.flag.removeprefix("--").replace("-", "_"): o
@@ -126,6 +129,12 @@ OPTIONS: dict[str, Option] = {
         _option("--force", action="store_true", help="start over, replacing what OUT holds"),
         _option("--trials", type=integer(1), default=1000, help="trials to run"),
         _option("--checkpoint", type=Path, help="a checkpoint (model.pt of stablenode train)"),
+        _option(
+            "--task",
+            choices=TASK_NAMES,
+            default="lift",
+            help="lift, or robomimic's can (PickPlaceCan) or square (NutAssemblySquare)",
+        ),
         _option(
             "--rect",
             type=number(0, strict=True),

@@ -21,23 +21,27 @@ IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
 
 
 @pytest.fixture(scope="module")
-def wrist_demo(tmp_path_factory):
+def wrist_demo(once):
     """One scripted demo with both cameras, written by the real CLI."""
-    path = tmp_path_factory.mktemp("wrist") / "lift_wrist.hdf5"
-    argv = ["collect", "--demos", "1", "--wrist-camera", "--out", str(path), "--no-progress"]
-    assert cli_main(argv) == 0
-    return path
+
+    def collect(folder):
+        argv = ["collect", "--demos", "1", "--wrist-camera", "--no-progress"]
+        assert cli_main([*argv, "--out", str(folder / "lift_wrist.hdf5")]) == 0
+
+    return once("lift_wrist_demo", collect) / "lift_wrist.hdf5"
 
 
 @pytest.fixture(scope="module")
-def image_run(wrist_demo, tmp_path_factory):
+def image_run(wrist_demo, once):
     """BC-RNN (image) trained by robomimic's code for 4 steps, a checkpoint after each 2."""
     from stablenode_policy.baselines.bc_rnn import train_bc_rnn
 
-    out = tmp_path_factory.mktemp("bc") / "image"
-    records = out.parent / "records"
-    train_bc_rnn(wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9, records=records)
-    return out
+    def train(folder):
+        out, records = folder / "image", folder / "records"
+        train_bc_rnn(wrist_demo, out, "image", steps=4, log_steps=2, save_minutes=1e-9,
+                     records=records)  # fmt: skip
+
+    return once("bc_rnn_image", train) / "image"
 
 
 def test_wrist_frames_are_stored_upright_and_replay_from_the_states(wrist_demo):

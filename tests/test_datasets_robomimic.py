@@ -17,12 +17,15 @@ LOW_DIM = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
 
 @pytest.fixture(scope="module")
-def collected(tmp_path_factory):
+def collected(once):
     """Two scripted demos written by the real CLI (about 15 s: every step is rendered)."""
-    path = tmp_path_factory.mktemp("collect") / "lift_two.hdf5"
-    argv = ["collect", "--demos", "2", "--out", str(path), "--seed", "0", "--valid-fraction", "0.5"]
-    status = cli_main(argv)
-    assert status == 0 and path.exists()
+
+    def collect(folder):
+        argv = ["collect", "--demos", "2", "--out", str(folder / "lift_two.hdf5"), "--seed", "0"]
+        assert cli_main([*argv, "--valid-fraction", "0.5"]) == 0
+
+    path = once("lift_two_demos", collect) / "lift_two.hdf5"
+    assert path.exists()
     return path
 
 

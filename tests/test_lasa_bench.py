@@ -122,7 +122,7 @@ def test_ray_tasks_give_the_local_records_and_seeds_are_summarized(tmp_path):
     """One Ray task per (shape, method, seed) on a real local instance (loopback, 2 CPUs):
     the same records as the local loop; two seeds give the spread over seeds."""
     argv = ["lasa", "--shapes", "Angle", "--steps", "2", "--points", "20", "--seeds", "2"]
-    argv += ["--no-progress"]
+    argv += ["--no-progress", "--no-verify"]  # verification on Ray: test_verify
     local, on_ray = tmp_path / "local", tmp_path / "ray"
     assert main([*argv, "--out", str(local)]) == 0
     assert main([*argv, "--out", str(on_ray), "--backend", "ray", "--workers", "2"]) == 0

@@ -30,12 +30,12 @@ class _Quadratic(Lyapunov):
 
 
 @pytest.fixture(scope="module")
-def two_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("lasa_two")
-    argv = ["lasa-two", "--shapes", "Angle,Khamesh", "--steps", "3", "--points", "20"]
-    argv += ["--out", str(out), "--seed", "2", "--no-progress"]
-    assert main(argv) == 0
-    return out
+def two_run(once):
+    def run(out):
+        argv = ["lasa-two", "--shapes", "Angle,Khamesh", "--steps", "3", "--points", "20"]
+        assert main([*argv, "--out", str(out), "--seed", "2", "--no-progress"]) == 0
+
+    return once("lasa_two", run)
 
 
 def test_record_per_demo_attractor_and_distances(two_run):

@@ -38,14 +38,18 @@ def test_wilson_interval_matches_published_values(k, n, expected):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """Two scripted demos and a StableNODE trained on them for a few steps."""
-    root = tmp_path_factory.mktemp("pipeline")
-    data = root / "demos.hdf5"
-    assert cli_main(["collect", "--demos", "2", "--out", str(data), "--no-progress"]) == 0
-    argv = ["train", "--dataset", str(data), "--demos", "2", "--out", str(root / "run")]
-    argv += ["--recipe", "paper", "--steps", "3", "--no-progress", *TINY_NETS]
-    assert cli_main(argv) == 0
+def trained(once):
+    """Two scripted demos and a StableNODE trained on them for a few steps; the tests write
+    their runs beside them, each in a folder of its own."""
+
+    def make(root):
+        data = root / "demos.hdf5"
+        assert cli_main(["collect", "--demos", "2", "--out", str(data), "--no-progress"]) == 0
+        argv = ["train", "--dataset", str(data), "--demos", "2", "--out", str(root / "run")]
+        argv += ["--recipe", "paper", "--steps", "3", "--no-progress", *TINY_NETS]
+        assert cli_main(argv) == 0
+
+    root = once("pipeline", make)
     return root, root / "run" / "model.pt"
 
 
@@ -116,19 +120,19 @@ def _without_timing(records):
 
 def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained):
     """A real local Ray instance (loopback, 2 CPUs) against the worker processes: the same
-    trials give the same records; a run begun locally is finished on Ray without repeats."""
+    trials give the same records; a run begun locally is finished on Ray without repeats,
+    two trials to a task. (The blind policy on Ray: the test below.)"""
     root, checkpoint = trained
-    policies = ["--checkpoint", str(checkpoint), "--policy", "checkpoint,blind"]
+    policies = ["--checkpoint", str(checkpoint), "--policy", "checkpoint"]
     local, mixed = root / "local", root / "mixed"
-    assert cli_main([*evaluate_argv(local, trials=4, workers=2), *policies]) == 0
-    assert cli_main([*evaluate_argv(mixed, trials=2), *policies]) == 0
-    ray_argv = [*evaluate_argv(mixed, trials=4, workers=2), *policies, "--backend", "ray"]
+    assert cli_main([*evaluate_argv(local, trials=3, workers=2), *policies]) == 0
+    assert cli_main([*evaluate_argv(mixed, trials=1), *policies]) == 0
+    ray_argv = [*evaluate_argv(mixed, trials=3, workers=2), *policies, "--backend", "ray"]
     assert cli_main([*ray_argv, "--trials-per-task", "2"]) == 0
-    for policy in ("checkpoint", "blind"):
-        want = load_records(local / policy / "trials.jsonl")
-        got = load_records(mixed / policy / "trials.jsonl")
-        assert sorted(r["trial"] for r in got) == [0, 1, 2, 3]
-        assert _without_timing(got) == _without_timing(want)
+    want = load_records(local / "checkpoint" / "trials.jsonl")
+    got = load_records(mixed / "checkpoint" / "trials.jsonl")
+    assert sorted(r["trial"] for r in got) == [0, 1, 2]
+    assert _without_timing(got) == _without_timing(want)
 
 
 def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path):

@@ -28,6 +28,15 @@ def test_registered_ids_use_each_tasks_horizon():
     assert TaskConfig("can").horizon == TASKS["can"].horizon
 
 
+def test_every_command_offers_the_same_tasks():
+    from stablenode_policy.lift.recipes import TASK_RECIPES
+    from stablenode_policy.options import TASK_NAMES as OFFERED
+
+    assert OFFERED == ("lift", *TASKS) and tuple(TASK_RECIPES) == OFFERED
+    for command in (["collect"], ["evaluate"], ["train"], ["baseline", "curve"]):
+        assert cli_main([*command, "--task", "pick"]) == 2  # argparse: not one of the choices
+
+
 def test_a_bad_task_config_is_refused_with_its_name():
     with pytest.raises(ValueError, match="task must be one of"):
         TaskConfig("lift")
@@ -169,21 +178,24 @@ def test_the_demonstrator_succeeds_in_the_env_as_robosuite_judges(task):
         env.close()
 
 
-def _collect_one(tmp_path_factory, task, *extra):
-    path = tmp_path_factory.mktemp(task) / f"{task}.hdf5"
-    argv = ["collect", "--task", task, "--demos", "1", *extra, "--out", str(path)]
-    assert cli_main([*argv, "--no-progress"]) == 0
-    return path
+def _collect_one(once, task, *extra):
+    """One demo of the task, collected once per test run (the files are only read)."""
+
+    def collect(folder):
+        argv = ["collect", "--task", task, "--demos", "1", *extra]
+        assert cli_main([*argv, "--out", str(folder / f"{task}.hdf5"), "--no-progress"]) == 0
+
+    return once(f"{task}_demo", collect) / f"{task}.hdf5"
 
 
 @pytest.fixture(scope="module")
-def can_file(tmp_path_factory):
-    return _collect_one(tmp_path_factory, "can", "--wrist-camera")
+def can_file(once):
+    return _collect_one(once, "can", "--wrist-camera")
 
 
 @pytest.fixture(scope="module")
-def square_file(tmp_path_factory):
-    return _collect_one(tmp_path_factory, "square")
+def square_file(once):
+    return _collect_one(once, "square")
 
 
 @pytest.mark.sim
@@ -269,7 +281,7 @@ TINY = ["--hidden", "16", "16", "--icnn-hidden", "8", "--flow-hidden", "16",
 @pytest.mark.slow
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
-    task, request, tmp_path, capsys
+    task, can_file, square_file, tmp_path, capsys
 ):
     import torch
 
@@ -279,7 +291,7 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     from stablenode_policy.eval.success.evaluate import load_records
     from stablenode_policy.lift.model import restore_lift_model
 
-    data = request.getfixturevalue(f"{task}_file")
+    data = {"can": can_file, "square": square_file}[task]
     out = tmp_path / "model"
     argv = ["train", "--task", task, "--dataset", str(data), "--out", str(out), *TINY]
     # two synthetic demos, the object moved (the recipes make 1000)

@@ -85,10 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1.0,
         help="evaluate a run's checkpoint after each this many training CPU-hours",
     )
-    c.add_argument(
-        "--task",
-        choices=("lift", "can", "square"),
-        default="lift",
+    OPTIONS["task"].add(
+        c,
         help="whose seeded trials: Lift's, or robomimic's Can or Square (the checkpoints "
         "trained on that task's demos)",
     )

@@ -70,10 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "compiles once, seconds)",
     )
     add_scene_options(p)
-    p.add_argument(
-        "--task",
-        choices=("lift", "can", "square"),
-        default="lift",
+    OPTIONS["task"].add(
+        p,
         help="lift, or robomimic's can (PickPlaceCan) or square (NutAssemblySquare), with "
         "robosuite's own placement: a checkpoint trained with stablenode train --task, and "
         "their blind and expert policies (the scripted demonstrator); a failed trial records "

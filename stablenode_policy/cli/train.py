@@ -61,9 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.lift.recipes import LIFT_RECIPES, TASK_RECIPES
     from stablenode_policy.options import OPTIONS, add_config_options, add_options, integer, number
 
-    p.add_argument(
-        "--task",
-        choices=tuple(TASK_RECIPES),
+    OPTIONS["task"].add(
+        p,
+        default=None,
         help="lift, or robomimic's next tasks: can (PickPlaceCan) and square "
         "(NutAssemblySquare, the hand's heading learned too), whose model's one attractor is "
         "the demos' end point (default: --recipe's task, else lift)",
