@@ -202,6 +202,33 @@ def test_closing_points_are_each_plans_first_closing_waypoint():
     np.testing.assert_array_equal(points, [[3, 3, 3], [4, 4, 4]])
 
 
+def test_plan_error_summary_gives_success_per_band_of_each_error():
+    from stablenode_policy.eval.success.plan_errors import _summary
+
+    def record(trial, lateral, along, heading):
+        across = (lateral**2 - along**2) ** 0.5
+        return {"trial": trial, "lateral_mm": lateral, "height_mm": 0.0, "along_mm": along,
+                "across_mm": across, "heading_deg": heading, "cube": [0.0, 0.0, 0.8],
+                "closing": [0.0, 0.0, 0.8]}  # fmt: skip
+
+    records = [record(0, 3.0, -3.0, 2.0), record(1, 7.0, 6.0, 2.0), record(2, 12.0, -12.0, 30.0)]
+    records.append(record(3, 40.0, 0.0, 8.0))  # no outcome: left out of the bands
+    lines = _summary(records, {0: True, 1: True, 2: False}).splitlines()
+
+    def band(title, lo):
+        start = next(i for i, line in enumerate(lines) if line.startswith(title))
+        row = next(line for line in lines[start + 1 :] if line.split()[0] == lo)
+        return row.split()[-2:]
+
+    assert band("lateral band", "0") == ["1", "100.0%"]
+    assert band("lateral band", "10") == ["1", "0.0%"]
+    assert band("along the handle", "-15") == ["1", "0.0%"]  # -12 mm: inward, [-15, -10)
+    assert band("along the handle", "5") == ["1", "100.0%"]
+    assert band("heading band", "0") == ["2", "100.0%"]
+    assert band("heading band", "20") == ["1", "0.0%"]
+    assert "band" not in _summary(records, None)  # no outcomes, no bands
+
+
 def test_mess_masks_hold_equal_numbers_of_demos_without_each_kind(tmp_path):
     import dataclasses
 

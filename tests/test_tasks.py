@@ -341,6 +341,10 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     records = [json.loads(line) for line in errors.read_text().splitlines()]
     assert [r["seed"] for r in records] == [7, 8]
     assert all(("heading_deg" in r) == (task == "square") for r in records)
+    # Square's closing points split along the handle and across it
+    assert all(("along_mm" in r) == (task == "square") for r in records)
+    for r in records if task == "square" else ():
+        assert math.hypot(r["along_mm"], r["across_mm"]) == pytest.approx(r["lateral_mm"], abs=0.02)
     assert all(0 <= r.get("heading_deg", 0) <= 90 for r in records)  # modulo half a turn
     other = {"can": "square", "square": "can"}[task]
     with pytest.raises(ValueError, match="not --task"):

@@ -42,6 +42,9 @@ __all__ = ["closing_points", "demo_errors", "main", "plan_errors", "task_errors"
 
 #: Lateral error bands (mm) reported with their success rates.
 BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, np.inf)
+#: Bands of Square's signed errors along and across the handle (mm), and of heading (degrees).
+SIGNED_BANDS = (-np.inf, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, np.inf)
+HEADING_BANDS = (0.0, 5.0, 10.0, 20.0, 90.0)
 
 
 def plan_errors(
@@ -156,9 +159,12 @@ def task_errors(
 ) -> list[dict[str, Any]]:
     """One record per scene of ``task`` (trial ``i`` on seed ``seed + i``): ``trial``, ``seed``,
     ``cube`` (here: where the demonstrator grasps), ``closing``, ``lateral_mm``, ``height_mm``,
-    ``closing_step`` as :func:`plan_errors` has them, ``object_yaw`` (radians) and, for a model
-    with the heading channel, ``heading_deg``: the planned heading at the closing point against
-    the demonstrator's grasp heading, modulo half a turn (the hand is symmetric under it)."""
+    ``closing_step`` as :func:`plan_errors` has them, ``object_yaw`` (radians) and, for Square,
+    ``along_mm`` and ``across_mm``: the closing point's offset from the handle site along the
+    handle (outward from the nut's centre positive) and across it (to the handle's left
+    positive); for a model with the heading channel, ``heading_deg``: the planned heading at the
+    closing point against the demonstrator's grasp heading, modulo half a turn (the hand is
+    symmetric under it)."""
     import math
 
     import torch
@@ -176,7 +182,7 @@ def task_errors(
     if policy.config.gripper != "learned":
         raise ValueError(f"{checkpoint}: only a --gripper learned checkpoint has a closing point")
     env = TaskEnv(task=task)
-    frames, grasps, headings, yaws = [], [], [], []
+    frames, grasps, headings, yaws, outward = [], [], [], [], []
     try:
         for i in range(trials):
             obs, _ = env.reset(seed=seed + i)
@@ -189,6 +195,7 @@ def task_errors(
                 want = math.atan2(radial[1], radial[0]) - facts["start_yaw"]
                 grasps.append(handle)
                 headings.append(grasp_turn(want))
+                outward.append(radial / np.linalg.norm(radial))
             else:  # Can: the can's centre
                 grasps.append(np.asarray(obs["object_pos"], dtype=np.float64))
     finally:
@@ -206,6 +213,10 @@ def task_errors(
             **_closing_record(target[i], closing[i], index[i]),
             "object_yaw": round(float(yaws[i]), 6),
         }
+        if outward:
+            (ux, uy), offset = outward[i], (closing[i] - target[i])[:2] * 1000
+            record["along_mm"] = round(float(offset @ (ux, uy)), 2)
+            record["across_mm"] = round(float(offset @ (-uy, ux)), 2)
         if policy.config.yaw and headings:
             error = _wrap(float(plans[i, index[i], 7]) - headings[i], math.pi)
             record["heading_deg"] = round(math.degrees(abs(error)), 2)
@@ -252,13 +263,32 @@ def _summary(
                 f"scatter about it {spread:.1f} mm (a slope of 1: the plan follows the {target})"
             )
     if outcomes:
-        lines.append("lateral band (mm)   trials   success")
-        for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True):
-            rows = [r for r in records if lo <= r["lateral_mm"] < hi and r["trial"] in outcomes]
-            if rows:
-                rate = np.mean([outcomes[r["trial"]] for r in rows])
-                lines.append(f"{lo:5.0f} - {hi:<5.0f}        {len(rows):6d}   {rate:7.1%}")
+        lines += _success_by_band(records, outcomes, "lateral_mm", BANDS, "lateral band (mm)")
+        for key, edges, title in (
+            ("along_mm", SIGNED_BANDS, "along the handle, outward + (mm)"),
+            ("across_mm", SIGNED_BANDS, "across the handle (mm)"),
+            ("heading_deg", HEADING_BANDS, "heading band (degrees)"),
+        ):
+            if all(key in r for r in records):
+                lines += _success_by_band(records, outcomes, key, edges, title)
     return "\n".join(lines)
+
+
+def _success_by_band(
+    records: list[dict[str, Any]],
+    outcomes: dict[int, bool],
+    key: str,
+    edges: tuple[float, ...],
+    title: str,
+) -> list[str]:
+    """Lines of a table: trials and success rate per band ``[lo, hi)`` of ``record[key]``."""
+    lines = [f"{title:34s}  trials   success"]
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        rows = [r for r in records if lo <= r[key] < hi and r["trial"] in outcomes]
+        if rows:
+            rate = np.mean([outcomes[r["trial"]] for r in rows])
+            lines.append(f"{lo:6.0f} .. {hi:<6.0f}{'':20s}  {len(rows):6d}   {rate:7.1%}")
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
