@@ -315,6 +315,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "standard image observations, so its image agents (stablenode baseline bc-rnn) train "
         "on the same demos",
     )
+    parser.add_argument(
+        "--grasp-outward",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="square: grasp the handle this many mm outward of robosuite's handle site (10 mm "
+        "outside the nut's ring; the handle's free length ends 25 mm beyond it)",
+    )
     OPTIONS["workers"].add(parser, default=1, help="processes, one simulator each (same demos)")
     OPTIONS["force"].add(parser, help="replace an existing --out file")
     add_options(parser, "no_progress")
@@ -328,6 +336,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {args.out} exists; pass --force to replace it")
     if args.out.suffix not in (".hdf5", ".h5"):
         raise ValueError(f"--out must end in .hdf5 or .h5, got {args.out}")
+    if args.grasp_outward and args.task != "square":
+        raise ValueError(f"--grasp-outward: Square's option, not {args.task}'s")
     if args.task != "lift":
         return _run_task(args)
     operators = tuple(name.strip() for name in args.operators.split(",") if name.strip())
@@ -396,6 +406,7 @@ def _run_task(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         workers=args.workers,
         wrist_camera=args.wrist_camera,
+        grasp_outward=args.grasp_outward / 1000,
     )
     print(
         f"wrote {summary.demos} {args.task} demos ({summary.total_samples} steps) to "

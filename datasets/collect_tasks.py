@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.checks import check_int
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.envs.gl import require_headless_gl
 from stablenode_policy.envs.scene import seed_episode_rng
 from stablenode_policy.envs.tasks import TASKS, TaskConfig
@@ -68,8 +68,11 @@ def _state(raw: Mapping[str, np.ndarray], name: str) -> dict[str, np.ndarray]:
 AFTER_SUCCESS = 5
 
 
-def run_task_attempt(sim_env: Any, task: str, seed: int, horizon: int) -> dict[str, Any] | None:
-    """One scripted episode of ``task``; its record, or ``None`` if it did not succeed."""
+def run_task_attempt(
+    sim_env: Any, task: str, seed: int, horizon: int, **expert_options: Any
+) -> dict[str, Any] | None:
+    """One scripted episode of ``task``; its record, or ``None`` if it did not succeed.
+    ``expert_options`` go to the task's demonstrator (Square's ``grasp_outward``)."""
     seed_episode_rng(sim_env, np.random.default_rng(seed))
     sim_env.reset()
     # robosuite's reset leaves PickPlace's hand-relative object readings at zero; the first
@@ -78,7 +81,7 @@ def run_task_attempt(sim_env: Any, task: str, seed: int, horizon: int) -> dict[s
     name = TASKS[task].object
     expert = PhaseExpert()
     expert.reset(
-        EXPERTS[task](np.random.default_rng([seed, 7])),
+        EXPERTS[task](np.random.default_rng([seed, 7]), **expert_options),
         scene_facts(task, sim_env, _state(raw, name)),
     )
     states, actions, rewards, obs = [], [], [], [low_dim(raw)]
@@ -108,13 +111,17 @@ def run_task_attempt(sim_env: Any, task: str, seed: int, horizon: int) -> dict[s
 class _TaskAttempts(Attempts):
     """A task's scripted attempts in one simulator."""
 
-    def __init__(self, config: TaskConfig, cameras: tuple[str, ...]) -> None:
+    def __init__(
+        self, config: TaskConfig, cameras: tuple[str, ...], expert_options: dict[str, Any]
+    ) -> None:
         from stablenode_policy.envs.tasks import make_task_env
 
         super().__init__(make_task_env(config), config, cameras)
+        self.expert_options = expert_options
 
     def run(self, seed: int) -> dict[str, Any] | None:
-        return run_task_attempt(self.sim_env, self.config.task, seed, self.config.horizon)
+        task, horizon = self.config.task, self.config.horizon
+        return run_task_attempt(self.sim_env, task, seed, horizon, **self.expert_options)
 
 
 def task_env_args(config: TaskConfig, **extra: Any) -> dict[str, Any]:
@@ -146,9 +153,13 @@ def collect_task_demos(
     progress: bool = True,
     workers: int = 1,
     wrist_camera: bool = False,
+    grasp_outward: float = 0.0,
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos of ``task`` (``"can"`` or ``"square"``)
     into ``out``, robomimic's schema; the arguments as :func:`~.collect.collect_demos`'s.
+    ``grasp_outward`` (Square only, metres): where along the handle its demonstrator grasps,
+    outward of robosuite's handle site (:func:`.task_experts.square_phases`); the file's
+    ``env_args["stablenode"]`` records it.
 
     Attempt ``i`` has the same seed whatever ``workers`` is, and demos are kept in attempt
     order, so the file's demos are the same for any ``workers``.
@@ -159,6 +170,11 @@ def collect_task_demos(
     if not 0 <= valid_fraction < 1:
         raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction!r}")
     config = (config or TaskConfig(task)).replace(task=task)
+    options: dict[str, float] = {}
+    if grasp_outward:  # on the handle's free length: 10 mm in to the ring, 25 mm out to its end
+        if task != "square":
+            raise ValueError(f"grasp_outward is Square's demonstrator's, not {task}'s")
+        options["grasp_outward"] = check_number("grasp_outward", grasp_outward, -0.01, 0.025)
     if max_attempts is None:
         max_attempts = math.ceil(1.1 * n_demos) + 10
     if max_attempts < n_demos:
@@ -166,14 +182,14 @@ def collect_task_demos(
     rng = np.random.default_rng(seed)
     seeds = [int(rng.integers(2**31)) for _ in range(max_attempts)]
     cameras = (config.camera, WRIST_CAMERA) if wrist_camera else (config.camera,)
-    args = task_env_args(config, demonstrator=f"task_experts.{task}", seed=seed)
+    args = task_env_args(config, demonstrator=f"task_experts.{task}", seed=seed, **options)
     args["env_kwargs"]["camera_names"] = list(cameras)
     return record_demos(
         out,
         args,
         seeds,
         n_demos,
-        (_TaskAttempts, (config, cameras)),
+        (_TaskAttempts, (config, cameras, options)),
         workers=workers,
         attrs_of=lambda i, record: {"stablenode_seed": json.dumps(seeds[i])},
         valid_fraction=valid_fraction,

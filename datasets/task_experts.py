@@ -212,12 +212,21 @@ def placing_turn(heading: float, yaw: float) -> float:
     return min(turns, key=lambda d: abs(yaw + d - PLACED_YAW))
 
 
-def square_phases(rng: np.random.Generator) -> list[Phase]:
+def square_grasp(handle: np.ndarray, centre: np.ndarray, outward: float) -> np.ndarray:
+    """Where Square's demonstrator grasps: the handle site ``handle`` moved ``outward`` metres
+    along the handle, away from the nut's centre ``centre`` (in the table plane)."""
+    radial = (np.asarray(handle, dtype=np.float64) - np.asarray(centre))[:2]
+    return np.asarray(handle, dtype=np.float64) + [*(outward * radial / np.linalg.norm(radial)), 0]
+
+
+def square_phases(rng: np.random.Generator, grasp_outward: float = 0.0) -> list[Phase]:
     """The Square demonstration's phases, durations and heights drawn from ``rng``.
 
     The scene facts it reads: ``handle`` (``handle(obs) -> (3,)``, the nut's handle site now),
     ``peg`` (the square peg's centre, ``(3,)``), ``start_yaw`` (the hand's heading at reset).
-    The hand grasps the handle heading along it; it turns first, in place, then moves.
+    The hand grasps the handle heading along it, ``grasp_outward`` metres outward of the
+    handle site (:func:`square_grasp`; robosuite's site lies 10 mm outside the nut's ring, the
+    handle's free length ends 25 mm beyond it); it turns first, in place, then moves.
     """
     hover = rng.uniform(0.06, 0.10)
     carry = rng.uniform(1.0, 1.05)
@@ -232,11 +241,14 @@ def square_phases(rng: np.random.Generator) -> list[Phase]:
         state["yaw"] = grasp_turn(handle_heading(obs, scene) - scene["start_yaw"])
         return np.asarray(obs["robot0_eef_pos"], dtype=np.float64), state["yaw"]
 
+    def grasp(obs, scene):
+        return square_grasp(scene["handle"](obs), obs["object_pos"], grasp_outward)
+
     def above_handle(obs, scene):
-        return scene["handle"](obs) + [0, 0, hover], state["yaw"]
+        return grasp(obs, scene) + [0, 0, hover], state["yaw"]
 
     def at_handle(obs, scene):
-        return scene["handle"](obs) + [0, 0, grasp_dz], state["yaw"]
+        return grasp(obs, scene) + [0, 0, grasp_dz], state["yaw"]
 
     def here(obs, scene):
         return np.asarray(obs["robot0_eef_pos"], dtype=np.float64), state["yaw"]

@@ -178,6 +178,46 @@ def test_the_demonstrator_succeeds_in_the_env_as_robosuite_judges(task):
         env.close()
 
 
+@pytest.mark.sim
+def test_square_demonstrator_grasps_farther_out_along_the_handle_when_asked(tmp_path, capsys):
+    from stablenode_policy.datasets.collect_tasks import scene_facts
+    from stablenode_policy.datasets.task_experts import EXPERTS, PhaseExpert, square_grasp
+
+    site, centre = np.array([0.1, 0.254, 0.83]), np.array([0.1, 0.2, 0.8])
+    np.testing.assert_allclose(square_grasp(site, centre, 0.0075), [0.1, 0.2615, 0.83])
+    env = TaskEnv(task="square")
+
+    def grasped_at(outward_m):
+        """Where the hand closes on seed 1's handle: along it (outward +) and across it, m."""
+        obs, _ = env.reset(seed=1)
+        facts = scene_facts("square", env.sim_env, obs)
+        handle, centre = facts["handle"](obs)[:2], np.array(obs["object_pos"][:2])
+        u = (handle - centre) / np.linalg.norm(handle - centre)
+        expert = PhaseExpert()
+        expert.reset(EXPERTS["square"](np.random.default_rng(1), grasp_outward=outward_m), facts)
+        hand = None
+        for _ in range(env.config.horizon):
+            obs, reward, terminated, truncated, _ = env.step(expert(obs))
+            if expert.phase == "close" and hand is None:
+                hand = np.array(obs["robot0_eef_pos"][:2]) - handle
+            if terminated or truncated:
+                break
+        assert terminated and reward == 1.0, f"phase {expert.phase}"
+        return np.array([hand @ u, hand @ (-u[1], u[0])])
+
+    try:
+        moved = grasped_at(0.0075) - grasped_at(0.0)
+    finally:
+        env.close()
+    np.testing.assert_allclose(moved, [0.0075, 0.0], atol=0.0015)
+    # the option is Square's, within the handle's free length
+    out = ["--out", str(tmp_path / "x.hdf5"), "--no-progress"]
+    assert cli_main(["collect", "--task", "can", "--grasp-outward", "5", *out]) == 2
+    assert "--grasp-outward: Square's option, not can's" in capsys.readouterr().err
+    assert cli_main(["collect", "--task", "square", "--grasp-outward", "30", *out]) == 2
+    assert "grasp_outward" in capsys.readouterr().err and not (tmp_path / "x.hdf5").exists()
+
+
 def _collect_one(once, task, *extra):
     """One demo of the task, collected once per test run (the files are only read)."""
 

@@ -158,9 +158,11 @@ def task_errors(
     checkpoint: str | Path, task: str, trials: int = 1000, seed: int = 0, batch: int = 50
 ) -> list[dict[str, Any]]:
     """One record per scene of ``task`` (trial ``i`` on seed ``seed + i``): ``trial``, ``seed``,
-    ``cube`` (here: where the demonstrator grasps), ``closing``, ``lateral_mm``, ``height_mm``,
-    ``closing_step`` as :func:`plan_errors` has them, ``object_yaw`` (radians) and, for Square,
-    ``along_mm`` and ``across_mm``: the closing point's offset from the handle site along the
+    ``cube`` (here: where the demonstrator grasps, as it did for the checkpoint's demos: on
+    Square at the handle site, or its ``grasp_outward`` along the handle from it),
+    ``closing``, ``lateral_mm``, ``height_mm``, ``closing_step`` as :func:`plan_errors` has
+    them, ``object_yaw`` (radians) and, for Square, ``along_mm`` and ``across_mm``: the
+    closing point's offset from that grasp point along the
     handle (outward from the nut's centre positive) and across it (to the handle's left
     positive); for a model with the heading channel, ``heading_deg``: the planned heading at the
     closing point against the demonstrator's grasp heading, modulo half a turn (the hand is
@@ -169,8 +171,9 @@ def task_errors(
 
     import torch
 
+    from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.datasets.collect_tasks import scene_facts
-    from stablenode_policy.datasets.task_experts import _wrap, grasp_turn
+    from stablenode_policy.datasets.task_experts import _wrap, grasp_turn, square_grasp
     from stablenode_policy.envs.tasks import TaskEnv
     from stablenode_policy.eval.success.scene import check_task_checkpoint
     from stablenode_policy.lift.policy import StableNODEPolicy
@@ -181,6 +184,9 @@ def task_errors(
     policy = StableNODEPolicy.load(checkpoint)
     if policy.config.gripper != "learned":
         raise ValueError(f"{checkpoint}: only a --gripper learned checkpoint has a closing point")
+    # where the demonstrator that made the checkpoint's demos grasped (Square: along the handle)
+    recorded = load_checkpoint(checkpoint, kind="lift").get("env_args", {}).get("stablenode", {})
+    grasp_outward = float(recorded.get("grasp_outward", 0.0))
     env = TaskEnv(task=task)
     frames, grasps, headings, yaws, outward = [], [], [], [], []
     try:
@@ -193,7 +199,7 @@ def task_errors(
                 handle = facts["handle"](obs)
                 radial = (handle - obs["object_pos"])[:2]
                 want = math.atan2(radial[1], radial[0]) - facts["start_yaw"]
-                grasps.append(handle)
+                grasps.append(square_grasp(handle, obs["object_pos"], grasp_outward))
                 headings.append(grasp_turn(want))
                 outward.append(radial / np.linalg.norm(radial))
             else:  # Can: the can's centre
