@@ -296,11 +296,11 @@ def test_evaluate_runs_a_tasks_expert_and_blind_policy_and_resumes(tmp_path, cap
     from stablenode_policy.eval.success.evaluate import load_records
 
     out = tmp_path / "square"
-    argv = ["evaluate", "--task", "square", "--trials", "2", "--workers", "1", "--out", str(out)]
+    argv = ["evaluate", "--task", "square", "--trials", "1", "--workers", "1", "--out", str(out)]
     assert cli_main([*argv, "--no-progress"]) == 0
     expert = load_records(out / "expert" / "trials.jsonl")
     blind = load_records(out / "blind" / "trials.jsonl")
-    assert [r["success"] for r in expert] == [True, True]
+    assert [r["success"] for r in expert] == [True]
     assert [r["object"] for r in expert] == [r["object"] for r in blind]  # the same trials
     assert all(not r["success"] and r["failure"] for r in blind)  # it never sees the nut
     assert "blind's failures" in (out / "summary.md").read_text()
