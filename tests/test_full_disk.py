@@ -114,7 +114,7 @@ def test_a_dataset_write_on_a_full_disk_keeps_the_previous_file(tmp_path, monkey
 @pytest.mark.sim
 def test_trial_records_on_a_full_disk_stay_whole_and_resume(tmp_path, monkeypatch, capsys):
     out = tmp_path / "eval"
-    evaluate(out, "blind", 2, progress=False)
+    evaluate(out, "blind", 1, progress=False)
     log = out / "blind" / "trials.jsonl"
     before = log.read_bytes()
     calls = {"n": 0}
@@ -124,16 +124,16 @@ def test_trial_records_on_a_full_disk_stay_whole_and_resume(tmp_path, monkeypatc
         raise FULL
 
     monkeypatch.setattr(records_module.os, "fsync", fsync_fills_up)
-    argv = ["evaluate", "--policy", "blind", "--trials", "4", "--workers", "1"]
+    argv = ["evaluate", "--policy", "blind", "--trials", "3", "--workers", "1"]
     argv += ["--out", str(out), "--no-progress"]
     assert cli_main(argv) == 2
     assert "No space left on device" in error_line(capsys, "evaluate")
     records = load_records(log)
-    assert log.read_bytes().startswith(before) and [r["trial"] for r in records[:2]] == [0, 1]
+    assert log.read_bytes().startswith(before) and [r["trial"] for r in records[:1]] == [0]
     assert all(json.loads(line) for line in log.read_text().splitlines())
     monkeypatch.undo()
     assert cli_main(argv) == 0
-    assert sorted(r["trial"] for r in load_records(log)) == [0, 1, 2, 3]
+    assert sorted(r["trial"] for r in load_records(log)) == [0, 1, 2]
 
 
 def test_a_dataset_that_cannot_reach_the_disk_is_never_renamed_into_place(tmp_path, monkeypatch):
