@@ -97,3 +97,47 @@ def test_the_curve_writes_its_records_table_and_figure(tmp_path, monkeypatch):
 def test_the_command_needs_something_to_draw(capsys):
     assert cli_main(["baseline", "curve", "--out", "runs/never"]) == 2
     assert "--run or --stablenode" in capsys.readouterr().err
+
+
+def test_the_cost_benchmark_reruns_the_checkpoints_own_recipe(tmp_path):
+    """benchmarks/bench_training_cost.py times the command that trained a checkpoint: every
+    option of that command kept, only the demos file, the folder, the steps and the threads
+    replaced."""
+    import importlib.util
+    import shlex
+    from pathlib import Path
+
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "bench_training_cost", root / "benchmarks" / "bench_training_cost.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    checkpoint = root / "checkpoints" / "lift120_image.pt"
+    argv = bench.stablenode_command(checkpoint, tmp_path / "d.hdf5", tmp_path / "o", 7)
+    assert argv[1:4] == ["-m", "stablenode_policy.cli", "train"]
+    options = argv[4:]
+
+    def value(args, flag):
+        assert args.count(flag) == 1, f"{flag} given {args.count(flag)} times in {args}"
+        return args[args.index(flag) + 1]
+
+    assert value(options, "--dataset") == str(tmp_path / "d.hdf5")
+    assert value(options, "--out") == str(tmp_path / "o")
+    assert value(options, "--steps") == "7"
+    assert value(options, "--threads") == "1"
+    trained = shlex.split(load_checkpoint(checkpoint)["command"])[2:]
+
+    def without_replaced(args):
+        kept, i = [], 0
+        while i < len(args):
+            if args[i] in {"--dataset", "--out", "--steps", "--threads"}:
+                i += 2
+            else:
+                kept, i = [*kept, args[i]], i + 1
+        return kept
+
+    assert "--augment" in trained and "--no-progress" in trained  # the recipe has options
+    assert without_replaced(options) == without_replaced(trained)
