@@ -154,6 +154,7 @@ def collect_demos(
     operators: Sequence[str] = (),
     push: Sequence[float] | None = None,
     wrist_camera: bool = False,
+    resume: bool = False,
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos into ``out`` (robomimic schema).
 
@@ -186,6 +187,9 @@ def collect_demos(
         wrist_camera: Also store robosuite's wrist camera (``robot0_eye_in_hand_image``, the
             same size, upright) beside ``agentview_image``: robomimic's standard image
             observations, so that its image agents train on the same demos.
+        resume: Write to ``.<name>.partial`` beside ``out``, kept if the collection stops,
+            and go on from an interrupted one with the same settings: the file is the one an
+            uninterrupted collection writes (:func:`~.recording.record_demos`).
 
     Returns:
         :class:`CollectSummary`.
@@ -254,6 +258,7 @@ def collect_demos(
         seed=seed,
         progress=progress,
         shortfall=shortfall,
+        resume=resume,
     )
 
 
@@ -325,6 +330,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     OPTIONS["workers"].add(parser, default=1, help="processes, one simulator each (same demos)")
     OPTIONS["force"].add(parser, help="replace an existing --out file")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the demos of a collection that stops (in .NAME.partial beside --out) and "
+        "go on from them when run again with the same options: the same file as one "
+        "uninterrupted run",
+    )
     add_options(parser, "no_progress")
 
 
@@ -367,6 +379,7 @@ def run(args: argparse.Namespace) -> int:
         operators=operators,
         push=args.push,
         wrist_camera=args.wrist_camera,
+        resume=args.resume,
     )
     print(
         f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "
@@ -407,6 +420,7 @@ def _run_task(args: argparse.Namespace) -> int:
         workers=args.workers,
         wrist_camera=args.wrist_camera,
         grasp_outward=args.grasp_outward / 1000,
+        resume=args.resume,
     )
     print(
         f"wrote {summary.demos} {args.task} demos ({summary.total_samples} steps) to "

@@ -154,6 +154,7 @@ def collect_task_demos(
     workers: int = 1,
     wrist_camera: bool = False,
     grasp_outward: float = 0.0,
+    resume: bool = False,
 ) -> CollectSummary:
     """Records ``n_demos`` successful scripted demos of ``task`` (``"can"`` or ``"square"``)
     into ``out``, robomimic's schema; the arguments as :func:`~.collect.collect_demos`'s.
@@ -200,4 +201,5 @@ def collect_task_demos(
             f"only {kept} of {tried} scripted {task} attempts succeeded "
             f"(max_attempts={max_attempts})"
         ),
+        resume=resume,
     )

@@ -190,34 +190,44 @@ def record_demos(
     progress: bool = True,
     desc: str = "collect",
     shortfall: Callable[[int, int], str] = lambda kept, tried: f"only {kept} of {tried}",
+    resume: bool = False,
 ) -> CollectSummary:
     """Runs ``attempts`` in order (:func:`attempt_results` with ``runner = (factory, args)``)
     until ``n_demos`` succeeded, writing each success to ``out`` (robomimic's schema, with
-    ``env_args``; ``attrs_of(i, record)`` are attempt ``i``'s demo attributes); the file is
-    complete only when renamed at the end. Too few successes: ``ValueError(shortfall(kept,
+    ``env_args``; ``attrs_of(i, record)`` are attempt ``i``'s demo attributes, beside
+    ``stablenode_attempt = i``); the file is complete only when renamed at the end. With
+    ``resume`` an interrupted collection of the same ``env_args`` goes on from the attempt
+    after its last demo (:class:`~.robomimic.RobomimicWriter`), so the file is the one an
+    uninterrupted collection writes. Too few successes: ``ValueError(shortfall(kept,
     tried))``."""
     from tqdm import tqdm
 
-    tried = 0
-    bar = tqdm(total=n_demos, desc=desc, unit="demo", disable=not progress)
-    try:
-        with (
-            RobomimicWriter(out, env_args) as w,
-            attempt_results(attempts, workers, *runner) as results,
-        ):
-            for record in results:
-                tried += 1
-                bar.set_postfix(attempts=tried)
-                if record is None:
-                    continue
-                write_record(w, record, attrs_of(tried - 1, record))
-                bar.update(1)
-                if len(w.names) == n_demos:
-                    break
-            if len(w.names) < n_demos:
-                raise ValueError(shortfall(len(w.names), tried))
-            path = w.close(valid_fraction=valid_fraction, seed=seed)
-            total = w.total
-    finally:
-        bar.close()
+    with RobomimicWriter(out, env_args, resume=resume) as w:
+        kept = len(w.names)
+        if kept > n_demos:
+            raise ValueError(
+                f"the interrupted collection of {out} holds {kept} demos, more than the "
+                f"{n_demos} asked for; ask for more, or remove it ({w.partial})"
+            )
+        tried = int(w.demo_attrs(w.names[-1])["stablenode_attempt"]) + 1 if kept else 0
+        bar = tqdm(total=n_demos, initial=kept, desc=desc, unit="demo", disable=not progress)
+        try:
+            if kept < n_demos:
+                with attempt_results(attempts[tried:], workers, *runner) as results:
+                    for record in results:
+                        tried += 1
+                        bar.set_postfix(attempts=tried)
+                        if record is None:
+                            continue
+                        attrs = {**attrs_of(tried - 1, record), "stablenode_attempt": tried - 1}
+                        write_record(w, record, attrs)
+                        bar.update(1)
+                        if len(w.names) == n_demos:
+                            break
+        finally:
+            bar.close()
+        if len(w.names) < n_demos:
+            raise ValueError(shortfall(len(w.names), tried))
+        path = w.close(valid_fraction=valid_fraction, seed=seed)
+        total = w.total
     return CollectSummary(path=Path(path), demos=n_demos, attempts=tried, total_samples=total)

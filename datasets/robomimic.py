@@ -377,11 +377,17 @@ class RobomimicWriter:
     exception (``KeyboardInterrupt`` included) deletes it, so ``path`` only ever holds a whole
     file (or whatever it held before).
 
+    With ``resume``, the temporary file is ``.<name>.partial`` beside ``path`` and outlives an
+    interrupted writer: each demo is flushed to disk as it is added, and a writer made later
+    with ``resume`` and the same ``env_args`` opens it again and goes on after its last whole
+    demo (:attr:`names` lists the demos it holds). A demo cut off half-written is dropped.
+
     Args:
         path: Destination ``.hdf5``.
         env_args: robomimic's environment metadata: ``env_name``, ``type`` (1 = robosuite),
             ``env_kwargs``; stored as JSON.
         image_keys: Observation keys that are images, stored gzip-compressed, chunked by frame.
+        resume: Keep an interrupted file and continue it (above).
     """
 
     def __init__(
@@ -389,6 +395,7 @@ class RobomimicWriter:
         path: str | os.PathLike[str],
         env_args: Mapping[str, Any],
         image_keys: Sequence[str] = ("agentview_image",),
+        resume: bool = False,
     ) -> None:
         import h5py
 
@@ -397,21 +404,74 @@ class RobomimicWriter:
                 raise ValueError(f"env_args must have {key!r}, got keys {sorted(env_args)}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".partial"
-        )
-        os.close(fd)
-        # mkstemp makes the file private (0600); give the dataset the usual umask permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        self._tmp = Path(tmp)
-        self._file = h5py.File(self._tmp, "w")
-        self._data = self._file.create_group("data")
         self._env_args = json.dumps(dict(env_args))
         self._image_keys = set(image_keys)
         self.names: list[str] = []
         self.total = 0
+        self.resume = resume
+        if resume:
+            self._tmp = self.path.parent / f".{self.path.name}.partial"
+            if self._tmp.exists():
+                self._reopen()
+                return
+            self._file = h5py.File(self._tmp, "w")
+        else:
+            fd, tmp = tempfile.mkstemp(
+                dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".partial"
+            )
+            os.close(fd)
+            # mkstemp makes the file private (0600); give the dataset the usual umask
+            # permissions.
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+            self._tmp = Path(tmp)
+            self._file = h5py.File(self._tmp, "w")
+        self._data = self._file.create_group("data")
+        if resume:  # what the demos were collected with, for the writer that goes on
+            self._data.attrs["env_args"] = self._env_args
+            self._file.flush()
+
+    def _reopen(self) -> None:
+        """Opens an interrupted file again (``resume``), after its last whole demo."""
+        import h5py
+
+        try:
+            self._file = h5py.File(self._tmp, "r+")
+        except OSError as e:
+            raise ValueError(
+                f"{self._tmp} (an interrupted collection) cannot be opened ({e}); another "
+                f"collection may be writing it, or it was cut off mid-write: remove it to "
+                f"start over"
+            ) from None
+        self._data = self._file.require_group("data")
+        held = json.loads(self._data.attrs.get("env_args", "{}"))
+        wanted = json.loads(self._env_args)
+        if held != wanted:
+            self._file.close()
+            differ = sorted(k for k in held.keys() | wanted.keys() if held.get(k) != wanted.get(k))
+            raise ValueError(
+                f"{self._tmp} holds demos collected with other settings ({', '.join(differ)} "
+                f"differ); remove it, or collect without --resume"
+            )
+        for name in sorted(self._data, key=_demo_sort_key):
+            if "num_samples" not in self._data[name].attrs:  # cut off while it was written
+                del self._data[name]
+                continue
+            self.names.append(name)
+            self.total += int(self._data[name].attrs["num_samples"])
+        if self.names != [f"demo_{i}" for i in range(len(self.names))]:
+            self._file.close()
+            raise ValueError(f"{self._tmp}: its demos {self.names} are not demo_0, demo_1, ...")
+
+    @property
+    def partial(self) -> Path:
+        """The file being written, renamed onto ``path`` by :meth:`close`."""
+        return self._tmp
+
+    def demo_attrs(self, name: str) -> dict[str, Any]:
+        """The attributes of demo ``name`` as written (a resumed file's demos included)."""
+        return dict(self._data[name].attrs)
 
     def add_demo(
         self,
@@ -456,9 +516,11 @@ class RobomimicWriter:
                 )
             else:
                 group.create_dataset(key, data=value)
-        group.attrs["num_samples"] = T
         group.attrs["model_file"] = model_file
         group.attrs.update(dict(attrs or {}))
+        group.attrs["num_samples"] = T  # last: a resumed file keeps the demos that have it
+        if self.resume:
+            self._file.flush()
         self.names.append(name)
         self.total += T
         return name
@@ -508,6 +570,10 @@ class RobomimicWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if exc_type is not None or self._tmp.exists():
+        if self.resume and self._tmp.exists():
+            # Kept for a later writer with resume; closed, so all it holds is on disk.
+            if self._file.id.valid:
+                self._file.close()
+        elif exc_type is not None or self._tmp.exists():
             # An exception, or a with-block that never called close(): no half file stays.
             self.abort()

@@ -142,6 +142,92 @@ def test_two_collecting_workers_write_the_same_demos_as_one(collected, tmp_path)
 
 
 @pytest.mark.sim
+def test_an_interrupted_collection_resumes_to_the_same_file(collected, tmp_path, monkeypatch):
+    # --resume keeps the demos of a collection that stops (Ctrl-C here, as a session's end)
+    # and goes on after them: the file is the one the uninterrupted fixture wrote.
+    from stablenode_policy.datasets import recording
+
+    path, partial = tmp_path / "resumed.hdf5", tmp_path / ".resumed.hdf5.partial"
+    argv = ["collect", "--demos", "2", "--out", str(path), "--valid-fraction", "0.5"]
+    argv += ["--no-progress", "--resume"]
+    real = recording.write_record
+
+    def stops_at_the_second(w, record, attrs):
+        if w.names:
+            raise KeyboardInterrupt
+        real(w, record, attrs)
+
+    monkeypatch.setattr(recording, "write_record", stops_at_the_second)
+    assert cli_main([*argv, "--seed", "0"]) == 130
+    assert not path.exists()
+    with h5py.File(partial, "r") as f:
+        assert list(f["data"]) == ["demo_0"] and "mask" not in f
+        first_attempt = int(f["data/demo_0"].attrs["stablenode_attempt"])
+    monkeypatch.setattr(recording, "write_record", real)
+    # other settings are refused, the partial file left as it was
+    assert cli_main([*argv, "--seed", "1"]) == 2
+    assert partial.exists() and not path.exists()
+    assert cli_main([*argv, "--seed", "0"]) == 0
+    assert path.exists() and not partial.exists()
+    with h5py.File(collected, "r") as f, h5py.File(path, "r") as g:
+        assert g["data"].attrs["env_args"] == f["data"].attrs["env_args"]
+        assert int(g["data"].attrs["total"]) == int(f["data"].attrs["total"])
+        assert int(g["data/demo_0"].attrs["stablenode_attempt"]) == first_attempt
+        for name in ("demo_0", "demo_1"):
+            a, b = f[f"data/{name}"], g[f"data/{name}"]
+            assert a.attrs["stablenode_style"] == b.attrs["stablenode_style"]
+            for key in ("actions", "states", "rewards", "obs/object", "obs/agentview_image"):
+                np.testing.assert_array_equal(a[key][()], b[key][()])
+        for key in ("train", "valid"):
+            assert f[f"mask/{key}"][()].tolist() == g[f"mask/{key}"][()].tolist()
+
+
+def test_a_resumed_writer_drops_a_half_written_demo_and_keeps_the_rest(tmp_path):
+    env_args = {"env_name": "Lift", "type": 1, "env_kwargs": {}}
+    path = tmp_path / "d.hdf5"
+    demo = {
+        "actions": np.zeros((2, 7)),
+        "states": np.zeros((2, 3)),
+        "rewards": np.zeros(2),
+        "dones": np.zeros(2),
+        "obs": {"robot0_eef_pos": np.ones((2, 3))},
+        "next_obs": {"robot0_eef_pos": np.ones((2, 3))},
+        "model_file": "<mujoco/>",
+    }
+    with pytest.raises(KeyboardInterrupt):
+        with RobomimicWriter(path, env_args, resume=True) as w:
+            w.add_demo(**demo, attrs={"stablenode_attempt": 0})
+            w.add_demo(**demo, attrs={"stablenode_attempt": 3})
+            raise KeyboardInterrupt
+    partial = tmp_path / ".d.hdf5.partial"
+    with h5py.File(partial, "r+") as f:  # a third demo cut off before its num_samples
+        f["data"].create_group("demo_2").create_dataset("actions", data=np.zeros((2, 7)))
+    with pytest.raises(ValueError, match=r"other settings \(env_name differ\)"):
+        RobomimicWriter(path, {**env_args, "env_name": "Stack"}, resume=True)
+    with RobomimicWriter(path, env_args, resume=True) as w:
+        assert w.names == ["demo_0", "demo_1"] and w.total == 4
+        assert w.demo_attrs("demo_1")["stablenode_attempt"] == 3
+        w.add_demo(**demo)
+        w.close(valid_fraction=0.0)
+    with h5py.File(path, "r") as f:
+        assert (
+            sorted(f["data"]) == ["demo_0", "demo_1", "demo_2"]
+            and int(f["data"].attrs["total"]) == 6
+        )
+        assert (
+            f["data/demo_2/actions"].shape == (2, 7)
+            and "stablenode_attempt" not in f["data/demo_2"].attrs
+        )
+    assert not partial.exists()
+    # without resume an interruption still leaves nothing behind
+    with pytest.raises(KeyboardInterrupt):
+        with RobomimicWriter(tmp_path / "e.hdf5", env_args) as w:
+            w.add_demo(**demo)
+            raise KeyboardInterrupt
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.hdf5"]
+
+
+@pytest.mark.sim
 def test_states_reproduce_the_stored_observations(collected):
     """robomimic re-renders datasets from `states`; they must give back our obs and frames."""
     from stablenode_policy.envs import make_lift_env, render_frame
