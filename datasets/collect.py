@@ -350,6 +350,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out must end in .hdf5 or .h5, got {args.out}")
     if args.grasp_outward and args.task != "square":
         raise ValueError(f"--grasp-outward: Square's option, not {args.task}'s")
+    if not -10 <= args.grasp_outward <= 25:  # the handle's free length, as the help says
+        raise ValueError(
+            f"--grasp-outward must be in [-10, 25] mm (the handle between the nut's ring and "
+            f"its end), got {args.grasp_outward:g}"
+        )
     if args.task != "lift":
         return _run_task(args)
     operators = tuple(name.strip() for name in args.operators.split(",") if name.strip())

@@ -215,7 +215,9 @@ def test_square_demonstrator_grasps_farther_out_along_the_handle_when_asked(tmp_
     assert cli_main(["collect", "--task", "can", "--grasp-outward", "5", *out]) == 2
     assert "--grasp-outward: Square's option, not can's" in capsys.readouterr().err
     assert cli_main(["collect", "--task", "square", "--grasp-outward", "30", *out]) == 2
-    assert "grasp_outward" in capsys.readouterr().err and not (tmp_path / "x.hdf5").exists()
+    err = capsys.readouterr().err
+    assert "--grasp-outward must be in [-10, 25] mm" in err and "got 30" in err
+    assert not (tmp_path / "x.hdf5").exists()
 
 
 def _collect_one(once, task, *extra):
