@@ -124,32 +124,16 @@ def test_demos_record_the_whole_lift_and_stop_at_success_cuts_them(collected, tm
 
 
 @pytest.mark.sim
-def test_two_collecting_workers_write_the_same_demos_as_one(collected, tmp_path):
-    # Attempt i has the same seed and style for any number of workers and demos are kept in
-    # attempt order, so two processes write what the one-process fixture wrote.
-    path = tmp_path / "two_workers.hdf5"
-    argv = ["collect", "--demos", "2", "--out", str(path), "--seed", "0", "--workers", "2"]
-    assert cli_main([*argv, "--valid-fraction", "0.5", "--no-progress"]) == 0
-    with h5py.File(collected, "r") as f, h5py.File(path, "r") as g:
-        assert sorted(g["data"].keys()) == ["demo_0", "demo_1"]
-        for name in ("demo_0", "demo_1"):
-            for key in ("actions", "states", "rewards", "obs/object", "obs/agentview_image"):
-                np.testing.assert_array_equal(
-                    f[f"data/{name}/{key}"][()], g[f"data/{name}/{key}"][()]
-                )
-        for key in ("train", "valid"):
-            assert f[f"mask/{key}"][()].tolist() == g[f"mask/{key}"][()].tolist()
-
-
-@pytest.mark.sim
 def test_an_interrupted_collection_resumes_to_the_same_file(collected, tmp_path, monkeypatch):
     # --resume keeps the demos of a collection that stops (Ctrl-C here, as a session's end)
-    # and goes on after them: the file is the one the uninterrupted fixture wrote.
+    # and goes on after them. Attempt i has the same seed and style for any number of
+    # workers and demos are kept in attempt order, so two processes, stopped and resumed,
+    # write what the one-process fixture wrote in one go.
     from stablenode_policy.datasets import recording
 
     path, partial = tmp_path / "resumed.hdf5", tmp_path / ".resumed.hdf5.partial"
     argv = ["collect", "--demos", "2", "--out", str(path), "--valid-fraction", "0.5"]
-    argv += ["--no-progress", "--resume"]
+    argv += ["--no-progress", "--resume", "--workers", "2"]
     real = recording.write_record
 
     def stops_at_the_second(w, record, attrs):
