@@ -120,16 +120,15 @@ def test_a_demo_with_every_kind_of_mess_still_lifts_the_cube():
 @pytest.mark.sim
 def test_collect_with_operators_records_each_demos_operator_and_style(tmp_path, capsys):
     out = tmp_path / "mh.hdf5"
-    argv = ["collect", "--demos", "2", "--operators", "worse,better", "--out", str(out)]
+    # okay and better: the slowest (worse) demos would make this test twice as long
+    argv = ["collect", "--demos", "2", "--operators", "okay,better", "--out", str(out)]
     assert cli_main([*argv, "--no-progress"]) == 0
     with h5py.File(out, "r") as f:
         operators = [f[f"data/demo_{i}"].attrs["stablenode_operator"] for i in range(2)]
         style = DemoStyle(**json.loads(f["data/demo_0"].attrs["stablenode_style"]))
         env_args = json.loads(f["data"].attrs["env_args"])
-    assert set(operators) <= {"worse", "better"} and env_args["stablenode"]["operators"] == [
-        "worse",
-        "better",
-    ]
+    assert operators == ["okay", "better"]  # taken in turn by the attempts
+    assert env_args["stablenode"]["operators"] == ["okay", "better"]
     assert env_args["stablenode"]["lift_config"]["horizon"] == 500
     assert style.slowdown >= 1.0
     assert cli_main(["collect", "--operators", "expert", "--out", str(tmp_path / "x.hdf5")]) == 2
