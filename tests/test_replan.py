@@ -229,6 +229,36 @@ def test_plan_error_summary_gives_success_per_band_of_each_error():
     assert "band" not in _summary(records, None)  # no outcomes, no bands
 
 
+def test_where_the_hand_closed_is_measured_along_and_across_the_handle():
+    from stablenode_policy.eval.success.plan_errors import _executed_summary, executed_grasps
+
+    # the nut's centre at the origin, its handle site 54 mm out at 90 degrees (along +y)
+    site, nut = [0.0, 0.054, 0.8255], [0.0, 0.0, 0.83]
+    trials = [
+        # 10 mm inward (towards the nut), 3 mm to the handle's left (-x), 9 mm above the site
+        {"trial": 0, "success": False, "grasp": {"step": 100, "hand": [-0.003, 0.044, 0.8345],
+                                                  "target": site, "object": nut}},
+        {"trial": 1, "success": True, "grasp": {"step": 90, "hand": [0.0, 0.0595, 0.829],
+                                                 "target": site, "object": nut}},
+        {"trial": 2, "success": False},  # the gripper never closed
+    ]  # fmt: skip
+    rows = executed_grasps(trials)
+    assert [r["trial"] for r in rows] == [0, 1]
+    assert rows[0]["along_mm"] == pytest.approx(-10.0) and rows[0]["across_mm"] == pytest.approx(
+        3.0
+    )
+    assert rows[0]["height_mm"] == pytest.approx(9.0) and rows[1]["along_mm"] == pytest.approx(5.5)
+    assert rows[0]["lateral_mm"] == pytest.approx(109**0.5)
+    lines = _executed_summary(trials)
+    assert lines[0].startswith("where the hand closed, 2 trials of 3")
+    height = lines.index(next(line for line in lines if line.startswith("hand, height")))
+    assert [line.split()[-2:] for line in lines[height + 1 : height + 3]] == [
+        ["1", "100.0%"],  # 3.5 mm above: [3, 6)
+        ["1", "0.0%"],  # 9 mm above: [9, 12)
+    ]
+    assert not executed_grasps([{"trial": 0, "success": True}])  # records from before
+
+
 def test_mess_masks_hold_equal_numbers_of_demos_without_each_kind(tmp_path):
     import dataclasses
 

@@ -290,6 +290,11 @@ def test_a_failed_task_trial_is_classified_by_the_objects_heights():
     assert _task_failure([0.83, 0.835, 0.84, 0.83]) == "missed grasp"
     assert _task_failure([0.83, 0.95, 1.0, 0.99]) == "not released"
     assert _task_failure([0.83, 0.95, 1.0, 0.85]) == "misplaced"
+    # Square's nut starts 6 cm up and lands at 0.83 m: a lift to 0.88 m is a lift from the
+    # table, and a nut dropped back to it was misplaced, not missed
+    assert _task_failure([0.89, 0.8281, 0.83, 0.835]) == "missed grasp"
+    assert _task_failure([0.89, 0.8281, 0.83, 0.88, 0.83]) == "misplaced"
+    assert _task_failure([0.89, 0.8281, 0.83, 0.88, 0.87]) == "not released"
 
 
 @pytest.mark.sim
@@ -306,6 +311,17 @@ def test_evaluate_runs_a_tasks_expert_and_blind_policy_and_resumes(tmp_path, cap
     assert [r["object"] for r in expert] == [r["object"] for r in blind]  # the same trials
     assert all(not r["success"] and r["failure"] for r in blind)  # it never sees the nut
     assert "blind's failures" in (out / "summary.md").read_text()
+    # where the hand was when it closed: the expert on the handle site (it aims there, on
+    # the handle's height), the blind hand where the placement region's centre put it
+    grasp = expert[0]["grasp"]
+    hand, site = np.array(grasp["hand"]), np.array(grasp["target"])
+    assert np.linalg.norm(hand[:2] - site[:2]) < 0.003 and abs(hand[2] - site[2]) < 0.01
+    assert np.linalg.norm(site[:2] - np.array(grasp["object"][:2])) == pytest.approx(
+        0.054, abs=1e-3
+    )
+    assert 0 < grasp["step"] < expert[0]["steps"]
+    blind_grasp = blind[0]["grasp"]
+    assert np.linalg.norm(np.subtract(blind_grasp["hand"], blind_grasp["target"])[:2]) > 0.01
     stamp = (out / "expert" / "trials.jsonl").stat().st_mtime_ns
     assert cli_main([*argv, "--no-progress"]) == 0  # resumed: nothing left to run
     assert (out / "expert" / "trials.jsonl").stat().st_mtime_ns == stamp

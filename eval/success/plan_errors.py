@@ -10,7 +10,9 @@ the closing point's distance from the cube's centre in the table plane (lateral)
 height against the cube's centre, and the share of plans that close within 10 and 15 mm
 laterally. No step is simulated: 1000 trials cost about a minute of one core with soft resets,
 against half an hour to run them. With ``--trials-file`` (an evaluation's ``trials.jsonl`` on
-the same seeds) it also prints the success rate per band of lateral error.
+the same seeds) it also prints the success rate per band of lateral error, and, where the
+trials recorded it (their ``grasp``), per band of where the hand really was when the gripper
+closed (:func:`executed_grasps`).
 
 With ``--dataset D`` it plans from the demos' own first frames instead and measures each
 closing point against that demo's grasp (the hand at its last approach step,
@@ -297,6 +299,47 @@ def _success_by_band(
     return lines
 
 
+#: Bands of the hand's height above the grasp target when it closed (mm).
+HEIGHT_BANDS = (-np.inf, 0.0, 3.0, 6.0, 9.0, 12.0, np.inf)
+
+
+def executed_grasps(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Where the hand was when each trial's gripper first closed, against what the
+    demonstrator grasps (the trial records' ``grasp``): ``lateral_mm`` in the table plane,
+    ``height_mm`` above it, and for Square ``along_mm``/``across_mm`` as :func:`task_errors`
+    measures plans. Trials whose gripper never closed are left out."""
+    out = []
+    for trial in trials:
+        grasp = trial.get("grasp")
+        if grasp is None:
+            continue
+        hand, target = np.array(grasp["hand"]), np.array(grasp["target"])
+        d = (hand - target) * 1000
+        row = {"trial": trial["trial"], "lateral_mm": float(np.hypot(*d[:2])), "height_mm": d[2]}
+        if "object" in grasp:  # Square: along the handle, outward from the nut's centre
+            radial = (target - np.array(grasp["object"]))[:2]
+            u = radial / np.linalg.norm(radial)
+            row["along_mm"] = float(d[:2] @ u)
+            row["across_mm"] = float(d[:2] @ np.array([-u[1], u[0]]))
+        out.append(row)
+    return out
+
+
+def _executed_summary(trials: list[dict[str, Any]]) -> list[str]:
+    """Success per band of where the hand closed (:func:`executed_grasps`)."""
+    rows = executed_grasps(trials)
+    if not rows:
+        return []
+    outcomes = {t["trial"]: bool(t["success"]) for t in trials}
+    lines = [f"where the hand closed, {len(rows)} trials of {len(trials)} (the trials file):"]
+    lines += _success_by_band(rows, outcomes, "lateral_mm", BANDS, "hand, lateral (mm)")
+    lines += _success_by_band(rows, outcomes, "height_mm", HEIGHT_BANDS, "hand, height above (mm)")
+    if all("along_mm" in r for r in rows):
+        lines += _success_by_band(rows, outcomes, "along_mm", SIGNED_BANDS, "hand, along (mm)")
+        lines += _success_by_band(rows, outcomes, "across_mm", SIGNED_BANDS, "hand, across (mm)")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     from stablenode_policy.eval.success.scene import add_scene_options
     from stablenode_policy.options import OPTIONS
@@ -347,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text("".join(json.dumps(r) + "\n" for r in records))
     target = "grasp" if args.dataset else "scene" if args.task else "cube"
     print(_summary(records, outcomes, target))
+    if args.trials_file is not None:
+        print("\n".join(_executed_summary([r for r in rows if r["trial"] in outcomes])))
     return 0
 
 

@@ -200,11 +200,15 @@ def _make_env(spec: dict[str, Any]) -> Any:
 #: (``"missed grasp"``), still held off the table at the end (``"not released"``), or lifted
 #: and put or dropped elsewhere (``"misplaced"``).
 FAILURES = ("missed grasp", "not released", "misplaced")
-_LIFTED = 0.03  # metres above its start height that count as lifted
+_LIFTED = 0.03  # metres above its resting height that count as lifted
+_SETTLE = 10  # steps within which a dropped object has come to rest
 
 
 def _task_failure(heights: list[float]) -> str:
-    rise = np.asarray(heights) - heights[0]
+    # From where the object comes to rest: robosuite drops Square's nut from 6 cm above the
+    # table at reset and it lands within 5 steps, so its first height is not its rest.
+    rest = int(np.argmin(heights[:_SETTLE]))
+    rise = np.asarray(heights[rest:]) - heights[rest]
     if rise.max() < _LIFTED:
         return FAILURES[0]
     return FAILURES[1] if rise[-1] >= _LIFTED else FAILURES[2]
@@ -228,7 +232,9 @@ def run_trial(
     """One episode; its record. With ``video``, every step is also rendered into that mp4.
     With ``push`` (``{"step": k, "distance": [lo, hi]}``), the cube is pushed before step
     ``k`` by a distance uniform in ``[lo, hi]`` metres in a direction uniform in angle, both
-    drawn from the trial's seed; the record's ``push`` holds ``[dx, dy]``."""
+    drawn from the trial's seed; the record's ``push`` holds ``[dx, dy]``. Once the policy
+    first tells the gripper to close, the record's ``grasp`` holds where the hand and what it
+    should grasp were then (:func:`_grasp`)."""
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed)
     frames = [] if video is None else [_video_frame(env)]
@@ -259,6 +265,8 @@ def run_trial(
         t = time.perf_counter()
         action = policy(obs)
         policy_s += time.perf_counter() - t
+        if "grasp" not in record and action[6] > 0:
+            record["grasp"] = _grasp(env, obs, steps)
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         path.append(obs["robot0_eef_pos"].copy())
@@ -285,6 +293,22 @@ def run_trial(
         record["video"] = video.name
     record["error"] = None
     return record
+
+
+def _grasp(env: Any, obs: dict[str, Any], step: int) -> dict[str, Any]:
+    """Where the hand is when the gripper is first told to close (``step``), beside what the
+    demonstrator grasps at that moment: Lift's cube centre, Can's can centre, Square's handle
+    site (with the nut's centre, which gives the handle's direction)."""
+    record: dict[str, Any] = {"step": step, "hand": obs["robot0_eef_pos"]}
+    if "cube_pos" in obs:
+        record["target"] = obs["cube_pos"]
+    elif env.config.task == "square":
+        sim = env.sim_env.sim
+        record["target"] = sim.data.site_xpos[sim.model.site_name2id("SquareNut_handle_site")]
+        record["object"] = obs["object_pos"]
+    else:
+        record["target"] = obs["object_pos"]
+    return {k: v if k == "step" else [round(float(x), 5) for x in v] for k, v in record.items()}
 
 
 def _push(env: Any, push: dict[str, Any], seed: int) -> list[float]:
