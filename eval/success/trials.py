@@ -7,6 +7,9 @@ rebuilt; the Ray actors' class), :func:`pool_worker` (one worker process of the 
 backend) and the injected faults (:data:`FAULTS`) that tests use. Imports only numpy at module
 level; torch, the env, the policy and OpenCV are imported where they are first needed, in the
 worker. :mod:`stablenode_policy.eval.success.evaluate` runs these; nothing here imports it.
+
+Why one module: it is all a worker imports, from the policy it builds to the record it sends
+back (what a trial measures: its failure, its grasp, its push), each piece used only here.
 """
 
 from __future__ import annotations
