@@ -211,6 +211,33 @@ def test_a_resumed_writer_drops_a_half_written_demo_and_keeps_the_rest(tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.hdf5"]
 
 
+def test_a_killed_writers_demos_resume(tmp_path):
+    # SIGKILL (a session's end) runs no cleanup: what a resuming writer flushed is still there
+    import subprocess
+    import sys
+
+    script = """
+import os, signal, numpy as np
+from stablenode_policy.datasets import RobomimicWriter
+demo = dict(actions=np.zeros((2, 7)), states=np.zeros((2, 3)), rewards=np.zeros(2),
+            dones=np.zeros(2), obs={"robot0_eef_pos": np.ones((2, 3))},
+            next_obs={"robot0_eef_pos": np.ones((2, 3))}, model_file="<mujoco/>")
+w = RobomimicWriter("d.hdf5", {"env_name": "Lift", "type": 1, "env_kwargs": {}}, resume=True)
+for i in range(2):
+    w.add_demo(**demo, attrs={"stablenode_attempt": i})
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, check=False)
+    assert done.returncode == -9 and (tmp_path / ".d.hdf5.partial").exists()
+    w = RobomimicWriter(
+        tmp_path / "d.hdf5", {"env_name": "Lift", "type": 1, "env_kwargs": {}}, resume=True
+    )
+    assert w.names == ["demo_0", "demo_1"] and w.total == 4
+    assert w.close(valid_fraction=0.5) == tmp_path / "d.hdf5"
+    with h5py.File(tmp_path / "d.hdf5", "r") as f:
+        assert len(f["mask/train"]) == 1 and len(f["mask/valid"]) == 1
+
+
 @pytest.mark.sim
 def test_states_reproduce_the_stored_observations(collected):
     """robomimic re-renders datasets from `states`; they must give back our obs and frames."""
