@@ -284,17 +284,46 @@ def test_lift_options_are_refused_for_another_task(tmp_path):
     assert cli_main([*argv, "--out", str(tmp_path / "s.hdf5")]) == 2
 
 
-def test_a_failed_task_trial_is_classified_by_the_objects_heights():
+def test_a_failed_task_trial_is_classified_by_the_objects_heights_and_the_grasp():
     from stablenode_policy.eval.success.trials import _task_failure
 
-    assert _task_failure([0.83, 0.835, 0.84, 0.83]) == "missed grasp"
-    assert _task_failure([0.83, 0.95, 1.0, 0.99]) == "not released"
-    assert _task_failure([0.83, 0.95, 1.0, 0.85]) == "misplaced"
+    assert _task_failure([0.83, 0.835, 0.84, 0.83], held=False) == "missed grasp"
+    assert _task_failure([0.83, 0.835, 0.84, 0.84], held=True) == "missed grasp"  # not lifted
+    assert _task_failure([0.83, 0.95, 1.0, 0.99], held=True) == "not released"
+    assert _task_failure([0.83, 0.95, 1.0, 0.85], held=False) == "misplaced"
+    # released on top of the peg, off the table: misplaced, not held
+    assert _task_failure([0.83, 0.95, 1.0, 0.93], held=False) == "misplaced"
     # Square's nut starts 6 cm up and lands at 0.83 m: a lift to 0.88 m is a lift from the
     # table, and a nut dropped back to it was misplaced, not missed
-    assert _task_failure([0.89, 0.8281, 0.83, 0.835]) == "missed grasp"
-    assert _task_failure([0.89, 0.8281, 0.83, 0.88, 0.83]) == "misplaced"
-    assert _task_failure([0.89, 0.8281, 0.83, 0.88, 0.87]) == "not released"
+    assert _task_failure([0.89, 0.8281, 0.83, 0.835], held=False) == "missed grasp"
+    assert _task_failure([0.89, 0.8281, 0.83, 0.88, 0.83], held=False) == "misplaced"
+
+
+@pytest.mark.sim
+def test_the_grasp_test_sees_the_nut_in_the_closed_hand_only():
+    from stablenode_policy.datasets.collect_tasks import scene_facts
+    from stablenode_policy.datasets.task_experts import EXPERTS, PhaseExpert
+    from stablenode_policy.eval.success.trials import _held
+
+    env = TaskEnv(task="square")
+    try:
+        obs, _ = env.reset(seed=1)
+        expert = PhaseExpert()
+        facts = scene_facts("square", env.sim_env, obs)
+        expert.reset(EXPERTS["square"](np.random.default_rng(1)), facts)
+        assert not _held(env)
+        seen = []
+        for _ in range(env.config.horizon):
+            obs, *_ = env.step(expert(obs))
+            seen.append((expert.phase, _held(env)))
+            if expert.phase not in ("turn", "approach", "descend", "close", "lift"):
+                break  # carrying it: the phases after the lift
+    finally:
+        env.close()
+    phases = [phase for phase, _ in seen]
+    assert "lift" in phases, phases
+    assert all(held for phase, held in seen if phase == "lift")  # lifted in the closed hand
+    assert not any(held for phase, held in seen[:5])  # the open hand above it
 
 
 @pytest.mark.sim

@@ -199,22 +199,36 @@ def _make_env(spec: dict[str, Any]) -> Any:
     return LiftEnv(**spec["lift_config"])
 
 
-#: How a task trial (Can, Square) failed, from the object's height along it: never lifted
-#: (``"missed grasp"``), still held off the table at the end (``"not released"``), or lifted
-#: and put or dropped elsewhere (``"misplaced"``).
+#: How a task trial (Can, Square) failed: never lifted off where it came to rest (``"missed
+#: grasp"``), still in the gripper's grasp at the end (``"not released"``, robosuite's contact
+#: test), or lifted and put or dropped elsewhere (``"misplaced"``).
 FAILURES = ("missed grasp", "not released", "misplaced")
 _LIFTED = 0.03  # metres above its resting height that count as lifted
 _SETTLE = 10  # steps within which a dropped object has come to rest
 
 
-def _task_failure(heights: list[float]) -> str:
+def _task_failure(heights: list[float], held: bool) -> str:
+    """A failed task trial's reason (:data:`FAILURES`) from the object's heights along it and
+    whether the gripper ``held`` it at the end."""
     # From where the object comes to rest: robosuite drops Square's nut from 6 cm above the
     # table at reset and it lands within 5 steps, so its first height is not its rest.
     rest = int(np.argmin(heights[:_SETTLE]))
-    rise = np.asarray(heights[rest:]) - heights[rest]
-    if rise.max() < _LIFTED:
+    if max(heights[rest:]) - heights[rest] < _LIFTED:
         return FAILURES[0]
-    return FAILURES[1] if rise[-1] >= _LIFTED else FAILURES[2]
+    return FAILURES[1] if held else FAILURES[2]
+
+
+def _held(env: Any) -> bool:
+    """Whether the gripper grasps the task's object now (robosuite's ``_check_grasp``: both
+    fingers' pads touch it)."""
+    sim_env = env.sim_env
+    gripper = sim_env.robots[0].gripper
+    gripper = gripper["right"] if isinstance(gripper, dict) else gripper
+    if hasattr(sim_env, "nuts"):
+        target = sim_env.nuts[sim_env.nut_id]
+    else:
+        target = sim_env.objects[sim_env.object_id]
+    return bool(sim_env._check_grasp(gripper=gripper, object_geoms=target))
 
 
 def _cube_yaw(env: Any) -> float:
@@ -282,7 +296,7 @@ def run_trial(
             break
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
     if task and not success:
-        record["failure"] = _task_failure(heights)
+        record["failure"] = _task_failure(heights, _held(env))
     # The policy's own cost per control step (planning, rendering what it reads, acting).
     record["policy_ms"] = round(1000 * policy_s / max(steps, 1), 3)
     if getattr(policy, "replan_every", None):
