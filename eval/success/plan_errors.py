@@ -222,9 +222,8 @@ def task_errors(
             "object_yaw": round(float(yaws[i]), 6),
         }
         if outward:
-            (ux, uy), offset = outward[i], (closing[i] - target[i])[:2] * 1000
-            record["along_mm"] = round(float(offset @ (ux, uy)), 2)
-            record["across_mm"] = round(float(offset @ (-uy, ux)), 2)
+            along, across = _along_across((closing[i] - target[i])[:2] * 1000, outward[i])
+            record["along_mm"], record["across_mm"] = round(along, 2), round(across, 2)
         if policy.config.yaw and headings:
             error = _wrap(float(plans[i, index[i], 7]) - headings[i], math.pi)
             record["heading_deg"] = round(math.degrees(abs(error)), 2)
@@ -318,11 +317,18 @@ def executed_grasps(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
         row = {"trial": trial["trial"], "lateral_mm": float(np.hypot(*d[:2])), "height_mm": d[2]}
         if "object" in grasp:  # Square: along the handle, outward from the nut's centre
             radial = (target - np.array(grasp["object"]))[:2]
-            u = radial / np.linalg.norm(radial)
-            row["along_mm"] = float(d[:2] @ u)
-            row["across_mm"] = float(d[:2] @ np.array([-u[1], u[0]]))
+            row["along_mm"], row["across_mm"] = _along_across(
+                d[:2], radial / np.linalg.norm(radial)
+            )
         out.append(row)
     return out
+
+
+def _along_across(offset: np.ndarray, outward: np.ndarray) -> tuple[float, float]:
+    """An offset in the table plane split along the handle's unit vector ``outward`` and
+    across it (to the handle's left positive)."""
+    ux, uy = outward
+    return float(offset @ (ux, uy)), float(offset @ (-uy, ux))
 
 
 def _executed_summary(trials: list[dict[str, Any]]) -> list[str]:

@@ -320,8 +320,9 @@ def _grasp(env: Any, obs: dict[str, Any], step: int) -> dict[str, Any]:
     if "cube_pos" in obs:
         record["target"] = obs["cube_pos"]
     elif env.config.task == "square":
-        sim = env.sim_env.sim
-        record["target"] = sim.data.site_xpos[sim.model.site_name2id("SquareNut_handle_site")]
+        from stablenode_policy.datasets.collect_tasks import scene_facts
+
+        record["target"] = scene_facts("square", env.sim_env, obs)["handle"](obs)
         record["object"] = obs["object_pos"]
     else:
         record["target"] = obs["object_pos"]
