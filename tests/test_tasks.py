@@ -300,6 +300,27 @@ def test_a_failed_task_trial_is_classified_by_the_objects_heights_and_the_grasp(
 
 
 @pytest.mark.sim
+def test_square_plans_are_measured_against_the_handle_where_the_nut_has_landed():
+    from stablenode_policy.datasets.collect_tasks import scene_facts
+    from stablenode_policy.eval.success.plan_errors import task_errors
+
+    (record,) = task_errors("checkpoints/square200_image.pt", "square", trials=1, seed=3)
+    env = TaskEnv(task="square")
+    try:
+        obs, _ = env.reset(seed=3)
+        handle = scene_facts("square", env.sim_env, obs)["handle"]
+        dropped_from = handle(obs).copy()
+        for _ in range(10):  # half a second of control steps, as a rollout's first ones
+            obs, *_ = env.step(np.zeros(7))
+        landed = handle(obs)
+    finally:
+        env.close()
+    # robosuite drops the nut 6 cm; the demonstrator (grasp_outward 0 here) reads the live site
+    assert dropped_from[2] - landed[2] > 0.05
+    np.testing.assert_allclose(record["cube"], landed, atol=1e-3)
+
+
+@pytest.mark.sim
 def test_the_grasp_test_sees_the_nut_in_the_closed_hand_only():
     from stablenode_policy.datasets.collect_tasks import scene_facts
     from stablenode_policy.datasets.task_experts import EXPERTS, PhaseExpert

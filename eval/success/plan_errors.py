@@ -8,7 +8,7 @@ with the same options), plans from each first frame and takes the plan's closing
 first waypoint whose gripper channel is positive, the tracker's ``learned`` rule). It prints
 the closing point's distance from the cube's centre in the table plane (lateral) and its
 height against the cube's centre, and the share of plans that close within 10 and 15 mm
-laterally. No step is simulated: 1000 trials cost about a minute of one core with soft resets,
+laterally. No control step is simulated: 1000 trials cost about a minute of one core with soft resets,
 against half an hour to run them. With ``--trials-file`` (an evaluation's ``trials.jsonl`` on
 the same seeds) it also prints the success rate per band of lateral error, and, where the
 trials recorded it (their ``grasp``), per band of where the hand really was when the gripper
@@ -22,8 +22,8 @@ trained on, for Lift and for the tasks (Can, Square) alike.
 
 With ``--task can|square`` it resets that task's scenes (trial ``i`` with seed ``--seed + i``,
 as ``stablenode evaluate --task`` does) and measures each closing point against where the
-task's demonstrator aims its grasp in that scene (the can's centre, the nut's handle site; the
-height is against the site's) and, for Square, the planned heading against the demonstrator's
+task's demonstrator aims its grasp in that scene (the can's centre, the nut's handle site once
+the nut has landed from robosuite's drop at reset; the height is against the site's) and, for Square, the planned heading against the demonstrator's
 grasp heading, either way round along the handle: how well a task checkpoint plans on scenes
 it was not trained on.
 """
@@ -198,7 +198,7 @@ def task_errors(
             yaws.append(yaw_of(obs["object_quat"]))
             facts = scene_facts(task, env.sim_env, obs)
             if "handle" in facts:  # Square: the handle site, the hand along the handle
-                handle = facts["handle"](obs)
+                handle = _settled(env.sim_env, facts["handle"], obs)
                 radial = (handle - obs["object_pos"])[:2]
                 want = math.atan2(radial[1], radial[0]) - facts["start_yaw"]
                 grasps.append(square_grasp(handle, obs["object_pos"], grasp_outward))
@@ -229,6 +229,21 @@ def task_errors(
             record["heading_deg"] = round(math.degrees(abs(error)), 2)
         records.append(record)
     return records
+
+
+#: Simulated seconds after reset by which robosuite's Square nut, dropped from 6 cm above the
+#: table, has come to rest (it lands within 5 control steps, 0.25 s).
+SETTLE_S = 0.5
+
+
+def _settled(sim_env: Any, site: Any, obs: Any) -> np.ndarray:
+    """Where ``site(obs)`` is once the scene's objects have come to rest: the physics stepped
+    :data:`SETTLE_S` on from reset, the arm left to itself (the scene is not used after). The
+    demonstrator reads the site live, so it grasps where the nut lies, not where it was dropped
+    from (60 mm higher, within microns in the table plane)."""
+    for _ in range(round(SETTLE_S / sim_env.sim.model.opt.timestep)):
+        sim_env.sim.step()
+    return np.array(site(obs))
 
 
 def _summary(
