@@ -4,17 +4,19 @@ A JSON record is written to a temporary file beside its destination and renamed 
 reader (or a run killed mid-write) sees the old file or the new one, never half of one. A JSONL
 log is appended one line at a time and flushed (and ``fsync``-ed) per line; a writer killed mid-line
 leaves a torn last line, which :func:`read_jsonl` ignores and :func:`open_jsonl` cuts before
-appending after it. Standard library only (:func:`save_figure` takes a matplotlib figure).
+appending after it. :func:`file_sha256` names a file's bytes, so a record can say which file it
+was made from. Standard library only (:func:`save_figure` takes a matplotlib figure).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["append_jsonl", "open_jsonl", "read_jsonl", "save_figure", "write_json"]
+__all__ = ["append_jsonl", "file_sha256", "open_jsonl", "read_jsonl", "save_figure", "write_json"]
 
 
 def write_json(
@@ -29,6 +31,15 @@ def write_json(
     tmp.write_text(json.dumps(value, indent=indent) + ("\n" if newline else ""))
     os.replace(tmp, path)
     return path
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 digest of the file at ``path``, in hex (read in 1 MiB blocks)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def read_jsonl(path: str | os.PathLike[str]) -> list[dict[str, Any]]:

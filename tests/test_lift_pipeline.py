@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,6 +13,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from stablenode_policy.checkpoint import load_checkpoint
 from stablenode_policy.cli import main as cli_main
@@ -99,6 +101,29 @@ def test_collect_train_evaluate_resume(trained, capsys):
     # other settings on the same folder are refused
     assert cli_main([*argv, "--seed", "5"]) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_trials_of_a_checkpoint_trained_again_at_the_same_path_are_not_resumed(trained, capsys):
+    root, checkpoint = trained
+    retrained, out = root / "retrained" / "model.pt", root / "eval_retrained"
+    retrained.parent.mkdir()
+    shutil.copy(checkpoint, retrained)
+    argv = [*evaluate_argv(out, trials=1), "--checkpoint", str(retrained)]
+    assert cli_main(argv) == 0
+    settings = json.loads((out / "checkpoint" / "run.json").read_text())
+    assert len(settings["checkpoint_sha256"]) == 64
+    # the same path, other weights: refused, the records left as they were
+    ckpt = torch.load(retrained, weights_only=False)
+    ckpt["step"] += 1
+    torch.save(ckpt, retrained)
+    capsys.readouterr()
+    assert cli_main([*argv, "--trials", "2"]) == 2
+    assert "the checkpoint changed" in capsys.readouterr().err
+    assert len(load_records(out / "checkpoint" / "trials.jsonl")) == 1
+    # records written before the digest was kept resume as they did
+    del settings["checkpoint_sha256"]
+    (out / "checkpoint" / "run.json").write_text(json.dumps(settings))
+    assert cli_main(argv) == 0
 
 
 def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path):

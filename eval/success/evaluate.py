@@ -12,7 +12,9 @@ or the horizon ends. Every policy named in ``--policy`` runs the same trials:
 Each policy writes ``OUT/POLICY/trials.jsonl``, one record per trial appended (and flushed to
 disk) as it finishes: trial, seed, cube position and yaw, success, steps, seconds, error.
 Re-running with the same ``OUT`` runs only the trials missing there, so a stopped run resumes
-and no trial appears twice; ``OUT/POLICY/run.json`` holds the settings, which must match.
+and no trial appears twice; ``OUT/POLICY/run.json`` holds the settings, which must match, the
+checkpoint file's SHA-256 among them (a checkpoint trained again at the same path is another
+policy, and does not resume the first one's trials).
 Trials run in ``--workers`` processes (one torch thread and one simulator each). An exception
 in a trial (a MuJoCo instability included) is recorded as a failed trial with its message and
 the worker rebuilds its env; a worker that dies is replaced and its trial recorded as failed.
@@ -52,7 +54,7 @@ from stablenode_policy.eval.success.trials import (
 )
 from stablenode_policy.lift.policy import REPLAN_DISTANCE
 from stablenode_policy.lift.tracker import TrackerConfig
-from stablenode_policy.records import append_jsonl, open_jsonl, read_jsonl
+from stablenode_policy.records import append_jsonl, file_sha256, open_jsonl, read_jsonl
 
 __all__ = ["BACKENDS", "POLICIES", "STALL_STEPS", "evaluate", "load_records"]
 
@@ -274,12 +276,24 @@ def _run_spec(
         raise ValueError(f"faults must map trials to one of {FAULTS}, got {faults!r}")
     run_spec = {**spec, "video": video, "out": str(folder), "faults": faults}
     run_spec["compile"] = compile  # how fast it plans, not what: resumes may differ in it
+    settings = json.loads(json.dumps(spec))
+    if spec.get("checkpoint"):  # the file's bytes: a checkpoint trained again at the same path
+        settings["checkpoint_sha256"] = file_sha256(spec["checkpoint"])  # is another policy
     if settings_path.exists():
         saved = json.loads(settings_path.read_text())
-        if saved != json.loads(json.dumps(spec)):
+        if "checkpoint_sha256" not in saved:  # written before the digest was recorded
+            settings.pop("checkpoint_sha256", None)
+        elif saved["checkpoint_sha256"] != settings.get("checkpoint_sha256"):
+            raise ValueError(
+                f"{settings_path} records trials of another file at {spec['checkpoint']} "
+                f"(sha256 {saved['checkpoint_sha256'][:12]}, now "
+                f"{settings['checkpoint_sha256'][:12]}): the checkpoint changed since those "
+                "trials; use another --out"
+            )
+        if saved != settings:
             raise ValueError(f"{settings_path} records other settings ({saved}); use another --out")
     else:
-        settings_path.write_text(json.dumps(spec, indent=1) + "\n")
+        settings_path.write_text(json.dumps(settings, indent=1) + "\n")
 
     log_path = folder / "trials.jsonl"
     done = {r["trial"]: r for r in load_records(log_path) if r["trial"] < trials}
