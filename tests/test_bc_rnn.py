@@ -158,6 +158,29 @@ def test_checkpoints_load_through_robomimics_own_loader(image_run):
     ]
 
 
+def test_records_are_the_copied_runs_alone(tmp_path):
+    from stablenode_policy.baselines.bc_rnn import copy_small_records
+
+    run, records = tmp_path / "run", tmp_path / "records"
+    (run / "models").mkdir(parents=True)
+    (records / "models").mkdir(parents=True)
+    (run / "log.jsonl").write_text('{"step": 50}\n')
+    for step in (50, 100):
+        (run / "models" / f"model_step_{step:07d}.json").write_text(f'{{"step": {step}}}')
+        (run / "models" / f"model_step_{step:07d}.pth").write_bytes(b"weights")
+    # an earlier run's records at the same place (that run restarted from step 0)
+    (records / "log.jsonl").write_text('{"step": 50}\n{"step": 6400}\n')
+    (records / "models" / "model_step_0006400.json").write_text('{"step": 6400}')
+    (records / "models" / "model_step_0000050.json").write_text('{"step": 50, "old": 1}')
+    copy_small_records(run, records)
+    assert (records / "log.jsonl").read_text() == '{"step": 50}\n'
+    assert sorted(p.name for p in (records / "models").iterdir()) == [
+        "model_step_0000050.json",
+        "model_step_0000100.json",
+    ]
+    assert (records / "models" / "model_step_0000050.json").read_text() == '{"step": 50}'
+
+
 def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tmp_path, capsys):
     from stablenode_policy.baselines.bc_rnn import train_bc_rnn
 

@@ -224,7 +224,9 @@ def _check_dataset(dataset: Path, keys: list[str]) -> None:
 
 
 def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[str]) -> Path:
-    """Copies a run's small records (everything but weights) into ``records``; returns it."""
+    """Copies a run's small records (everything but weights) into ``records``; returns it.
+    ``records`` becomes this run's: checkpoint sidecars there that the run does not have (an
+    earlier run's, restarted from step 0) are removed, so its records never mix two runs."""
     import shutil
 
     run, records = Path(run), Path(records)
@@ -232,8 +234,12 @@ def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[s
     for name in ("meta.json", "config.json", "log.jsonl"):
         if (run / name).exists():
             shutil.copyfile(run / name, records / name)
-    for sidecar in (run / "models").glob("model_step_*.json"):
-        shutil.copyfile(sidecar, records / "models" / sidecar.name)
+    sidecars = {p.name: p for p in (run / "models").glob("model_step_*.json")}
+    for stale in (records / "models").glob("model_step_*.json"):
+        if stale.name not in sidecars:
+            stale.unlink()
+    for name, sidecar in sidecars.items():
+        shutil.copyfile(sidecar, records / "models" / name)
     return records
 
 
