@@ -125,6 +125,7 @@ def test_config_has_robomimics_paper_settings(wrist_demo):
 
 def test_checkpoints_load_through_robomimics_own_loader(image_run):
     from stablenode_policy.baselines.bc_rnn import robomimic_modules
+    from stablenode_policy.records import file_sha256
 
     rm = robomimic_modules()
     meta = json.loads((image_run / "meta.json").read_text())
@@ -133,6 +134,9 @@ def test_checkpoints_load_through_robomimics_own_loader(image_run):
     assert [p.name for p in saved] == ["model_step_0000002.pth", "model_step_0000004.pth"]
     sidecar = json.loads(saved[-1].with_suffix(".json").read_text())
     assert sidecar["step"] == 4 and sidecar["cpu_s"] > 0
+    # the sidecar names the file's bytes, so its trials can be told from another file's
+    assert sidecar["bytes"] == saved[-1].stat().st_size
+    assert sidecar["sha256"] == file_sha256(saved[-1])
     policy, ckpt = rm["FileUtils"].policy_from_checkpoint(
         ckpt_path=str(saved[-1]), device=torch.device("cpu")
     )

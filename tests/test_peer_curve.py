@@ -141,3 +141,47 @@ def test_the_cost_benchmark_reruns_the_checkpoints_own_recipe(tmp_path):
 
     assert "--augment" in trained and "--no-progress" in trained  # the recipe has options
     assert without_replaced(options) == without_replaced(trained)
+
+
+def test_points_whose_weights_are_gone_are_read_back_from_their_trials(tmp_path, monkeypatch):
+    run = fake_run(tmp_path, [1800, 3700, 7300])
+    out = tmp_path / "curve"
+    for step, successes in ((2000, 10), (3000, 30)):  # evaluated before, on another machine
+        folder = out / "bc_rnn_image" / f"model_step_{step:07d}" / "checkpoint"
+        folder.mkdir(parents=True)
+        path = f"runs/bc_rnn_image/models/model_step_{step:07d}.pth"
+        (folder / "run.json").write_text(json.dumps({"policy": "checkpoint", "checkpoint": path}))
+        trials = [{"trial": i, "success": i < successes, "steps": 60 + i, "policy_ms": 150.0,
+                   "error": None} for i in range(50)]  # fmt: skip
+        (folder / "trials.jsonl").write_text("".join(json.dumps(t) + "\n" for t in trials))
+    for stem in ("model_step_0001000", "model_step_0002000", "model_step_0003000"):
+        (run / "models" / f"{stem}.pth").unlink()  # the committed records alone
+    sidecar = run / "models" / "model_step_0003000.json"
+    sidecar.write_text(json.dumps({**json.loads(sidecar.read_text()), "bytes": 50_900_000}))
+    monkeypatch.setattr(peer_curve, "_point", lambda *a: pytest.fail("nothing to evaluate"))
+    curve = peer_curve.training_curve(out, [run], trials=50)
+    points = curve["peers"]["bc_rnn_image"]["points"]
+    assert [(p["step"], p["successes"], p["median_steps"]) for p in points] == [
+        (2000, 10, 64.5),
+        (3000, 30, 74.5),
+    ]
+    assert points[0]["checkpoint"] == "runs/bc_rnn_image/models/model_step_0002000.pth"
+    assert points[0]["checkpoint_mb"] is None and points[1]["checkpoint_mb"] == 50.9
+    # drawn again over its own curve.json, a sidecar without the size: the earlier point's
+    sidecar.write_text(json.dumps({"step": 3000, "cpu_s": 7300}))
+    assert peer_curve.training_curve(out, [run], trials=50) == curve
+    # a point with fewer trials than the curve's cannot be completed without its weights
+    with pytest.raises(ValueError, match="only 50 of its 60 trials"):
+        peer_curve.training_curve(out, [run], trials=60)
+    # trials of another file than the sidecar names are refused
+    settings = out / "bc_rnn_image" / "model_step_0003000" / "checkpoint" / "run.json"
+    settings.write_text(json.dumps({"checkpoint": "x.pth", "checkpoint_sha256": "a" * 64}))
+    sidecar.write_text(json.dumps({**json.loads(sidecar.read_text()), "sha256": "b" * 64}))
+    with pytest.raises(ValueError, match="another file's"):
+        peer_curve.training_curve(out, [run], trials=50)
+
+
+def test_two_runs_of_one_folder_name_are_refused(tmp_path):
+    runs = [fake_run(tmp_path / "a", [3700]), fake_run(tmp_path / "b", [3700])]
+    with pytest.raises(ValueError, match="share a folder name"):
+        peer_curve.training_curve(tmp_path / "curve", runs)

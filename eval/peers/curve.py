@@ -7,7 +7,10 @@ after every ``--every-cpu-hours`` of training and the last one, runs ``--trials`
 of each through :func:`~stablenode_policy.eval.success.evaluate.evaluate` (resumable: a
 stopped curve picks up where it was), runs the same trials of each StableNODE checkpoint, and writes
 ``OUT/curve.json`` (one point per checkpoint: training CPU-seconds, successes, Wilson interval,
-ms per control step), ``OUT/curve.md`` and ``OUT/curve.png``.
+ms per control step), ``OUT/curve.md`` and ``OUT/curve.png``. A checkpoint evaluated here before
+whose weights are gone is read back from its trial records, so ``--run`` may name a run's
+committed records (``baseline bc-rnn --records``) and the curve is drawn again from ``OUT``'s
+records alone, anywhere.
 
 Training cost is CPU-seconds of the training process (all its threads): a BC-RNN run's
 ``models/*.json`` sidecars, a StableNODE checkpoint's ``train_cpu_seconds``; a checkpoint
@@ -35,26 +38,31 @@ def pick_checkpoints(
     """A BC-RNN run's checkpoints to evaluate: the first at or after each multiple of
     ``every_cpu_hours`` of training CPU time, and the last; with their sidecar records. Those
     with a folder in ``done`` (evaluated before, when another was the last) stay on the
-    curve."""
-    saved = []
-    for path in sorted(run.glob("models/model_step_*.pth")):
-        sidecar = path.with_suffix(".json")
-        if sidecar.exists():
-            saved.append((path, json.loads(sidecar.read_text())))
-    if not saved:
-        raise ValueError(f"{run} holds no checkpoints (models/model_step_*.pth with .json)")
+    curve, their weights there or not: ``run`` may be a run's committed records alone
+    (``meta.json`` and the ``models/*.json`` sidecars), the weights left behind on another
+    machine."""
+    saved = [
+        (sidecar.with_suffix(".pth"), json.loads(sidecar.read_text()))
+        for sidecar in sorted(run.glob("models/model_step_*.json"))
+    ]
+    present = [(path, meta) for path, meta in saved if path.exists()]
+    evaluated = [(p, m) for p, m in saved if done is not None and (done / p.stem).is_dir()]
+    if not present and not evaluated:
+        raise ValueError(
+            f"{run} holds no checkpoints (models/model_step_*.pth with .json)"
+            + (f" and none was evaluated in {done}" if done is not None else "")
+        )
     picked, mark = [], every_cpu_hours * 3600
-    for path, meta in saved:
+    for path, meta in present:
         if meta["cpu_s"] >= mark:
             picked.append((path, meta))
             while mark <= meta["cpu_s"]:
                 mark += every_cpu_hours * 3600
-    if not picked or picked[-1][0] != saved[-1][0]:
-        picked.append(saved[-1])
-    if done is not None:
-        chosen = {path for path, _ in picked}
-        picked += [(p, m) for p, m in saved if p not in chosen and (done / p.stem).is_dir()]
-        picked.sort(key=lambda pm: pm[1]["cpu_s"])
+    if present and (not picked or picked[-1][0] != present[-1][0]):
+        picked.append(present[-1])
+    chosen = {path for path, _ in picked}
+    picked += [(path, meta) for path, meta in evaluated if path not in chosen]
+    picked.sort(key=lambda pm: pm[1]["cpu_s"])
     return picked
 
 
@@ -80,7 +88,6 @@ def _point(
     horizon: int | None,
 ) -> dict[str, Any]:
     from stablenode_policy.eval.success.evaluate import evaluate
-    from stablenode_policy.eval.success.report import wilson_interval
     from stablenode_policy.eval.success.scene import scene_of
 
     if task == "lift":
@@ -97,19 +104,52 @@ def _point(
         progress=False,
         **where,
     )
+    return _of_records(records, str(checkpoint), Path(checkpoint).stat().st_size)
+
+
+def _of_records(records: list[dict[str, Any]], checkpoint: str, size: int | None) -> dict[str, Any]:
+    """A curve point from a checkpoint's trial records (``size``: the file's bytes)."""
+    from stablenode_policy.eval.success.report import wilson_interval
+
     k = sum(bool(r["success"]) for r in records)
     ms = [r["policy_ms"] for r in records if "policy_ms" in r]
     steps = sorted(r["steps"] for r in records if r["success"])
     return {
-        "checkpoint": str(checkpoint),
+        "checkpoint": checkpoint,
         "trials": len(records),
         "successes": k,
         "wilson95": [round(v, 4) for v in wilson_interval(k, len(records))],
         "errors": sum(r.get("error") is not None for r in records),
         "policy_ms_per_step": round(sum(ms) / len(ms), 2) if ms else None,
         "median_steps": float(np.median(steps)) if steps else None,
-        "checkpoint_mb": round(Path(checkpoint).stat().st_size / 1e6, 2),
+        "checkpoint_mb": None if size is None else round(size / 1e6, 2),
     }
+
+
+def _recorded_point(
+    folder: Path, trials: int, sidecar: dict[str, Any], before: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The point of a checkpoint whose weights are gone, from its trials in ``folder`` (where
+    :func:`_point` evaluated it); its size from the sidecar, else from the curve's earlier
+    ``curve.json`` point ``before``."""
+    from stablenode_policy.eval.success.evaluate import load_records
+
+    settings = json.loads((folder / "checkpoint" / "run.json").read_text())
+    recorded, digest = settings.get("checkpoint_sha256"), sidecar.get("sha256")
+    if recorded and digest and recorded != digest:
+        raise ValueError(f"{folder}: its trials are another file's than step {sidecar['step']}'s")
+    records = [
+        r for r in load_records(folder / "checkpoint" / "trials.jsonl") if r["trial"] < trials
+    ]
+    if len(records) < trials:
+        raise ValueError(
+            f"{folder}: the checkpoint's weights are not here and only {len(records)} of its "
+            f"{trials} trials are recorded"
+        )
+    size = sidecar.get("bytes")
+    if size is None and before and before.get("checkpoint_mb") is not None:
+        size = round(before["checkpoint_mb"] * 1e6)
+    return _of_records(records, settings["checkpoint"], size)
 
 
 def training_curve(
@@ -132,12 +172,26 @@ def training_curve(
     curve: dict[str, Any] = {"trials": trials, "seed": 0, "peers": {}, "stablenode": []}
     if task != "lift":  # recorded only off Lift, so Lift's curves read as they were
         curve["task"] = task
-    for run in map(Path, runs):
+    before = {}  # the points of an earlier curve.json here, by run and checkpoint file
+    if (out / "curve.json").exists():
+        for name, peer in json.loads((out / "curve.json").read_text())["peers"].items():
+            before |= {(name, Path(pt["checkpoint"]).name): pt for pt in peer["points"]}
+    runs = [Path(run) for run in runs]
+    names = [run.name for run in runs]
+    if len(set(names)) < len(names):
+        raise ValueError(f"two runs share a folder name ({names}): the curve keys runs by it")
+    for run in runs:
         meta = json.loads((run / "meta.json").read_text())
         label = f"BC-RNN {meta['kind']}" + (f" ({meta['backbone']})" if meta["backbone"] else "")
         points = []
         for path, saved in pick_checkpoints(run, every_cpu_hours, out / run.name):
-            point = _point(out, f"{run.name}/{path.stem}", path, trials, workers, task, horizon)
+            name = f"{run.name}/{path.stem}"
+            if path.exists():
+                point = _point(out, name, path, trials, workers, task, horizon)
+            else:
+                point = _recorded_point(
+                    out / name, trials, saved, before.get((run.name, path.name))
+                )
             points.append({"step": saved["step"], "cpu_s": saved["cpu_s"], **point})
             print(f"{label} step {saved['step']}: {point['successes']}/{point['trials']}")
         curve["peers"][run.name] = {"label": label, "meta": meta, "points": points}

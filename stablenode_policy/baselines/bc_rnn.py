@@ -12,9 +12,9 @@ around it, which makes a run fit a 2-core machine and survive being stopped:
   ``run_epoch``, all threads), not in robomimic's 600 epochs, which would take days here;
   ``cpu_hours`` (or ``steps``) says where it ends;
 - a checkpoint ``models/model_step_NNNNNNN.pth`` (robomimic's format) with a sidecar
-  ``.json`` (step, CPU-seconds, loss) is written every ``save_minutes`` of training and at the
-  end, and ``resume.pt`` (weights, optimizer and scheduler states, counters) beside it, so
-  ``resume=True`` loses at most ``save_minutes`` of a stopped run;
+  ``.json`` (step, CPU-seconds, the file's size and SHA-256) is written every ``save_minutes``
+  of training and at the end, and ``resume.pt`` (weights, optimizer and scheduler states,
+  counters) beside it, so ``resume=True`` loses at most ``save_minutes`` of a stopped run;
 - ``log.jsonl`` holds one line per ``log_steps`` gradient steps (loss, CPU-seconds), the small
   record behind the success-against-training-time figure.
 
@@ -48,7 +48,13 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.records import append_jsonl, open_jsonl, read_jsonl, write_json
+from stablenode_policy.records import (
+    append_jsonl,
+    file_sha256,
+    open_jsonl,
+    read_jsonl,
+    write_json,
+)
 
 __all__ = [
     "KINDS",
@@ -388,9 +394,11 @@ def train_bc_rnn(
             shape_meta=shape_meta,
             ckpt_path=str(out / "models" / f"{name}.pth"),
         )
+        weights = out / "models" / f"{name}.pth"
+        times = {"step": step, "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1)}
         write_json(
             out / "models" / f"{name}.json",
-            {"step": step, "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1), **meta},
+            {**times, "bytes": weights.stat().st_size, "sha256": file_sha256(weights), **meta},
             indent=1,
             newline=True,
         )
