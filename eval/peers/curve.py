@@ -234,6 +234,7 @@ def _table(curve: dict[str, Any]) -> str:
 
 def _figure(curve: dict[str, Any], path: Path) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -258,12 +259,19 @@ def _figure(curve: dict[str, Any], path: Path) -> None:
             x, y, yerr=err, marker="*", markersize=12, ls="none", capsize=3, color="black",
             label="StableNODE (image only)",
         )  # fmt: skip
-    ax.set_xlabel("training CPU-hours")
+        # the yardstick: a peer given ten times StableNODE's mean training cost
+        ax.axvline(10 * float(np.mean(x)), color="grey", ls="--", lw=1,
+                   label="10x StableNODE's training")  # fmt: skip
+    ax.set_xlabel("training CPU-hours (log scale)")
     ax.set_ylabel(f"success on {curve['trials']} seeded trials")
     ax.set_ylim(-0.03, 1.03)
-    ax.set_xlim(left=0)
+    ax.set_xscale("log")
+    ticks = [0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50]
+    ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.grid(alpha=0.3)
-    ax.legend(loc="center right")
+    ax.legend(loc="center left", fontsize="small")
     task = curve.get("task", "lift").capitalize()
     ax.set_title(f"{task}, same demos and trials: success against training cost")
     save_figure(fig, path)
