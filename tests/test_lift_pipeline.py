@@ -102,28 +102,28 @@ def test_collect_train_evaluate_resume(trained, capsys):
     assert cli_main([*argv, "--seed", "5"]) == 2
     assert "other settings" in capsys.readouterr().err
 
-
-def test_trials_of_a_checkpoint_trained_again_at_the_same_path_are_not_resumed(trained, capsys):
-    root, checkpoint = trained
-    retrained, out = root / "retrained" / "model.pt", root / "eval_retrained"
+    # A checkpoint trained again at the same path is another policy: its trials do not resume.
+    retrained, again = root / "retrained" / "model.pt", root / "eval_retrained"
     retrained.parent.mkdir()
     shutil.copy(checkpoint, retrained)
-    argv = [*evaluate_argv(out, trials=1), "--checkpoint", str(retrained)]
-    assert cli_main(argv) == 0
-    settings = json.loads((out / "checkpoint" / "run.json").read_text())
+    shutil.copytree(out, again)  # these trials, as if run from the copy
+    settings_path = again / "checkpoint" / "run.json"
+    settings = json.loads(settings_path.read_text())
     assert len(settings["checkpoint_sha256"]) == 64
-    # the same path, other weights: refused, the records left as they were
+    settings_path.write_text(json.dumps({**settings, "checkpoint": str(retrained)}))
+    argv = [*evaluate_argv(again), "--checkpoint", str(retrained), "--policy", "checkpoint"]
+    assert cli_main(argv) == 0  # the same bytes: nothing left to run
     ckpt = torch.load(retrained, weights_only=False)
     ckpt["step"] += 1
     torch.save(ckpt, retrained)
     capsys.readouterr()
-    assert cli_main([*argv, "--trials", "2"]) == 2
+    assert cli_main(argv) == 2
     assert "the checkpoint changed" in capsys.readouterr().err
-    assert len(load_records(out / "checkpoint" / "trials.jsonl")) == 1
     # records written before the digest was kept resume as they did
     del settings["checkpoint_sha256"]
-    (out / "checkpoint" / "run.json").write_text(json.dumps(settings))
+    settings_path.write_text(json.dumps({**settings, "checkpoint": str(retrained)}))
     assert cli_main(argv) == 0
+    assert load_records(again / "checkpoint" / "trials.jsonl") == records
 
 
 def test_faulty_trials_are_recorded_and_the_run_goes_on(tmp_path):

@@ -30,6 +30,10 @@ policies, one trial, the worker processes and the Ray actors' class) in
 :mod:`stablenode_policy.eval.success.trials`, the reports in
 :mod:`stablenode_policy.eval.success.report` (imported when the command line runs, since it
 reads the records through :func:`load_records`).
+
+Why one module: what is left is the driver side of one resumable run, which shares its state
+from end to end: the settings a policy's trials are checked against, the trials still to run,
+and the one writer of ``trials.jsonl`` that the local pool and the Ray actors both feed.
 """
 
 from __future__ import annotations

@@ -4,15 +4,14 @@ success rate of ``--gripper learned`` checkpoints.
 Run ``python -m stablenode_policy.eval.success.plan_errors --checkpoint checkpoints/NAME.pt``. It
 resets the evaluation's scenes (trial ``i`` with seed ``--seed + i``, the scene from
 :func:`~stablenode_policy.eval.success.scene.scene_of`, so the same cubes as ``stablenode evaluate``
-with the same options), plans from each first frame and takes the plan's closing point (its
-first waypoint whose gripper channel is positive, the tracker's ``learned`` rule). It prints
-the closing point's distance from the cube's centre in the table plane (lateral) and its
-height against the cube's centre, and the share of plans that close within 10 and 15 mm
-laterally. No control step is simulated: 1000 trials cost about a minute of one core with soft resets,
-against half an hour to run them. With ``--trials-file`` (an evaluation's ``trials.jsonl`` on
-the same seeds) it also prints the success rate per band of lateral error, and, where the
-trials recorded it (their ``grasp``), per band of where the hand really was when the gripper
-closed (:func:`executed_grasps`).
+with the same options), plans from each first frame and takes the plan's closing point (its first
+waypoint whose gripper channel is positive, the tracker's ``learned`` rule). It prints the closing
+point's distance from the cube's centre in the table plane (lateral) and its height against the
+cube's centre, and the share of plans that close within 10 and 15 mm laterally. No control step is
+simulated: 1000 trials cost about a minute of one core with soft resets, against half an hour to run
+them. With ``--trials-file`` (an evaluation's ``trials.jsonl`` on the same seeds) it also prints the
+success rate per band of lateral error, and, where the trials recorded it (their ``grasp``), per
+band of where the hand really was when the gripper closed (:func:`executed_grasps`).
 
 With ``--dataset D`` it plans from the demos' own first frames instead and measures each
 closing point against that demo's grasp (the hand at its last approach step,
@@ -22,10 +21,10 @@ trained on, for Lift and for the tasks (Can, Square) alike.
 
 With ``--task can|square`` it resets that task's scenes (trial ``i`` with seed ``--seed + i``,
 as ``stablenode evaluate --task`` does) and measures each closing point against where the
-task's demonstrator aims its grasp in that scene (the can's centre, the nut's handle site once
-the nut has landed from robosuite's drop at reset; the height is against the site's) and, for Square, the planned heading against the demonstrator's
-grasp heading, either way round along the handle: how well a task checkpoint plans on scenes
-it was not trained on.
+task's demonstrator aims its grasp in that scene (the can's centre; the nut's handle site once
+the nut has landed from robosuite's drop at reset, the height against the site's) and, for
+Square, the planned heading against the demonstrator's grasp heading, either way round along
+the handle: how well a task checkpoint plans on scenes it was not trained on.
 """
 
 from __future__ import annotations
