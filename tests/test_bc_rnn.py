@@ -3,6 +3,7 @@ its checkpoints loaded by robomimic and run by `stablenode evaluate` on the real
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import sys
@@ -182,7 +183,9 @@ def test_records_are_the_copied_runs_alone(tmp_path):
         "model_step_0000050.json",
         "model_step_0000100.json",
     ]
-    assert (records / "models" / "model_step_0000050.json").read_text() == '{"step": 50}'
+    # a sidecar written without the size and digest of its weights gets them in the copy
+    copied = json.loads((records / "models" / "model_step_0000050.json").read_text())
+    assert copied == {"step": 50, "bytes": 7, "sha256": hashlib.sha256(b"weights").hexdigest()}
 
 
 def test_a_resumed_run_ends_where_an_unbroken_one_does(wrist_demo, image_run, tmp_path, capsys):

@@ -183,6 +183,7 @@ def training_curve(
     for run in runs:
         meta = json.loads((run / "meta.json").read_text())
         label = f"BC-RNN {meta['kind']}" + (f" ({meta['backbone']})" if meta["backbone"] else "")
+        label = label.replace("low_dim", "low-dim (object state)")
         points = []
         for path, saved in pick_checkpoints(run, every_cpu_hours, out / run.name):
             name = f"{run.name}/{path.stem}"

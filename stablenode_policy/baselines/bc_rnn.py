@@ -232,7 +232,8 @@ def _check_dataset(dataset: Path, keys: list[str]) -> None:
 def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[str]) -> Path:
     """Copies a run's small records (everything but weights) into ``records``; returns it.
     ``records`` becomes this run's: checkpoint sidecars there that the run does not have (an
-    earlier run's, restarted from step 0) are removed, so its records never mix two runs."""
+    earlier run's, restarted from step 0) are removed, so its records never mix two runs. A
+    sidecar written without its checkpoint's size and SHA-256 gets them in the copy."""
     import shutil
 
     run, records = Path(run), Path(records)
@@ -245,7 +246,12 @@ def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[s
         if stale.name not in sidecars:
             stale.unlink()
     for name, sidecar in sidecars.items():
-        shutil.copyfile(sidecar, records / "models" / name)
+        saved, weights = json.loads(sidecar.read_text()), sidecar.with_suffix(".pth")
+        if "sha256" not in saved and weights.exists():  # a sidecar from before they were kept
+            saved |= {"bytes": weights.stat().st_size, "sha256": file_sha256(weights)}
+            write_json(records / "models" / name, saved, indent=1, newline=True)
+        else:
+            shutil.copyfile(sidecar, records / "models" / name)
     return records
 
 
