@@ -248,11 +248,17 @@ def copy_small_records(run: str | os.PathLike[str], records: str | os.PathLike[s
     for name, sidecar in sidecars.items():
         saved, weights = json.loads(sidecar.read_text()), sidecar.with_suffix(".pth")
         if "sha256" not in saved and weights.exists():  # a sidecar from before they were kept
-            saved |= {"bytes": weights.stat().st_size, "sha256": file_sha256(weights)}
-            write_json(records / "models" / name, saved, indent=1, newline=True)
+            write_json(
+                records / "models" / name, saved | _file_facts(weights), indent=1, newline=True
+            )
         else:
             shutil.copyfile(sidecar, records / "models" / name)
     return records
+
+
+def _file_facts(weights: Path) -> dict[str, Any]:
+    """What a checkpoint's sidecar says of its file: its size and SHA-256."""
+    return {"bytes": weights.stat().st_size, "sha256": file_sha256(weights)}
 
 
 def train_bc_rnn(
@@ -392,19 +398,18 @@ def train_bc_rnn(
         )
 
     def save() -> None:
-        name = f"model_step_{step:07d}"
+        weights = out / "models" / f"model_step_{step:07d}.pth"
         TrainUtils.save_model(
             model=model,
             config=config,
             env_meta=env_meta,
             shape_meta=shape_meta,
-            ckpt_path=str(out / "models" / f"{name}.pth"),
+            ckpt_path=str(weights),
         )
-        weights = out / "models" / f"{name}.pth"
         times = {"step": step, "cpu_s": round(cpu_s, 1), "wall_s": round(wall_s, 1)}
         write_json(
-            out / "models" / f"{name}.json",
-            {**times, "bytes": weights.stat().st_size, "sha256": file_sha256(weights), **meta},
+            weights.with_suffix(".json"),
+            {**times, **_file_facts(weights), **meta},
             indent=1,
             newline=True,
         )
