@@ -140,6 +140,24 @@ def test_the_placement_region_is_where_robosuite_puts_the_objects_centre(task_en
 
 
 @pytest.mark.sim
+def test_an_object_let_go_at_its_goal_is_told_from_one_dropped_on_the_way(task_env):
+    from stablenode_policy.datasets.collect_tasks import scene_facts
+    from stablenode_policy.eval.success.trials import NUT_AT_PEG, _at_goal
+
+    obs, _ = task_env.reset(seed=3)
+    assert not _at_goal(task_env, obs["object_pos"])  # where it starts is not its goal
+    if task_env.config.task == "square":
+        goal = scene_facts("square", task_env.sim_env, obs)["peg"]
+        assert _at_goal(task_env, goal + [NUT_AT_PEG - 0.002, 0, 0])  # against the peg
+        assert not _at_goal(task_env, goal + [0, NUT_AT_PEG + 0.002, 0])  # beside it
+    else:  # the can's own part of bin 2, and the part beside it: both over the goal bin
+        goal = scene_facts("can", task_env.sim_env, obs)["target"]
+        centre = np.asarray(task_env.sim_env.bin2_pos)
+        assert _at_goal(task_env, goal) and _at_goal(task_env, 2 * centre - goal)
+        assert not _at_goal(task_env, centre + [0, task_env.sim_env.bin_size[1], 0])
+
+
+@pytest.mark.sim
 def test_standing_still_never_succeeds(task_env):
     task_env.reset(seed=0)
     for _ in range(20):
@@ -284,22 +302,26 @@ def test_lift_options_are_refused_for_another_task(tmp_path):
     assert cli_main([*argv, "--out", str(tmp_path / "s.hdf5")]) == 2
 
 
-def test_a_failed_task_trial_is_classified_by_the_objects_heights_and_the_grasp():
+def test_a_failed_task_trial_is_classified_by_the_objects_heights_the_grasp_and_its_end():
     from stablenode_policy.eval.success.trials import _task_failure
 
-    assert _task_failure([0.83, 0.835, 0.84, 0.83], held=False) == "missed grasp"
-    assert _task_failure([0.83, 0.835, 0.84, 0.84], held=True) == "missed grasp"  # not lifted
-    assert _task_failure([0.83, 0.95, 1.0, 0.99], held=True) == "not released"
-    assert _task_failure([0.83, 0.95, 1.0, 0.85], held=False) == "misplaced"
+    def failure(heights, held=False, at_goal=False):
+        return _task_failure(heights, held=held, at_goal=at_goal)
+
+    assert failure([0.83, 0.835, 0.84, 0.83]) == "missed grasp"
+    assert failure([0.83, 0.835, 0.84, 0.84], held=True) == "missed grasp"  # not lifted
+    assert failure([0.83, 0.835, 0.84, 0.84], at_goal=True) == "missed grasp"
+    assert failure([0.83, 0.95, 1.0, 0.99], held=True) == "not released"
+    assert failure([0.83, 0.95, 1.0, 0.85]) == "dropped"  # let go on the way
+    assert failure([0.83, 0.95, 1.0, 0.85], at_goal=True) == "misplaced"
     # released on top of the peg, off the table: misplaced, not held
-    assert _task_failure([0.83, 0.95, 1.0, 0.93], held=False) == "misplaced"
+    assert failure([0.83, 0.95, 1.0, 0.93], at_goal=True) == "misplaced"
     # Square's nut starts 6 cm up and lands at 0.83 m: a lift to 0.88 m is a lift from the
-    # table, and a nut dropped back to it was misplaced, not missed
-    assert _task_failure([0.89, 0.8281, 0.83, 0.835], held=False) == "missed grasp"
-    assert _task_failure([0.89, 0.8281, 0.83, 0.88, 0.83], held=False) == "misplaced"
+    # table, and a nut that fell back to it was dropped, not missed
+    assert failure([0.89, 0.8281, 0.83, 0.835]) == "missed grasp"
+    assert failure([0.89, 0.8281, 0.83, 0.88, 0.83]) == "dropped"
 
 
-@pytest.mark.sim
 def test_square_plans_are_measured_against_the_handle_where_the_nut_has_landed():
     from stablenode_policy.datasets.collect_tasks import scene_facts
     from stablenode_policy.eval.success.plan_errors import task_errors
@@ -360,6 +382,10 @@ def test_evaluate_runs_a_tasks_expert_and_blind_policy_and_resumes(tmp_path, cap
     assert [r["success"] for r in expert] == [True]
     assert [r["object"] for r in expert] == [r["object"] for r in blind]  # the same trials
     assert all(not r["success"] and r["failure"] for r in blind)  # it never sees the nut
+    # each record says where the nut ended: the expert's around its peg
+    peg = np.array([0.23, 0.1])  # robosuite's pegs_arena.xml
+    assert np.linalg.norm(np.array(expert[0]["object_end"][:2]) - peg) < 0.03
+    assert all(len(r["object_end"]) == 3 for r in blind)
     assert "blind's failures" in (out / "summary.md").read_text()
     # where the hand was when it closed: the expert on the handle site (it aims there, on
     # the handle's height), the blind hand where the placement region's centre put it

@@ -75,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="lift, or robomimic's can (PickPlaceCan) or square (NutAssemblySquare), with "
         "robosuite's own placement: a checkpoint trained with stablenode train --task, and "
         "their blind and expert policies (the scripted demonstrator); a failed trial records "
-        "how (missed grasp, not released, misplaced)",
+        "how (missed grasp, not released, dropped, misplaced)",
     )
     p.add_argument(
         "--horizon",

@@ -201,21 +201,41 @@ def _make_env(spec: dict[str, Any]) -> Any:
 
 #: How a task trial (Can, Square) failed: never lifted off where it came to rest (``"missed
 #: grasp"``), still in the gripper's grasp at the end (``"not released"``, robosuite's contact
-#: test), or lifted and put or dropped elsewhere (``"misplaced"``).
-FAILURES = ("missed grasp", "not released", "misplaced")
+#: test), lifted and let go away from its goal (``"dropped"``), or let go at its goal but not
+#: in it (``"misplaced"``: Square's nut on or against its peg, Can's can in the wrong part of
+#: bin 2; :func:`_at_goal`).
+FAILURES = ("missed grasp", "not released", "dropped", "misplaced")
 _LIFTED = 0.03  # metres above its resting height that count as lifted
 _SETTLE = 10  # steps within which a dropped object has come to rest
+#: Square's nut touches its peg where the nut's centre lies nearer the peg's axis than the
+#: ring's outer half-width (43.75 mm, robosuite's ``square-nut.xml``) and the peg's (16 mm).
+NUT_AT_PEG = 0.04375 + 0.016
 
 
-def _task_failure(heights: list[float], held: bool) -> str:
-    """A failed task trial's reason (:data:`FAILURES`) from the object's heights along it and
-    whether the gripper ``held`` it at the end."""
+def _task_failure(heights: list[float], held: bool, at_goal: bool) -> str:
+    """A failed task trial's reason (:data:`FAILURES`) from the object's heights along it,
+    whether the gripper ``held`` it at the end and whether it ended ``at_goal``."""
     # From where the object comes to rest: robosuite drops Square's nut from 6 cm above the
     # table at reset and it lands within 5 steps, so its first height is not its rest.
     rest = int(np.argmin(heights[:_SETTLE]))
     if max(heights[rest:]) - heights[rest] < _LIFTED:
-        return FAILURES[0]
-    return FAILURES[1] if held else FAILURES[2]
+        return "missed grasp"
+    if held:
+        return "not released"
+    return "misplaced" if at_goal else "dropped"
+
+
+def _at_goal(env: Any, position: Any) -> bool:
+    """Whether an object at ``position`` (world, metres) lies at its task's goal in the table
+    plane: Square's nut within :data:`NUT_AT_PEG` of the square peg's axis (on it, around it
+    or against it), Can's can over bin 2 (robosuite's goal bin, any of its four parts)."""
+    sim_env = env.sim_env
+    xy = np.asarray(position, dtype=np.float64)[:2]
+    if hasattr(sim_env, "nuts"):
+        peg = np.asarray(sim_env.sim.data.body_xpos[sim_env.peg1_body_id])[:2]
+        return bool(np.linalg.norm(xy - peg) < NUT_AT_PEG)
+    centre, half = np.asarray(sim_env.bin2_pos)[:2], np.asarray(sim_env.bin_size)[:2] / 2
+    return bool(np.all(np.abs(xy - centre) < half))
 
 
 def _held(env: Any) -> bool:
@@ -295,8 +315,11 @@ def run_trial(
             success = bool(info["is_success"])
             break
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
+    if task:
+        record["object_end"] = [round(float(v), 5) for v in obs["object_pos"]]
     if task and not success:
-        record["failure"] = _task_failure(heights, _held(env))
+        held, at_goal = _held(env), _at_goal(env, obs["object_pos"])
+        record["failure"] = _task_failure(heights, held, at_goal)
     # The policy's own cost per control step (planning, rendering what it reads, acting).
     record["policy_ms"] = round(1000 * policy_s / max(steps, 1), 3)
     if getattr(policy, "replan_every", None):
