@@ -226,7 +226,31 @@ def test_plan_error_summary_gives_success_per_band_of_each_error():
     assert band("along the handle", "5") == ["1", "100.0%"]
     assert band("heading band", "0") == ["2", "100.0%"]
     assert band("heading band", "20") == ["1", "0.0%"]
+    # both together: heading rows by along-the-handle columns (inward of -5 mm, -5 to 15, beyond)
+    start = lines.index("heading (degrees) by along the handle (mm)")
+    rows = {line.split()[0]: line.split()[3:] for line in lines[start + 2 : start + 5]}
+    assert rows["0"] == ["0", "-", "2", "100.0%", "0", "-"]  # trials 0 and 1: -3 and +6 mm
+    assert rows["10"] == ["1", "0.0%", "0", "-", "0", "-"]  # trial 2: 30 degrees, -12 mm
     assert "band" not in _summary(records, None)  # no outcomes, no bands
+
+
+def test_plan_errors_summarises_its_own_records_again_without_planning(tmp_path, capsys):
+    from stablenode_policy.eval.success.plan_errors import main
+
+    rows = [{"trial": i, "seed": i, "lateral_mm": 2.0 + i, "height_mm": -1.0, "closing_step": 9,
+             "cube": [0.01 * i, -0.01 * i, 0.8], "closing": [0.01 * i, -0.01 * i, 0.8]}
+            for i in range(3)]  # fmt: skip
+    records = tmp_path / "errors.jsonl"
+    records.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["--records", str(records)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("3 plans: lateral error of the closing point median 3.0 mm")
+    for argv in ([], ["--records", str(records), "--checkpoint", "x.pt"]):  # one or the other
+        with pytest.raises(SystemExit):
+            main(argv)
+    with pytest.raises(SystemExit):
+        main(["--records", str(tmp_path / "none.jsonl")])
+    assert "no such file" in capsys.readouterr().err
 
 
 def test_where_the_hand_closed_is_measured_along_and_across_the_handle():

@@ -24,7 +24,12 @@ as ``stablenode evaluate --task`` does) and measures each closing point against 
 task's demonstrator aims its grasp in that scene (the can's centre; the nut's handle site once
 the nut has landed from robosuite's drop at reset, the height against the site's) and, for
 Square, the planned heading against the demonstrator's grasp heading, either way round along
-the handle: how well a task checkpoint plans on scenes it was not trained on.
+the handle: how well a task checkpoint plans on scenes it was not trained on. With
+``--trials-file`` it also gives Square's success per heading band and band along the handle
+together (a plan must be right on both).
+
+``--records FILE`` summarises the records an earlier run wrote (``--out``) instead of planning
+again; no checkpoint is needed then.
 """
 
 from __future__ import annotations
@@ -46,6 +51,9 @@ BANDS = (0.0, 5.0, 10.0, 15.0, 20.0, np.inf)
 #: Bands of Square's signed errors along and across the handle (mm), and of heading (degrees).
 SIGNED_BANDS = (-np.inf, -15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0, np.inf)
 HEADING_BANDS = (0.0, 5.0, 10.0, 20.0, 90.0)
+#: The two-way table's bands: heading (degrees) by error along the handle (mm), where inward
+#: of the site the fingers meet the nut's ring and outward the handle leaves room.
+JOINT_BANDS = ((0.0, 5.0, 10.0, 90.0), (-np.inf, -5.0, 15.0, np.inf))
 
 
 def plan_errors(
@@ -292,7 +300,30 @@ def _summary(
         ):
             if all(key in r for r in records):
                 lines += _success_by_band(records, outcomes, key, edges, title)
+        if all("heading_deg" in r and "along_mm" in r for r in records):
+            lines += _success_by_two_bands(records, outcomes)
     return "\n".join(lines)
+
+
+def _success_by_two_bands(records: list[dict[str, Any]], outcomes: dict[int, bool]) -> list[str]:
+    """Lines of a table: trials and success rate per heading band (rows) and band along the
+    handle (columns), :data:`JOINT_BANDS`."""
+    headings, alongs = JOINT_BANDS
+    columns = [(lo, hi) for lo, hi in zip(alongs[:-1], alongs[1:], strict=True)]
+    lines = ["heading (degrees) by along the handle (mm)"]
+    lines.append(f"{'':16s}" + "".join(f"{f'{lo:.0f} .. {hi:.0f}':>18s}" for lo, hi in columns))
+    for lo, hi in zip(headings[:-1], headings[1:], strict=True):
+        cells = []
+        for a, b in columns:
+            rows = [
+                r
+                for r in records
+                if lo <= r["heading_deg"] < hi and a <= r["along_mm"] < b and r["trial"] in outcomes
+            ]
+            rate = np.mean([outcomes[r["trial"]] for r in rows]) if rows else float("nan")
+            cells.append(f"{len(rows):7d} {rate:8.1%}  " if rows else f"{0:7d} {'-':>8s}  ")
+        lines.append(f"{lo:6.0f} .. {hi:<6.0f}" + "".join(cells))
+    return lines
 
 
 def _success_by_band(
@@ -365,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     from stablenode_policy.options import OPTIONS
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    OPTIONS["checkpoint"].add(p, required=True, help="a Lift checkpoint")
+    OPTIONS["checkpoint"].add(p, help="a Lift checkpoint (or a task's, with --task)")
     OPTIONS["trials"].add(p, help="scenes planned from")
     OPTIONS["seed"].add(p, help="trial i resets with seed SEED + i")
     add_scene_options(p)
@@ -388,10 +419,24 @@ def main(argv: list[str] | None = None) -> int:
         help="plan on this task's scenes, against where its demonstrator grasps",
     )
     p.add_argument("--out", type=Path, default=None, help="write the records here (JSONL)")
+    p.add_argument(
+        "--records",
+        type=Path,
+        default=None,
+        help="summarise these records (an earlier --out) instead of planning again",
+    )
     args = p.parse_args(argv)
     if args.dataset is not None and args.task is not None:
         p.error("--dataset and --task: one or the other")
-    if args.dataset is not None:
+    if (args.records is None) == (args.checkpoint is None):
+        p.error("give --checkpoint (to plan) or --records (to summarise what was planned)")
+    if args.records is not None:
+        from stablenode_policy.records import read_jsonl
+
+        if not args.records.is_file():
+            p.error(f"--records {args.records}: no such file")
+        records = read_jsonl(args.records)
+    elif args.dataset is not None:
         records = demo_errors(args.checkpoint, args.dataset)
     elif args.task is not None:
         records = task_errors(args.checkpoint, args.task, args.trials, args.seed)
