@@ -33,19 +33,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "lasa-two": ("stablenode_policy.eval.lasa.two", "two LASA shapes, two attractors (Fig. 6)"),
     "collect": (
         "stablenode_policy.datasets.collect",
-        "record scripted Lift demonstrations in robomimic's HDF5 schema",
+        "record scripted demonstrations (Lift, Can, Square) in robomimic's HDF5 schema",
     ),
     "train": (
         "stablenode_policy.cli.train",
-        "train the image-to-trajectory StableNODE on Lift demonstrations",
+        "train the image-to-trajectory StableNODE on demonstrations (Lift, Can, Square)",
     ),
     "evaluate": (
         "stablenode_policy.eval.success.command",
-        "headless Lift success-rate evaluation of a policy over many trials",
+        "headless success rate of a policy (Lift, Can, Square) over seeded trials",
     ),
     "baseline": (
         "stablenode_policy.eval.peers.baseline",
-        "train a peer agent (robomimic's BC-RNN) on the same demonstrations",
+        "robomimic's BC-RNN on the same demonstrations: train it, chart its success against cost",
     ),
     "verify": (
         "stablenode_policy.eval.certificate.verify",
