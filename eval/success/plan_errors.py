@@ -30,6 +30,10 @@ together (a plan must be right on both).
 
 ``--records FILE`` summarises the records an earlier run wrote (``--out``) instead of planning
 again; no checkpoint is needed then.
+
+Why one module: it is one command, and its records (one per plan) and its tables are one
+format: the three planners write the records the tables read and ``--records`` reads them
+back; outside it, only :mod:`~stablenode_policy.eval.success.mess_costs` calls a planner.
 """
 
 from __future__ import annotations
@@ -322,7 +326,7 @@ def _success_by_two_bands(records: list[dict[str, Any]], outcomes: dict[int, boo
             ]
             rate = np.mean([outcomes[r["trial"]] for r in rows]) if rows else float("nan")
             cells.append(f"{len(rows):7d} {rate:8.1%}  " if rows else f"{0:7d} {'-':>8s}  ")
-        lines.append(f"{lo:6.0f} .. {hi:<6.0f}" + "".join(cells))
+        lines.append((f"{lo:6.0f} .. {hi:<6.0f}" + "".join(cells)).rstrip())
     return lines
 
 
