@@ -317,17 +317,21 @@ def _success_by_two_bands(records: list[dict[str, Any]], outcomes: dict[int, boo
     lines = ["heading (degrees) by along the handle (mm)"]
     lines.append(f"{'':16s}" + "".join(f"{f'{lo:.0f} .. {hi:.0f}':>18s}" for lo, hi in columns))
     for lo, hi in zip(headings[:-1], headings[1:], strict=True):
+        row = _in_band(records, outcomes, "heading_deg", lo, hi)
         cells = []
         for a, b in columns:
-            rows = [
-                r
-                for r in records
-                if lo <= r["heading_deg"] < hi and a <= r["along_mm"] < b and r["trial"] in outcomes
-            ]
-            rate = np.mean([outcomes[r["trial"]] for r in rows]) if rows else float("nan")
-            cells.append(f"{len(rows):7d} {rate:8.1%}  " if rows else f"{0:7d} {'-':>8s}  ")
+            rows = _in_band(row, outcomes, "along_mm", a, b)
+            rate = f"{np.mean([outcomes[r['trial']] for r in rows]):8.1%}" if rows else f"{'-':>8s}"
+            cells.append(f"{len(rows):7d} {rate}  ")
         lines.append((f"{lo:6.0f} .. {hi:<6.0f}" + "".join(cells)).rstrip())
     return lines
+
+
+def _in_band(
+    records: list[dict[str, Any]], outcomes: dict[int, bool], key: str, lo: float, hi: float
+) -> list[dict[str, Any]]:
+    """The records with an outcome whose ``record[key]`` lies in ``[lo, hi)``."""
+    return [r for r in records if lo <= r[key] < hi and r["trial"] in outcomes]
 
 
 def _success_by_band(
@@ -340,7 +344,7 @@ def _success_by_band(
     """Lines of a table: trials and success rate per band ``[lo, hi)`` of ``record[key]``."""
     lines = [f"{title:34s}  trials   success"]
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        rows = [r for r in records if lo <= r[key] < hi and r["trial"] in outcomes]
+        rows = _in_band(records, outcomes, key, lo, hi)
         if rows:
             rate = np.mean([outcomes[r["trial"]] for r in rows])
             lines.append(f"{lo:6.0f} .. {hi:<6.0f}{'':20s}  {len(rows):6d}   {rate:7.1%}")
@@ -398,6 +402,7 @@ def _executed_summary(trials: list[dict[str, Any]]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     from stablenode_policy.eval.success.scene import add_scene_options
     from stablenode_policy.options import OPTIONS
+    from stablenode_policy.records import read_jsonl
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     OPTIONS["checkpoint"].add(p, help="a Lift checkpoint (or a task's, with --task)")
@@ -435,8 +440,6 @@ def main(argv: list[str] | None = None) -> int:
     if (args.records is None) == (args.checkpoint is None):
         p.error("give --checkpoint (to plan) or --records (to summarise what was planned)")
     if args.records is not None:
-        from stablenode_policy.records import read_jsonl
-
         if not args.records.is_file():
             p.error(f"--records {args.records}: no such file")
         records = read_jsonl(args.records)
@@ -448,8 +451,6 @@ def main(argv: list[str] | None = None) -> int:
         records = plan_errors(args.checkpoint, args.trials, args.seed, args.distribution, args.rect)
     outcomes = None
     if args.trials_file is not None:
-        from stablenode_policy.records import read_jsonl
-
         rows = read_jsonl(args.trials_file)
         outcomes = {
             r["trial"]: bool(r["success"]) for r in rows if r["seed"] == args.seed + r["trial"]

@@ -317,9 +317,9 @@ def run_trial(
     record.update(success=success, steps=steps, seconds=round(time.perf_counter() - t0, 4))
     if task:
         record["object_end"] = [round(float(v), 5) for v in obs["object_pos"]]
-    if task and not success:
-        held, at_goal = _held(env), _at_goal(env, obs["object_pos"])
-        record["failure"] = _task_failure(heights, held, at_goal)
+        if not success:
+            held, at_goal = _held(env), _at_goal(env, obs["object_pos"])
+            record["failure"] = _task_failure(heights, held, at_goal)
     # The policy's own cost per control step (planning, rendering what it reads, acting).
     record["policy_ms"] = round(1000 * policy_s / max(steps, 1), 3)
     if getattr(policy, "replan_every", None):
