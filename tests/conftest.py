@@ -55,6 +55,18 @@ def _seeded():
     np.random.seed(0)  # noqa: NPY002 (the legacy global state, for code that draws from it)
 
 
+@pytest.fixture(scope="session")
+def ray_instance():
+    """One local Ray instance for the Ray tests (one xdist worker runs them all), started and
+    shut down by the package's own :func:`~stablenode_policy.eval.cluster.ray_session`, as
+    ``--backend ray`` starts one; the runs in the tests join it, as they join any Ray already
+    initialized (starting one costs seconds)."""
+    from stablenode_policy.eval.cluster import ray_session
+
+    with ray_session(None, 2) as ray:
+        yield ray
+
+
 #: Costly module fixtures and the xdist group of the tests that use them: a group runs in one
 #: worker, so its fixture is made once while the other worker runs other tests (rather than
 #: making it a second time, or waiting on :func:`once`'s lock).
@@ -67,6 +79,7 @@ SHARED_FIXTURES = {
     "two_run": "lasa_two",
     "bench": "lasa_bench",
     "trained": "ray",  # its users join the Ray tests, one of which uses it too
+    "ray_instance": "ray",
 }
 
 

@@ -10,8 +10,8 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 from PIL import Image, ImageSequence
+from test_datasets_robomimic import collected  # noqa: F401 (the module's fixture)
 from test_envs import red_mask
-from test_lift_pipeline import trained  # noqa: F401 (the module's fixture)
 
 from stablenode_policy.envs.lift import LiftEnv, render_frame
 from stablenode_policy.eval.success.animate import _nearest_demo, _View, animate_rollout
@@ -46,19 +46,17 @@ def test_the_cube_projects_onto_its_red_pixels(seed):
         env.close()
 
 
-def test_the_gif_shows_a_demonstration_a_plan_and_its_execution(trained, tmp_path):  # noqa: F811
-    root, _ = trained  # its two scripted demos; the plan is the shipped model's
+def test_the_gif_shows_a_demonstration_a_plan_and_its_execution(collected, tmp_path):  # noqa: F811
+    demos = collected  # two scripted demos; the plan is the shipped model's
     out = tmp_path / "rollout.gif"
-    shown = animate_rollout(
-        ROOT / "checkpoints" / "lift120.pt", root / "demos.hdf5", out, seed=1, size=64
-    )
+    shown = animate_rollout(ROOT / "checkpoints" / "lift120.pt", demos, out, seed=1, size=64)
     frames = imageio.mimread(out)
-    with h5py.File(root / "demos.hdf5", "r") as f:
+    with h5py.File(demos, "r") as f:
         cube, T = (
             f[f"data/{shown['demo']}/obs/object"][0, :3],
             f[f"data/{shown['demo']}/states"].shape[0],
         )
-    assert _nearest_demo(root / "demos.hdf5", cube)[0] == shown["demo"]
+    assert _nearest_demo(demos, cube)[0] == shown["demo"]
     assert shown["demonstration"] == (T + 1) // 2  # every second recorded state
     assert shown["plan"] == 12 + 5  # drawn waypoint by waypoint, then held
     assert shown["execution"] == shown["steps"] + 10  # every step, the last held

@@ -16,17 +16,22 @@ from stablenode_policy.datasets import DemoFileError, RobomimicWriter, load_demo
 LOW_DIM = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
 
-@pytest.fixture(scope="module")
-def collected(once):
-    """Two scripted demos written by the real CLI (about 15 s: every step is rendered)."""
+def two_lift_demos(once):
+    """Two scripted demos written by the real CLI (about 15 s: every step is rendered), made
+    once per test run: this module's fixture and the pipeline tests' ``trained`` read them."""
 
     def collect(folder):
         argv = ["collect", "--demos", "2", "--out", str(folder / "lift_two.hdf5"), "--seed", "0"]
-        assert cli_main([*argv, "--valid-fraction", "0.5"]) == 0
+        assert cli_main([*argv, "--valid-fraction", "0.5", "--no-progress"]) == 0
 
     path = once("lift_two_demos", collect) / "lift_two.hdf5"
     assert path.exists()
     return path
+
+
+@pytest.fixture(scope="module")
+def collected(once):
+    return two_lift_demos(once)
 
 
 def write_tiny(path, *, image_size=84, steps=(3, 2), eef=None):
@@ -128,7 +133,7 @@ def test_an_interrupted_collection_resumes_to_the_same_file(collected, tmp_path,
     # --resume keeps the demos of a collection that stops (Ctrl-C here, as a session's end)
     # and goes on after them. Attempt i has the same seed and style for any number of
     # workers and demos are kept in attempt order, so two processes, stopped and resumed,
-    # write what the one-process fixture wrote in one go.
+    # write what the one-process fixture wrote in one go: the same seed, the same demos.
     from stablenode_policy.datasets import recording
 
     path, partial = tmp_path / "resumed.hdf5", tmp_path / ".resumed.hdf5.partial"
@@ -157,10 +162,11 @@ def test_an_interrupted_collection_resumes_to_the_same_file(collected, tmp_path,
         assert g["data"].attrs["env_args"] == f["data"].attrs["env_args"]
         assert int(g["data"].attrs["total"]) == int(f["data"].attrs["total"])
         assert int(g["data/demo_0"].attrs["stablenode_attempt"]) == first_attempt
+        keys = ("actions", "states", "rewards", "obs/object", "obs/agentview_image")
         for name in ("demo_0", "demo_1"):
             a, b = f[f"data/{name}"], g[f"data/{name}"]
             assert a.attrs["stablenode_style"] == b.attrs["stablenode_style"]
-            for key in ("actions", "states", "rewards", "obs/object", "obs/agentview_image"):
+            for key in (*keys, "obs/robot0_eef_pos"):
                 np.testing.assert_array_equal(a[key][()], b[key][()])
         for key in ("train", "valid"):
             assert f[f"mask/{key}"][()].tolist() == g[f"mask/{key}"][()].tolist()

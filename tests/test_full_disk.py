@@ -124,7 +124,7 @@ def test_trial_records_on_a_full_disk_stay_whole_and_resume(tmp_path, monkeypatc
         raise FULL
 
     monkeypatch.setattr(records_module.os, "fsync", fsync_fills_up)
-    argv = ["evaluate", "--policy", "blind", "--trials", "3", "--workers", "1"]
+    argv = ["evaluate", "--policy", "blind", "--trials", "2", "--workers", "1"]
     argv += ["--out", str(out), "--no-progress"]
     assert cli_main(argv) == 2
     assert "No space left on device" in error_line(capsys, "evaluate")
@@ -133,7 +133,7 @@ def test_trial_records_on_a_full_disk_stay_whole_and_resume(tmp_path, monkeypatc
     assert all(json.loads(line) for line in log.read_text().splitlines())
     monkeypatch.undo()
     assert cli_main(argv) == 0
-    assert sorted(r["trial"] for r in load_records(log)) == [0, 1, 2]
+    assert sorted(r["trial"] for r in load_records(log)) == [0, 1]
 
 
 def test_a_dataset_that_cannot_reach_the_disk_is_never_renamed_into_place(tmp_path, monkeypatch):

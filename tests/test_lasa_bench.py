@@ -118,7 +118,7 @@ def test_rerun_skips_finished_pairs(bench, capsys):
     assert {p: p.stat().st_mtime_ns for p in paths} == before
 
 
-def test_ray_tasks_give_the_local_records_and_seeds_are_summarized(tmp_path):
+def test_ray_tasks_give_the_local_records_and_seeds_are_summarized(tmp_path, ray_instance):
     """One Ray task per (shape, method, seed) on a real local instance (loopback, 2 CPUs):
     the same records as the local loop; two seeds give the spread over seeds."""
     argv = ["lasa", "--shapes", "Angle", "--steps", "2", "--points", "20", "--seeds", "2"]

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from test_datasets_robomimic import two_lift_demos
 
 from stablenode_policy.checkpoint import load_checkpoint
 from stablenode_policy.cli import main as cli_main
@@ -45,8 +46,7 @@ def trained(once):
     their runs beside them, each in a folder of its own."""
 
     def make(root):
-        data = root / "demos.hdf5"
-        assert cli_main(["collect", "--demos", "2", "--out", str(data), "--no-progress"]) == 0
+        data = two_lift_demos(once)  # the file test_datasets_robomimic reads (collected once)
         argv = ["train", "--dataset", str(data), "--demos", "2", "--out", str(root / "run")]
         argv += ["--recipe", "paper", "--steps", "3", "--no-progress", *TINY_NETS]
         assert cli_main(argv) == 0
@@ -55,9 +55,11 @@ def trained(once):
     return root, root / "run" / "model.pt"
 
 
-def evaluate_argv(out, trials=3, workers=1):
+def evaluate_argv(out, trials=3, workers=1, horizon=None):
+    """``stablenode evaluate``'s arguments; ``horizon`` shortens the trials (the tiny model's
+    fail, so they run to the horizon: 200 steps by default)."""
     argv = ["evaluate", "--trials", str(trials), "--workers", str(workers), "--out", str(out)]
-    return [*argv, "--no-progress"]
+    return [*argv, "--no-progress", *([] if horizon is None else ["--horizon", str(horizon)])]
 
 
 def test_collect_train_evaluate_resume(trained, capsys):
@@ -66,7 +68,8 @@ def test_collect_train_evaluate_resume(trained, capsys):
     assert ckpt["step"] == 3 and ckpt["dataset"]["demos"] == 2
     assert ckpt["env_args"]["env_name"] == "Lift"
     out = root / "eval"
-    argv = [*evaluate_argv(out), "--checkpoint", str(checkpoint), "--policy", "checkpoint,blind"]
+    argv = [*evaluate_argv(out, horizon=100), "--checkpoint", str(checkpoint)]
+    argv += ["--policy", "checkpoint,blind"]  # the blind policy lifts within 100 steps
     assert cli_main(argv) == 0
     printed = capsys.readouterr().out
     assert "| checkpoint | 3 |" in printed and "| blind | 3 |" in printed
@@ -111,7 +114,8 @@ def test_collect_train_evaluate_resume(trained, capsys):
     settings = json.loads(settings_path.read_text())
     assert len(settings["checkpoint_sha256"]) == 64
     settings_path.write_text(json.dumps({**settings, "checkpoint": str(retrained)}))
-    argv = [*evaluate_argv(again), "--checkpoint", str(retrained), "--policy", "checkpoint"]
+    argv = [*evaluate_argv(again, horizon=100), "--checkpoint", str(retrained)]
+    argv += ["--policy", "checkpoint"]
     assert cli_main(argv) == 0  # the same bytes: nothing left to run
     ckpt = torch.load(retrained, weights_only=False)
     ckpt["step"] += 1
@@ -143,16 +147,17 @@ def _without_timing(records):
     return [{k: v for k, v in r.items() if k not in ("seconds", "policy_ms")} for r in records]
 
 
-def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained):
+def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained, ray_instance):
     """A real local Ray instance (loopback, 2 CPUs) against the worker processes: the same
     trials give the same records; a run begun locally is finished on Ray without repeats,
     two trials to a task. (The blind policy on Ray: the test below.)"""
     root, checkpoint = trained
     policies = ["--checkpoint", str(checkpoint), "--policy", "checkpoint"]
     local, mixed = root / "local", root / "mixed"
-    assert cli_main([*evaluate_argv(local, trials=3, workers=2), *policies]) == 0
-    assert cli_main([*evaluate_argv(mixed, trials=1), *policies]) == 0
-    ray_argv = [*evaluate_argv(mixed, trials=3, workers=2), *policies, "--backend", "ray"]
+    assert cli_main([*evaluate_argv(local, trials=3, workers=2, horizon=40), *policies]) == 0
+    assert cli_main([*evaluate_argv(mixed, trials=1, horizon=40), *policies]) == 0
+    ray_argv = [*evaluate_argv(mixed, trials=3, workers=2, horizon=40), *policies]
+    ray_argv += ["--backend", "ray"]
     assert cli_main([*ray_argv, "--trials-per-task", "2"]) == 0
     want = load_records(local / "checkpoint" / "trials.jsonl")
     got = load_records(mixed / "checkpoint" / "trials.jsonl")
@@ -160,7 +165,7 @@ def test_the_ray_backend_gives_the_same_records_and_resumes_a_local_run(trained)
     assert _without_timing(got) == _without_timing(want)
 
 
-def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path):
+def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path, ray_instance):
     out = tmp_path / "eval"
     faults = {0: "raise", 1: "kill"}  # the kill hits mid-task
     evaluate(out, "blind", 3, progress=False, backend="ray", trials_per_task=3, faults=faults)
@@ -174,7 +179,7 @@ def test_the_ray_backend_records_faults_and_replaces_a_dead_actor(tmp_path):
 
 def test_a_killed_evaluation_resumes_without_duplicates(tmp_path):
     out = tmp_path / "eval"
-    argv = [sys.executable, "-m", "stablenode_policy.cli", *evaluate_argv(out, trials=5)]
+    argv = [sys.executable, "-m", "stablenode_policy.cli", *evaluate_argv(out, trials=4)]
     argv += ["--policy", "expert"]
     log = out / "expert" / "trials.jsonl"
     proc = subprocess.Popen(argv, start_new_session=True, stderr=subprocess.DEVNULL)
@@ -189,10 +194,10 @@ def test_a_killed_evaluation_resumes_without_duplicates(tmp_path):
     _, alive = psutil.wait_procs(workers, timeout=30)
     assert not alive, f"workers outlived the killed run: {alive}"
     done = len(load_records(log))
-    assert 2 <= done < 5, "the run should have been killed part-way"
+    assert 2 <= done < 4, "the run should have been killed part-way"
     assert subprocess.run(argv, stderr=subprocess.DEVNULL).returncode == 0
     records = load_records(log)
-    assert sorted(r["trial"] for r in records) == [0, 1, 2, 3, 4]
+    assert sorted(r["trial"] for r in records) == [0, 1, 2, 3]
     assert all(r["success"] for r in records)  # the expert lifts the cube
 
 
@@ -246,19 +251,6 @@ def test_a_killed_collect_leaves_the_previous_dataset(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert path.read_bytes() == b"the previous dataset"
-
-
-def test_the_same_seed_collects_the_same_demos(tmp_path):
-    import h5py
-    import numpy as np
-
-    paths = [tmp_path / f"run{i}.hdf5" for i in range(2)]
-    for path in paths:
-        argv = ["collect", "--demos", "1", "--seed", "3", "--out", str(path), "--no-progress"]
-        assert cli_main(argv) == 0
-    with h5py.File(paths[0], "r") as a, h5py.File(paths[1], "r") as b:
-        for key in ("actions", "states", "obs/agentview_image", "obs/robot0_eef_pos"):
-            np.testing.assert_array_equal(a[f"data/demo_0/{key}"][()], b[f"data/demo_0/{key}"][()])
 
 
 def test_pushed_cubes_are_recorded_and_a_replanning_expert_still_lifts_them(tmp_path):

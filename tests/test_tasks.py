@@ -549,22 +549,8 @@ def test_robomimics_bc_rnn_trains_on_can_demos_and_runs_on_can_trials(can_file, 
     run = tmp_path / "bc"
     train_bc_rnn(can_file, run, "image", steps=2, log_steps=2, save_minutes=1e-9)
     (checkpoint,) = sorted(run.glob("models/*.pth"))[-1:]
-    out = tmp_path / "eval"
-    argv = ["evaluate", "--task", "can", "--checkpoint", str(checkpoint), "--policy", "checkpoint"]
-    argv += ["--trials", "1", "--workers", "1", "--horizon", "8", "--no-progress"]
-    assert cli_main([*argv, "--out", str(out)]) == 0
-    spec = json.loads((out / "checkpoint" / "run.json").read_text())
-    assert spec["agent"] == "robomimic" and spec["task_config"]["task"] == "can"
-    (record,) = load_records(out / "checkpoint" / "trials.jsonl")
-    assert record["error"] is None and record["steps"] == 8 and record["policy_ms"] > 0
-    path = np.array(record["executed"])  # closed loop: the hand moves as the agent acts
-    assert path.shape == (9, 3) and np.abs(path[-1] - path[0]).max() > 1e-4
-    # a Can agent is refused on Square's trials, and StableNODE's options are refused by name
-    assert cli_main([*argv, "--task", "square", "--out", str(tmp_path / "sq")]) == 2
-    assert "not --task square's" in capsys.readouterr().err
-    assert cli_main([*argv, "--replan", "5", "--out", str(tmp_path / "r")]) == 2
-    assert "closed-loop agent" in capsys.readouterr().err
-    # its curve beside the shipped Can checkpoint's, on the same (shortened) Can trials
+    # its curve beside the shipped Can checkpoint's, on the same (shortened) Can trials: each
+    # point is `stablenode evaluate --task can --checkpoint FILE.pth`'s records
     curve = ["baseline", "curve", "--task", "can", "--run", str(run), "--trials", "1"]
     curve += ["--stablenode", str(ROOT / "checkpoints" / "can200_image.pt"), "--horizon", "8"]
     assert cli_main([*curve, "--out", str(tmp_path / "curve")]) == 0
@@ -574,6 +560,20 @@ def test_robomimics_bc_rnn_trains_on_can_demos_and_runs_on_can_trials(can_file, 
     assert point["trials"] == 1 and point["errors"] == 0 and point["cpu_s"] > 0
     assert "median steps to success" in (tmp_path / "curve" / "curve.md").read_text()
     assert (tmp_path / "curve" / "curve.png").stat().st_size > 0
+    out = tmp_path / "curve" / "bc" / checkpoint.stem
+    spec = json.loads((out / "checkpoint" / "run.json").read_text())
+    assert spec["agent"] == "robomimic" and spec["task_config"]["task"] == "can"
+    (record,) = load_records(out / "checkpoint" / "trials.jsonl")
+    assert record["error"] is None and record["steps"] == 8 and record["policy_ms"] > 0
+    path = np.array(record["executed"])  # closed loop: the hand moves as the agent acts
+    assert path.shape == (9, 3) and np.abs(path[-1] - path[0]).max() > 1e-4
+    # a Can agent is refused on Square's trials, and StableNODE's options are refused by name
+    argv = ["evaluate", "--task", "can", "--checkpoint", str(checkpoint), "--policy", "checkpoint"]
+    argv += ["--trials", "1", "--workers", "1", "--horizon", "8", "--no-progress"]
+    assert cli_main([*argv, "--task", "square", "--out", str(tmp_path / "sq")]) == 2
+    assert "not --task square's" in capsys.readouterr().err
+    assert cli_main([*argv, "--replan", "5", "--out", str(tmp_path / "r")]) == 2
+    assert "closed-loop agent" in capsys.readouterr().err
     assert cli_main([*curve, "--task", "square", "--out", str(tmp_path / "c2")]) == 2
 
 
