@@ -297,11 +297,31 @@ def train_lift_from_file(
 
     The arguments are those functions'; ``train_config``'s seed seeds the synthetic demos.
     """
+    from stablenode_policy.datasets import load_demos
     from stablenode_policy.lift.model import LIFT_TRAIN
-    from stablenode_policy.lift.training import check_out, train_lift
+    from stablenode_policy.lift.training import check_out, finished_step, train_lift
     from stablenode_policy.train import rank_and_world
 
-    check_out(out, resume, force)  # before the data is read
+    path = check_out(out, resume, force)  # before the data is read
+    if resume and path.exists():  # a finished run: said so before its data is built again
+        n = None if n_demos is None else check_int("--demos", n_demos, 1)
+        extra = None if replan_data is None else list(load_demos(replan_data).names)
+        described = {
+            "path": str(dataset),
+            "names": list(load_demos(dataset, filter_key=filter_key, max_demos=n).names),
+            "filter_key": filter_key,
+            "augment": check_int("--augment", augment, 0),
+            "augment_rect": None if augment_rect is None else list(augment_rect),
+            "augment_map": augment_map,
+            "replan_every": replan_every,
+            "replan_data": None if extra is None else {"names": extra},
+            "task": None if task == "lift" else task,
+        }
+        step = finished_step(path, train_config or LIFT_TRAIN, described, model_overrides)
+        if step is not None:
+            if rank_and_world()[0] == 0:
+                print(f"{path}: already trained for {step} steps")
+            return path
     if task != "lift":
         lift_only = {
             "--augment-rect": augment_rect,

@@ -396,7 +396,11 @@ def test_train_resumes_exactly(tmp_path):
 
 
 @pytest.mark.sim
-def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_path):
+def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(
+    tmp_path, monkeypatch, capsys
+):
+    from stablenode_policy.datasets import augment as augment_module
+
     data = write_synthetic_file(tmp_path / "demos.hdf5", 5)
     out = tmp_path / "aug"
     assert cli_main(train_argv(data, out, 2, "--augment", "6")) == 0
@@ -405,6 +409,24 @@ def test_train_with_synthetic_demos_records_them_and_resumes_only_with_them(tmp_
     assert ckpt["dataset"]["names"] == [f"demo_{i}" for i in range(4)]  # the real ones
     assert cli_main(train_argv(data, out, 3, "--augment", "3", "--resume")) == 2
     assert cli_main(train_argv(data, out, 3, "--augment", "6", "--resume")) == 0
+    # the finished run resumed again: told from its checkpoint, its synthetic demos not made
+    # again (thousands of renders in a recipe); any change still builds the data and is refused
+    real = augment_module.augment_demos
+
+    def never(*args, **kwargs):
+        raise AssertionError("synthetic demos made again for a finished run")
+
+    monkeypatch.setattr(augment_module, "augment_demos", never)
+    stamp = (out / "model.pt").stat().st_mtime_ns
+    capsys.readouterr()
+    assert cli_main(train_argv(data, out, 3, "--augment", "6", "--resume")) == 0
+    assert "already trained for 3 steps" in capsys.readouterr().out
+    assert (out / "model.pt").stat().st_mtime_ns == stamp
+    monkeypatch.setattr(augment_module, "augment_demos", real)
+    assert cli_main(train_argv(data, out, 3, "--augment", "6", "--lr", "1e-4", "--resume")) == 2
+    assert "other ['train_config']" in capsys.readouterr().err
+    assert cli_main(train_argv(data, out, 3, "--augment", "6", "--hidden", "8", "--resume")) == 2
+    assert "other ['model_config']" in capsys.readouterr().err
     assert cli_main(train_argv(data, tmp_path / "bad", 1, "--augment", "-1")) == 2
     # synthetic cubes from a rectangle of their own: recorded, and the model keeps its own
     wide = tmp_path / "aug_wide"

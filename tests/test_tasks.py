@@ -430,6 +430,9 @@ def test_a_tiny_task_model_trains_plans_to_its_goal_and_runs_a_trial(
     argv = ["train", "--task", task, "--dataset", str(data), "--out", str(out), *TINY]
     # two synthetic demos, the object moved (the recipes make 1000)
     assert cli_main([*argv, "--steps", "3", "--augment", "2"]) == 0
+    capsys.readouterr()
+    assert cli_main([*argv, "--steps", "3", "--augment", "2", "--resume"]) == 0  # finished
+    assert "already trained for 3 steps" in capsys.readouterr().out
     ckpt = load_checkpoint(out / "model.pt", kind="lift")
     assert ckpt["dataset"]["augment"] == 2 and ckpt["dataset"]["demos"] == 1
     model, config, norm = restore_lift_model(ckpt)

@@ -6,7 +6,10 @@ beside ``--recipe`` overrides that one setting); the work is
 training set from a robomimic HDF5 file (ours or robomimic's; of its ``mask/<--filter-key>``
 if given) and trains it with :func:`~stablenode_policy.lift.training.train_lift`, writing
 ``OUT/model.pt`` every ``--checkpoint-every`` steps and at the end, ``OUT/metrics.jsonl`` and
-``OUT/loss.png``; ``--resume`` continues a stopped run exactly as if it had not stopped. The
+``OUT/loss.png``; ``--resume`` continues a stopped run exactly as if it had not stopped, and
+on a finished run with the same settings says so before reading more than its demos' names
+(:func:`~stablenode_policy.lift.training.finished_step`: its synthetic demos are not made
+again, so ``make run`` and queued commands pass over it in seconds). The
 cube rectangle the attractors are placed in is read from the dataset
 (``env_args["stablenode"]``), else taken from ``--rect``, else robosuite's default placement
 with a warning (:func:`~stablenode_policy.lift.training.training_rectangle`).

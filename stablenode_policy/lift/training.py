@@ -38,6 +38,7 @@ __all__ = [
     "LiftTrainingData",
     "check_out",
     "dataset_rectangle",
+    "finished_step",
     "train_lift",
     "training_rectangle",
     "write_metrics",
@@ -193,6 +194,47 @@ def _made_of(info: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _train_settings(saved: dict[str, Any] | TrainConfig) -> dict[str, Any]:
+    """A run's training settings but its steps (which ``--resume`` may grow); a saved dict's
+    fields added since it was written take their (old behaviour) defaults."""
+    if isinstance(saved, TrainConfig):
+        return {**dataclasses.asdict(saved), "steps": None}
+    return {**_TRAIN_DEFAULTS, **saved, "steps": None}
+
+
+def finished_step(
+    path: str | Path,
+    train_config: TrainConfig,
+    dataset_info: dict[str, Any],
+    model_overrides: dict[str, Any] | None = None,
+) -> int | None:
+    """The steps of the finished run at ``path`` when ``--resume`` has nothing to do, told
+    without building its data (thousands of synthetic demos are rendered): ``train_config``'s
+    steps reached, and the same training settings, model options and data description
+    (``dataset_info``: the fields of a training set's ``info`` that name the file, its demos
+    and what was made of them). ``None`` when any differs or cannot be told, leaving
+    :func:`train_lift` to build the data and check it all (and refuse a changed run)."""
+    from stablenode_policy.checkpoint import load_checkpoint
+    from stablenode_policy.lift.model import LiftModelConfig
+
+    ckpt = load_checkpoint(path, kind="lift")
+    saved = ckpt.get("dataset") or {}
+    if not {"step", "train_config", "model_config"} <= set(ckpt) or "names" not in saved:
+        return None
+    step = int(ckpt["step"])
+    config = LiftModelConfig.from_dict(ckpt["model_config"]).to_dict()
+    same = (
+        step >= train_config.steps
+        and _train_settings(ckpt["train_config"]) == _train_settings(train_config)
+        and all(
+            _jsonable(config.get(k)) == _jsonable(v) for k, v in (model_overrides or {}).items()
+        )
+        and _jsonable(_made_of(saved)) == _jsonable(_made_of(dataset_info))
+        and all(saved.get(k) == dataset_info.get(k) for k in ("path", "filter_key", "task"))
+    )
+    return step if same else None
+
+
 def train_lift(
     data: LiftTrainingData,
     out: str | Path,
@@ -268,13 +310,12 @@ def train_lift(
         saved = {
             # through the class, so fields added since take their defaults
             "model_config": LiftModelConfig.from_dict(ckpt["model_config"]).to_dict(),
-            # fields added since a checkpoint was written take their (old behaviour) defaults
-            "train_config": {**_TRAIN_DEFAULTS, **ckpt["train_config"], "steps": None},
+            "train_config": _train_settings(ckpt["train_config"]),
             **_made_of(ckpt["dataset"]),
         }
         now = {
             "model_config": config.to_dict(),
-            "train_config": {**dataclasses.asdict(train_config), "steps": None},
+            "train_config": _train_settings(train_config),
             **_made_of(data.info),
         }
         changed = sorted(key for key in now if _jsonable(saved[key]) != _jsonable(now[key]))
