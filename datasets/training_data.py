@@ -17,10 +17,53 @@ import numpy as np
 from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.lift.training import LiftTrainingData, training_rectangle
 
-__all__ = ["AUGMENT_MAPS", "lift_training_data", "task_training_data", "train_lift_from_file"]
+__all__ = [
+    "AUGMENT_MAPS",
+    "describe",
+    "lift_training_data",
+    "task_training_data",
+    "train_lift_from_file",
+]
 
 #: ``--augment-map`` choices.
 AUGMENT_MAPS = ("fitted", "camera", "camera-mean")
+
+
+def describe(
+    dataset: str | Path,
+    names: list[str],
+    filter_key: str | None,
+    augment: int,
+    *,
+    task: str = "lift",
+    augment_rect: tuple[float, float] | None = None,
+    augment_map: str = "fitted",
+    replan_every: int = 0,
+    replan_data: str | Path | None = None,
+    replan_names: list[str] | None = None,
+) -> dict[str, Any]:
+    """A training set's description as checkpoints record it (``info``): the file, its demos'
+    ``names``, the mask and what was made of them. Options at their defaults are left out, so a
+    run that predates an option resumes unchanged; a re-planning set's ``pairs`` are added by
+    its reader, which counts them."""
+    info: dict[str, Any] = {
+        "path": str(dataset),
+        "names": list(names),
+        "demos": len(names),
+        "filter_key": filter_key,
+    }
+    if task != "lift":
+        info["task"] = task
+    info["augment"] = augment
+    if augment_rect is not None:
+        info["augment_rect"] = list(augment_rect)
+    if augment_map != "fitted":
+        info["augment_map"] = augment_map
+    if replan_every:
+        info["replan_every"] = replan_every
+    if replan_data is not None:
+        info["replan_data"] = {"path": str(replan_data), "names": list(replan_names or [])}
+    return info
 
 
 def lift_training_data(
@@ -133,22 +176,19 @@ def lift_training_data(
             if picks:
                 later.append(load_frames(source, picks))
         frames = np.concatenate(later)
-    info = {
-        "path": str(dataset),
-        "names": real_names,
-        "demos": len(real_names),
-        "filter_key": filter_key,
-        "augment": augment,
-    }
-    if augment_rect is not None:  # recorded only when set, so earlier runs resume unchanged
-        info["augment_rect"] = list(augment_rect)
-    if augment_map != "fitted":
-        info["augment_map"] = augment_map
+    info = describe(
+        dataset,
+        real_names,
+        filter_key,
+        augment,
+        augment_rect=augment_rect,
+        augment_map=augment_map,
+        replan_every=replan_every,
+        replan_data=replan_data,
+        replan_names=replan_names,
+    )
     if replan_every:
-        info["replan_every"] = replan_every
         info["pairs"] = len(frames)
-    if replan_data is not None:
-        info["replan_data"] = {"path": str(replan_data), "names": replan_names}
     return LiftTrainingData(
         frames=frames,
         eef_pos=eef_pos,
@@ -229,14 +269,9 @@ def task_training_data(
         eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
         yaw = None if yaw is None else yaw + made["yaw"]
     whole, shares = len(eef_pos), None
-    info = {
-        "path": str(dataset),
-        "names": list(demos.names),
-        "demos": len(demos.names),
-        "filter_key": filter_key,
-        "task": task,
-        "augment": augment,
-    }
+    info = describe(
+        dataset, list(demos.names), filter_key, augment, task=task, replan_every=replan_every
+    )
     if replan_every:
         picks, shares = [], [1.0] * whole
         rows = zip(demos.names, demos.eef_pos, demos.gripper, strict=True)  # the real demos
@@ -252,7 +287,7 @@ def task_training_data(
                     yaw.append(yaw[i][k:])
         if picks:
             frames = np.concatenate([frames, load_frames(dataset, picks)])
-        info.update(replan_every=replan_every, pairs=len(frames))  # recorded only when set
+        info["pairs"] = len(frames)
     return LiftTrainingData(
         frames=frames,
         eef_pos=eef_pos,
@@ -305,18 +340,18 @@ def train_lift_from_file(
     path = check_out(out, resume, force)  # before the data is read
     if resume and path.exists():  # a finished run: said so before its data is built again
         n = None if n_demos is None else check_int("--demos", n_demos, 1)
-        extra = None if replan_data is None else list(load_demos(replan_data).names)
-        described = {
-            "path": str(dataset),
-            "names": list(load_demos(dataset, filter_key=filter_key, max_demos=n).names),
-            "filter_key": filter_key,
-            "augment": check_int("--augment", augment, 0),
-            "augment_rect": None if augment_rect is None else list(augment_rect),
-            "augment_map": augment_map,
-            "replan_every": replan_every,
-            "replan_data": None if extra is None else {"names": extra},
-            "task": None if task == "lift" else task,
-        }
+        described = describe(
+            dataset,
+            list(load_demos(dataset, filter_key=filter_key, max_demos=n).names),
+            filter_key,
+            check_int("--augment", augment, 0),
+            task=task,
+            augment_rect=augment_rect,
+            augment_map=augment_map,
+            replan_every=replan_every,
+            replan_data=replan_data,
+            replan_names=None if replan_data is None else list(load_demos(replan_data).names),
+        )
         step = finished_step(path, train_config or LIFT_TRAIN, described, model_overrides)
         if step is not None:
             if rank_and_world()[0] == 0:
