@@ -9,6 +9,7 @@ for :func:`~stablenode_policy.lift.training.train_lift`.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ AUGMENT_MAPS = ("fitted", "camera", "camera-mean")
 
 def describe(
     dataset: str | Path,
-    names: list[str],
+    names: Sequence[str],
     filter_key: str | None,
     augment: int,
     *,
@@ -40,7 +41,7 @@ def describe(
     augment_map: str = "fitted",
     replan_every: int = 0,
     replan_data: str | Path | None = None,
-    replan_names: list[str] | None = None,
+    replan_names: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """A training set's description as checkpoints record it (``info``): the file, its demos'
     ``names``, the mask and what was made of them. Options at their defaults are left out, so a
@@ -269,9 +270,7 @@ def task_training_data(
         eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
         yaw = None if yaw is None else yaw + made["yaw"]
     whole, shares = len(eef_pos), None
-    info = describe(
-        dataset, list(demos.names), filter_key, augment, task=task, replan_every=replan_every
-    )
+    info = describe(dataset, demos.names, filter_key, augment, task=task, replan_every=replan_every)
     if replan_every:
         picks, shares = [], [1.0] * whole
         rows = zip(demos.names, demos.eef_pos, demos.gripper, strict=True)  # the real demos
@@ -342,7 +341,7 @@ def train_lift_from_file(
         n = None if n_demos is None else check_int("--demos", n_demos, 1)
         described = describe(
             dataset,
-            list(load_demos(dataset, filter_key=filter_key, max_demos=n).names),
+            load_demos(dataset, filter_key=filter_key, max_demos=n).names,
             filter_key,
             check_int("--augment", augment, 0),
             task=task,
@@ -350,7 +349,7 @@ def train_lift_from_file(
             augment_map=augment_map,
             replan_every=replan_every,
             replan_data=replan_data,
-            replan_names=None if replan_data is None else list(load_demos(replan_data).names),
+            replan_names=None if replan_data is None else load_demos(replan_data).names,
         )
         step = finished_step(path, train_config or LIFT_TRAIN, described, model_overrides)
         if step is not None:

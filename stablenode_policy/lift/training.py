@@ -202,6 +202,19 @@ def _train_settings(saved: dict[str, Any] | TrainConfig) -> dict[str, Any]:
     return {**_TRAIN_DEFAULTS, **saved, "steps": None}
 
 
+def _saved_settings(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """What a checkpoint was trained with, as a resumed run must match it: the model and
+    training configurations (through their classes, so fields added since take their
+    defaults) and what its data was made of."""
+    from stablenode_policy.lift.model import LiftModelConfig
+
+    return {
+        "model_config": LiftModelConfig.from_dict(ckpt["model_config"]).to_dict(),
+        "train_config": _train_settings(ckpt["train_config"]),
+        **_made_of(ckpt["dataset"]),
+    }
+
+
 def finished_step(
     path: str | Path,
     train_config: TrainConfig,
@@ -215,22 +228,21 @@ def finished_step(
     and what was made of them). ``None`` when any differs or cannot be told, leaving
     :func:`train_lift` to build the data and check it all (and refuse a changed run)."""
     from stablenode_policy.checkpoint import load_checkpoint
-    from stablenode_policy.lift.model import LiftModelConfig
 
     ckpt = load_checkpoint(path, kind="lift")
-    saved = ckpt.get("dataset") or {}
-    if not {"step", "train_config", "model_config"} <= set(ckpt) or "names" not in saved:
+    dataset = ckpt.get("dataset") or {}
+    if not {"step", "train_config", "model_config"} <= set(ckpt) or "names" not in dataset:
         return None
-    step = int(ckpt["step"])
-    config = LiftModelConfig.from_dict(ckpt["model_config"]).to_dict()
+    step, saved = int(ckpt["step"]), _saved_settings(ckpt)
+    now = {"train_config": _train_settings(train_config), **_made_of(dataset_info)}
     same = (
         step >= train_config.steps
-        and _train_settings(ckpt["train_config"]) == _train_settings(train_config)
+        and all(_jsonable(saved[k]) == _jsonable(now[k]) for k in now)
         and all(
-            _jsonable(config.get(k)) == _jsonable(v) for k, v in (model_overrides or {}).items()
+            _jsonable(saved["model_config"].get(k)) == _jsonable(v)
+            for k, v in (model_overrides or {}).items()
         )
-        and _jsonable(_made_of(saved)) == _jsonable(_made_of(dataset_info))
-        and all(saved.get(k) == dataset_info.get(k) for k in ("path", "filter_key", "task"))
+        and all(dataset.get(k) == dataset_info.get(k) for k in ("path", "filter_key", "task"))
     )
     return step if same else None
 
@@ -307,12 +319,7 @@ def train_lift(
     if resume and path.exists():
         ckpt = load_checkpoint(path, kind="lift", require=("optimizer", "step", "train_config"))
         # --steps may grow (train a finished run further); nothing else may change.
-        saved = {
-            # through the class, so fields added since take their defaults
-            "model_config": LiftModelConfig.from_dict(ckpt["model_config"]).to_dict(),
-            "train_config": _train_settings(ckpt["train_config"]),
-            **_made_of(ckpt["dataset"]),
-        }
+        saved = _saved_settings(ckpt)
         now = {
             "model_config": config.to_dict(),
             "train_config": _train_settings(train_config),
