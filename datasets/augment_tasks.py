@@ -38,45 +38,12 @@ import numpy as np
 
 from stablenode_policy.checks import check_int
 from stablenode_policy.lift.rotations import quat_multiply, yaw_of, yaw_quat
-from stablenode_policy.lift.targets import approach_end
+from stablenode_policy.lift.targets import approach_end, bend_weights
 
-__all__ = ["SIDEWAYS", "TURN", "bend_weights", "task_augment"]
-
-#: Metres of sideways distance that count as the hand moving in the plane (:func:`bend_weights`).
-SIDEWAYS = 0.005
+__all__ = ["TURN", "task_augment"]
 
 #: The largest turn of Square's nut in a synthetic demo, radians (30 degrees).
 TURN = math.pi / 6
-
-
-def _smooth(tau: np.ndarray) -> np.ndarray:
-    tau = np.clip(tau, 0.0, 1.0)
-    return tau**3 * (10 - 15 * tau + 6 * tau**2)
-
-
-def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
-    """The weight :math:`w(t)` of the object's offset along one demo, ``(T,)`` in ``[0, 1]``
-    (the module docstring).
-
-    Args:
-        pos: The demo's end-effector path, ``(T, 3)``.
-        gripper: Its gripper actions, ``(T,)``.
-    """
-    pos = np.asarray(pos, dtype=np.float64)
-    steps = np.arange(len(pos), dtype=np.float64)
-    grasp = approach_end(gripper, pos[:, 2])
-    xy = pos[:, :2]
-    away = np.linalg.norm(xy - xy[grasp], axis=1) > SIDEWAYS
-    before = np.flatnonzero(away[: grasp + 1])
-    hover = int(before[-1]) if len(before) else 0  # the descent starts after it
-    after = np.flatnonzero(away[grasp:])
-    carry = grasp + int(after[0]) if len(after) else len(pos) - 1  # the carry starts here
-    near_end = np.linalg.norm(xy - xy[-1], axis=1) < 2 * SIDEWAYS
-    arrived = np.flatnonzero(near_end[carry:])
-    arrive = carry + int(arrived[0]) if len(arrived) else len(pos) - 1
-    rise = _smooth(steps / max(hover, 1))
-    fall = 1.0 - _smooth((steps - carry) / max(arrive - carry, 1))
-    return np.where(steps <= grasp, rise, fall)
 
 
 def _draw_turn(sim_env: Any, rng: np.random.Generator) -> float:

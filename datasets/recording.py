@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from stablenode_policy.envs.scene import close_sim_env, render_frame
+from stablenode_policy.lift.wrist import WRIST_CAMERA
 
 from .robomimic import RobomimicWriter
 
@@ -30,9 +31,6 @@ __all__ = [
     "replay_frames",
     "write_record",
 ]
-
-#: robosuite's wrist camera on the Panda's hand (robomimic's ``robot0_eye_in_hand_image``).
-WRIST_CAMERA = "robot0_eye_in_hand"
 
 #: Low-dimensional observation keys stored per step, as robomimic names them.
 LOW_DIM_KEYS = (

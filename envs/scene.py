@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from stablenode_policy.checks import SetupError, check_int, check_number
+from stablenode_policy.lift.wrist import WRIST_CAMERA, WRIST_IMAGE
 
 __all__ = [
     "LATER_FRAMES",
@@ -193,10 +194,16 @@ class FrameEnv(gym.Env):
                 },
             }
         )
+        # A scene config with ``wrist_every`` (the tasks') may add the wrist camera's frame.
+        self.wrist_every = int(getattr(self.config, "wrist_every", 0))
+        if self.wrist_every:
+            image = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
+            self.observation_space = gym.spaces.Dict({**self.observation_space, WRIST_IMAGE: image})
         self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
         self.sim_env = self._build(self.config)
         self._frame = np.zeros((size, size, 3), np.uint8)
         self._live = self._frame
+        self._wrist = self._frame
         self._steps = 0
 
     def _build(self, config: Any) -> Any:
@@ -216,6 +223,8 @@ class FrameEnv(gym.Env):
         self._steps = 0
         self._frame = render_frame(self.sim_env, self.config.camera, self.config.image_size)
         self._live = self._frame
+        if self.wrist_every:
+            self._wrist = render_frame(self.sim_env, WRIST_CAMERA, self.config.image_size)
         return self._observation(raw, self._frame.copy()), {"is_success": False}
 
     def step(
@@ -235,6 +244,8 @@ class FrameEnv(gym.Env):
             frame = self._live.copy()  # the reset frame, or the last live one
         else:
             frame = np.zeros_like(self._frame)
+        if self.wrist_every and self._steps % self.wrist_every == 0:
+            self._wrist = render_frame(self.sim_env, WRIST_CAMERA, self.config.image_size)
         truncated = self._steps >= self.config.horizon
         return (
             self._observation(raw, frame),
@@ -263,6 +274,8 @@ class FrameEnv(gym.Env):
 
     def _observation(self, raw: dict[str, np.ndarray], frame: np.ndarray) -> dict[str, np.ndarray]:
         obs = {"agentview_image": frame}
+        if self.wrist_every:
+            obs[WRIST_IMAGE] = self._wrist.copy()
         for key in self.state_keys:
             obs[key] = np.array(raw[self.raw_keys.get(key, key)], dtype=np.float64)
         return obs

@@ -22,6 +22,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from stablenode_policy.checks import check_int
+
 from .scene import (
     FrameEnv,
     check_scene_fields,
@@ -88,6 +90,9 @@ class TaskConfig:
         control_freq: Control steps per second, Hz.
         later_frames: What ``agentview_image`` holds after the reset step, as for Lift.
         frame_every: With ``"live"``, a new frame every ``frame_every`` steps.
+        wrist_every: ``0``: no wrist camera. ``N``: observations also hold the wrist camera's
+            frame (``robot0_eye_in_hand_image``, uint8, upright, ``image_size`` square),
+            rendered at reset and after every ``N``-th step (the last one in between).
         hard_reset: Rebuild the MuJoCo model at every reset instead of a soft reset.
         scene_seed: Seeds the scene built at construction; episodes are seeded by
             ``reset(seed=...)``.
@@ -108,6 +113,7 @@ class TaskConfig:
     control_freq: float = 20.0
     later_frames: Literal["repeat", "zeros", "live"] = "repeat"
     frame_every: int = 1
+    wrist_every: int = 0
     hard_reset: bool = False
     scene_seed: int | None = 0
 
@@ -117,6 +123,7 @@ class TaskConfig:
         if self.horizon is None:
             object.__setattr__(self, "horizon", TASKS[self.task].horizon)
         check_scene_fields(self)
+        object.__setattr__(self, "wrist_every", check_int("wrist_every", self.wrist_every, 0))
 
     def replace(self, **changes: Any) -> TaskConfig:
         """A copy with ``changes`` applied; an unknown field is a ``TypeError`` naming it."""
@@ -180,7 +187,8 @@ class TaskEnv(FrameEnv):
     Observations (a ``Dict``): ``agentview_image`` (the reset frame, uint8, upright; later
     steps as ``TaskConfig.later_frames`` says), ``robot0_eef_pos`` ``(3,)``,
     ``robot0_eef_quat`` ``(4,)``, ``robot0_gripper_qpos`` ``(2,)``, ``object_pos`` ``(3,)``,
-    ``object_quat`` ``(4,)``. Actions: ``Box(-1, 1, (7,))``, robosuite's OSC_POSE deltas.
+    ``object_quat`` ``(4,)``; with ``TaskConfig.wrist_every``, ``robot0_eye_in_hand_image``.
+    Actions: ``Box(-1, 1, (7,))``, robosuite's OSC_POSE deltas.
     Reward 1.0 on a step that ends in robosuite's success check, ``terminated`` then;
     ``truncated`` from the ``horizon``-th step on. ``info["is_success"]`` is the check.
 

@@ -13,7 +13,7 @@ def test_help_lists_every_command(capsys):
     out = capsys.readouterr().out
     block = out[out.index("  COMMAND\n") :].split("\n\n")[0]  # argparse's subcommand list
     listed = {m.group(1) for m in re.finditer(r"^    (\S+)", block, re.M)}
-    assert listed == set(COMMANDS) and len(COMMANDS) == 9
+    assert listed == set(COMMANDS) and len(COMMANDS) == 10
 
 
 def test_a_command_whose_module_is_missing_is_an_error_not_a_silent_gap(monkeypatch):

@@ -584,8 +584,8 @@ def test_robomimics_bc_rnn_trains_on_can_demos_and_runs_on_can_trials(can_file, 
 @pytest.mark.slow
 def test_a_synthetic_demo_moves_the_object_in_its_frame_and_bends_the_path_to_it(can_file):
     from stablenode_policy.datasets import load_demos
-    from stablenode_policy.datasets.augment_tasks import bend_weights, task_augment
-    from stablenode_policy.lift.targets import approach_end
+    from stablenode_policy.datasets.augment_tasks import task_augment
+    from stablenode_policy.lift.targets import approach_end, bend_weights
 
     demo = load_demos(can_file)
     pos, grip = demo.eef_pos[0], demo.gripper[0]
@@ -611,9 +611,9 @@ def test_a_synthetic_demo_moves_the_object_in_its_frame_and_bends_the_path_to_it
 @pytest.mark.slow
 def test_a_synthetic_square_demo_turns_the_nut_and_the_grasp_and_heading_with_it(square_file):
     from stablenode_policy.datasets import load_demos, load_headings
-    from stablenode_policy.datasets.augment_tasks import TURN, bend_weights, task_augment
+    from stablenode_policy.datasets.augment_tasks import TURN, task_augment
     from stablenode_policy.envs.tasks import TaskConfig, make_task_env
-    from stablenode_policy.lift.targets import approach_end
+    from stablenode_policy.lift.targets import approach_end, bend_weights
 
     demo = load_demos(square_file)
     pos, grip = demo.eef_pos[0], demo.gripper[0]

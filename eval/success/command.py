@@ -57,6 +57,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "lies more than M metres from the current one's",
     )
     p.add_argument(
+        "--wrist",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="a wrist-camera grasp correction (stablenode wrist) for a Square checkpoint: read "
+        "once above the plan's closing point, it bends the plan to the grasp the wrist camera "
+        "sees",
+    )
+    p.add_argument(
         "--stall-steps",
         type=integer(0),
         default=STALL_STEPS,
@@ -98,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     bad = [name for name in policies if name not in POLICIES]
     if bad or not policies:
         raise ValueError(f"--policy must name some of {', '.join(POLICIES)}; got {names!r}")
+    if args.wrist is not None and args.task == "lift":
+        raise ValueError("--wrist applies to --task square (and can), not Lift")
     if args.task != "lift":
         return _run_task(args, policies)
     lift_config = scene_of(args.checkpoint, args.distribution, args.rect, args.horizon)
@@ -155,6 +166,7 @@ def _run_task(args: argparse.Namespace, policies: list[str]) -> int:
             stall_steps=args.stall_steps,
             replan=args.replan,
             replan_distance=args.replan_distance,
+            wrist=None if args.wrist is None else str(args.wrist),
             video=args.video,
             progress=not args.no_progress,
             backend=args.backend,

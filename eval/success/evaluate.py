@@ -96,6 +96,7 @@ def evaluate(
     push: dict[str, Any] | None = None,
     replan: int | None = None,
     replan_distance: float = REPLAN_DISTANCE,
+    wrist: str | None = None,
     compile: bool = False,
     video: int = 0,
     progress: bool = True,
@@ -129,6 +130,9 @@ def evaluate(
             ignore it.
         replan_distance: Metres a new plan's goal must move to replace the current plan
             (``StableNODEPolicy(replan_distance=...)``); recorded with ``replan``.
+        wrist: A task checkpoint policy's wrist-camera grasp correction (its path;
+            ``StableNODEPolicy(wrist=...)``): the wrist camera's frame is rendered on the one
+            step the policy reads it. ``None``: the plan from the first frame alone.
         compile: Plan through a compiled Euler step (each worker compiles once, seconds).
         video: Render trials ``0 .. video - 1`` into ``out/policy/videos/trial_NNNN.mp4``
             (each step rendered, ~40 ms a frame).
@@ -183,6 +187,9 @@ def evaluate(
         check_int("--replan", replan, 1, what="an int >= 1")
         check_number("--replan-distance", replan_distance, 0, finite=True)
     replan = replan if learned else None
+    if wrist is not None and (task == "lift" or robomimic):
+        raise ValueError("--wrist applies to a StableNODE checkpoint on a task (can, square)")
+    wrist = wrist if learned else None
     if task != "lift":
         from stablenode_policy.envs.tasks import TaskConfig
 
@@ -205,8 +212,10 @@ def evaluate(
             if replan is not None:  # the scene renders a live frame every `replan` steps
                 spec["task_config"].update(later_frames="live", frame_every=replan)
                 spec.update(replan=replan, replan_distance=replan_distance)
+            if wrist is not None:
+                spec["wrist"] = str(wrist)
             LearnedPolicy(checkpoint, None, stall_steps=stall_steps, replan_every=replan,
-                          replan_distance=replan_distance)  # fail here, not per worker # fmt: skip
+                          replan_distance=replan_distance, wrist=wrist)  # fail here # fmt: skip
         return _run_spec(out, policy, spec, trials, seed, workers, video, progress, backend,
                          address, trials_per_task, faults, compile)  # fmt: skip
     lift_config = dict(lift_config or {})

@@ -130,6 +130,7 @@ class LearnedPolicy:
         stall_steps: int | None = None,
         replan_every: int | None = None,
         replan_distance: float | None = None,
+        wrist: str | None = None,
     ) -> None:
         from stablenode_policy.lift.policy import StableNODEPolicy
         from stablenode_policy.lift.tracker import TrackerConfig
@@ -142,7 +143,9 @@ class LearnedPolicy:
             tracker_config=tracker,
             replan_every=replan_every,
             **({} if replan_distance is None else {"replan_distance": replan_distance}),
+            wrist=wrist,
         )
+        self.env: Any = None
 
     @property
     def replan_every(self) -> int | None:
@@ -163,10 +166,22 @@ class LearnedPolicy:
         plan = self.policy.last_plan
         return None if plan is None else plan[:, :3]
 
+    def bind(self, env: Any) -> None:
+        """With a wrist correction: renders the wrist frame from ``env`` on the one step the
+        policy reads it (``StableNODEPolicy.wants_wrist``), the frame a ``wrist_every=1``
+        scene would give then, instead of every step."""
+        self.env = env
+
     def reset(self, obs: dict[str, np.ndarray]) -> None:
         self.policy.reset()
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.env is not None and self.policy.wants_wrist(obs):
+            from stablenode_policy.envs.scene import render_frame
+            from stablenode_policy.lift.wrist import WRIST_CAMERA, WRIST_IMAGE
+
+            frame = render_frame(self.env.sim_env, WRIST_CAMERA, self.env.config.image_size)
+            obs = {**obs, WRIST_IMAGE: frame}
         return self.policy(obs)
 
 
@@ -183,6 +198,7 @@ def _make_policy(spec: dict[str, Any]) -> Any:
             spec.get("stall_steps", 0),
             spec.get("replan"),
             spec.get("replan_distance"),
+            spec.get("wrist"),
         )
     if spec.get("task", "lift") != "lift":
         return TaskScriptedPolicy(spec["task"], spec["policy"] == "blind")
@@ -324,6 +340,13 @@ def run_trial(
     record["policy_ms"] = round(1000 * policy_s / max(steps, 1), 3)
     if getattr(policy, "replan_every", None):
         record.update(plans=policy.plans, replans=policy.replans)
+    correction = getattr(getattr(policy, "policy", None), "wrist_correction", None)
+    if correction is not None:  # what the wrist camera's frame moved the grasp by
+        record["wrist"] = {
+            "step": int(correction["step"]),
+            "shift": [round(float(v), 5) for v in correction["shift"]],
+            "turn": round(float(correction["turn"]), 5),
+        }
     if keep_path:
         record["executed"] = np.round(np.array(path), 5).tolist()
         plan = policy.last_plan

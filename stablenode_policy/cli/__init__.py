@@ -39,6 +39,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "stablenode_policy.cli.train",
         "train the image-to-trajectory StableNODE on demonstrations (Lift, Can, Square)",
     ),
+    "wrist": (
+        "stablenode_policy.cli.wrist",
+        "train Square's wrist-camera grasp correction on views the simulator renders",
+    ),
     "evaluate": (
         "stablenode_policy.eval.success.command",
         "headless success rate of a policy (Lift, Can, Square) over seeded trials",

@@ -14,7 +14,9 @@ On the first call after :meth:`reset` the policy plans a whole end-effector path
 ``obs["agentview_image"]`` (the paper's one image of the initial scene); every call then returns
 the :class:`~.tracker.WaypointTracker`'s OSC_POSE action along that plan. With
 ``replan_every=N`` it plans again from the observation's live frame every ``N`` steps while
-the closing point is ahead (a pushed cube is followed; :meth:`StableNODEPolicy.__call__`). Planned
+the closing point is ahead (a pushed cube is followed; :meth:`StableNODEPolicy.__call__`). With a
+:class:`~.wrist.WristCorrector` (``wrist=``) it reads the wrist camera's frame once, above the
+plan's closing point, and bends the plan to the grasp it sees (:mod:`.wrist`). Planned
 waypoints are the model's outputs at control-step times, ``tau_k = k / steps_per_time`` in ODE
 time, for ``plan_steps`` steps; afterwards the tracker holds the last one. A ``"privileged"``
 model (the paper's) closes the gripper near the cube from ``obs["cube_pos"]`` and lifts; a
@@ -38,16 +40,29 @@ from ..checks import check_int, check_number
 from ..encoders import images_to_tensor
 from ..model import StableNODE
 from .model import LiftModelConfig, OutputNormalization, restore_lift_model
-from .rotations import levelled
+from .rotations import levelled, yaw_of
 from .tracker import WaypointTracker
+from .wrist import WRIST_IMAGE, bent_plan, hand_frame, load_wrist, wrapped_turn
 
-__all__ = ["PLAN_HORIZON", "REPLAN_DISTANCE", "StableNODEPolicy", "closing_points"]
+__all__ = [
+    "PLAN_HORIZON",
+    "REPLAN_DISTANCE",
+    "WRIST_ALIGN",
+    "WRIST_HEIGHT",
+    "StableNODEPolicy",
+    "closing_points",
+]
 
 #: Default plan length in units of the demos' mean duration.
 PLAN_HORIZON = 2.0
 #: Metres a re-plan's goal must move for it to replace the plan being followed (half the
 #: smallest push ``evaluate --push`` makes in the README's runs; grasps tolerate ~15 mm).
 REPLAN_DISTANCE = 0.01
+#: The wrist frame is read once the hand is at most this many metres above the plan's closing
+#: point (the correction's training views: 3 to 10 cm above the handle) ...
+WRIST_HEIGHT = 0.08
+#: ... and at most this far from it in the table plane.
+WRIST_ALIGN = 0.015
 
 
 def closing_points(plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,6 +109,14 @@ class StableNODEPolicy:
             many metres from the current plan's: a moved cube is followed, while an unmoved
             scene keeps the plan and its clock (each plan starts from rest, as the demos do,
             so replacing it every few steps would keep the hand slow).
+        wrist: A :class:`~.wrist.WristCorrector` (or its checkpoint's path) for a learned
+            gripper's plans: on the first call whose observation holds a fresh wrist frame
+            (``robot0_eye_in_hand_image``) with the hand within ``WRIST_HEIGHT`` above the
+            plan's closing point and ``WRIST_ALIGN`` of it in the plane, the plan is bent to
+            the grasp the frame shows (:func:`~.wrist.bent_plan`). ``None``: never.
+        wrist_every: The env renders the wrist frame every ``wrist_every`` steps
+            (``TaskConfig(wrist_every=...)``): calls ``0, N, 2N, ...`` after :meth:`reset`
+            see fresh frames.
 
     Example:
         A trained policy comes from :meth:`load`; an untrained model shows the shapes:
@@ -118,6 +141,8 @@ class StableNODEPolicy:
         compile: bool = False,
         replan_every: int | None = None,
         replan_distance: float = REPLAN_DISTANCE,
+        wrist: Any = None,
+        wrist_every: int = 1,
     ) -> None:
         self.model = model.eval()
         if replan_every is not None:
@@ -133,6 +158,14 @@ class StableNODEPolicy:
         if gripper == "learned" and config.gripper != "learned":
             raise ValueError("gripper='learned' needs a model trained with --gripper learned")
         self.tracker = WaypointTracker(gripper or config.gripper, tracker_config)
+        if isinstance(wrist, (str, os.PathLike)):
+            wrist = load_wrist(wrist)
+        if wrist is not None and (self.tracker.mode != "learned" or replan_every is not None):
+            raise ValueError("wrist needs a learned gripper's plans and no replan_every")
+        self.wrist = wrist
+        self.wrist_every = check_int("wrist_every", wrist_every, 1)
+        #: The last correction: ``{"step", "shift" (2,), "turn", "seen" (3,)}``, or ``None``.
+        self.wrist_correction: dict[str, Any] | None = None
         self.image_size = model.encoder.image_size
         self._planned = False
         self._calls = 0
@@ -150,6 +183,8 @@ class StableNODEPolicy:
         compile: bool = False,
         replan_every: int | None = None,
         replan_distance: float = REPLAN_DISTANCE,
+        wrist: Any = None,
+        wrist_every: int = 1,
     ) -> StableNODEPolicy:
         """Restores a policy from a ``stablenode train`` checkpoint.
 
@@ -178,6 +213,8 @@ class StableNODEPolicy:
                 compile,
                 replan_every,
                 replan_distance,
+                wrist,
+                wrist_every,
             )
             what = "its plan of a grey frame is not finite"
             policy.plan(np.full((policy.image_size, policy.image_size, 3), 128, np.uint8))
@@ -244,6 +281,7 @@ class StableNODEPolicy:
         self.replans = 0
         self.plans = 0
         self.last_plan = None
+        self.wrist_correction = None
 
     def __call__(self, obs: Mapping[str, Any]) -> np.ndarray:
         """The OSC_POSE action for this step, float32 ``(7,)``.
@@ -294,8 +332,58 @@ class StableNODEPolicy:
                 tracker.reset(plan[:, :3], gripper, held, yaw)
                 self.last_plan, self._planned = plan, True
                 self.replans += replan
+        if self.wants_wrist(obs):
+            self._correct(obs)
         self._calls += 1
         return tracker(obs)
+
+    def wants_wrist(self, obs: Mapping[str, Any]) -> bool:
+        """Whether this call reads the wrist frame (``wrist``): once per episode, on a call
+        with a fresh frame (``wrist_every``) once the plan is made, the gripper open and the
+        hand within ``WRIST_HEIGHT`` above the plan's closing point and ``WRIST_ALIGN`` of it
+        in the plane. A caller that renders the frame itself renders it only then."""
+        tracker = self.tracker
+        if (
+            self.wrist is None
+            or self.wrist_correction is not None
+            or not self._planned
+            or self._calls % self.wrist_every
+            or tracker.phase != "track"
+            or tracker.closing_index is None
+        ):
+            return False
+        point = tracker.waypoints[tracker.closing_index]
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        return (
+            eef[2] - point[2] <= WRIST_HEIGHT and np.linalg.norm((eef - point)[:2]) <= WRIST_ALIGN
+        )
+
+    def _correct(self, obs: Mapping[str, Any]) -> None:
+        """Bends the plan to the grasp the wrist frame shows (``wrist``)."""
+        tracker = self.tracker
+        k = tracker.closing_index
+        point = tracker.waypoints[k]
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        if WRIST_IMAGE not in obs:
+            raise ValueError(f"obs must contain {WRIST_IMAGE!r} for the wrist correction")
+        seen = self.wrist.predict(obs[WRIST_IMAGE])[0]
+        psi = yaw_of(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
+        grasp = eef[:2] + hand_frame(seen[:2], -psi)
+        yaw = tracker.yaw
+        turn = 0.0
+        if yaw is not None:  # the plan's world heading there, to the handle's
+            turn = wrapped_turn(psi + seen[2] - (yaw_of(tracker.orientation) + yaw[k]))
+        shift = grasp - point[:2]
+        waypoints, yaw = bent_plan(
+            tracker.waypoints, tracker.gripper, yaw, tracker.step_count, shift, turn
+        )
+        tracker.set_plan(waypoints, tracker.gripper, yaw)
+        self.wrist_correction = {
+            "step": tracker.step_count,
+            "shift": shift,
+            "turn": turn,
+            "seen": seen,
+        }
 
     def _goal(self, plan: np.ndarray) -> np.ndarray:
         """A full plan's closing point (:func:`closing_points`) for a learned gripper, else

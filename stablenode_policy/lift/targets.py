@@ -14,10 +14,13 @@ from .model import GRASP_HEIGHT, LiftModelConfig, OutputNormalization
 
 __all__ = [
     "DESCENT_STEP",
+    "SIDEWAYS",
     "approach_end",
+    "bend_weights",
     "fit_normalization",
     "prepare_targets",
     "replan_starts",
+    "smooth_step",
 ]
 
 #: Metres a step the hand must still descend for the approach to go on past the close command
@@ -145,3 +148,41 @@ def replan_starts(gripper: np.ndarray, every: int, first: int = 0) -> list[int]:
     closed = np.flatnonzero(np.asarray(gripper) > 0)
     end = min(int(closed[0]) if len(closed) else len(gripper), len(gripper) - 1)
     return list(range(int(first), end, every))
+
+
+#: Metres of sideways distance that count as the hand moving in the plane (:func:`bend_weights`).
+SIDEWAYS = 0.005
+
+
+def smooth_step(tau: np.ndarray) -> np.ndarray:
+    """The minimum-jerk ramp from 0 (``tau <= 0``) to 1 (``tau >= 1``)."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+
+def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """The weight :math:`w(t)` of an object's offset along one demo (or plan), ``(T,)`` in
+    ``[0, 1]``: rising from 0 at the start to 1 where the hand stops moving sideways above the
+    object, 1 through the descent, the grasp and the lift, falling back to 0 by where the
+    carry arrives over the goal; both ramps minimum-jerk (the synthetic task demos'
+    :math:`w`, :mod:`stablenode_policy.datasets.augment_tasks`).
+
+    Args:
+        pos: The demo's end-effector path, ``(T, 3)``.
+        gripper: Its gripper actions, ``(T,)``.
+    """
+    pos = np.asarray(pos, dtype=np.float64)
+    steps = np.arange(len(pos), dtype=np.float64)
+    grasp = approach_end(gripper, pos[:, 2])
+    xy = pos[:, :2]
+    away = np.linalg.norm(xy - xy[grasp], axis=1) > SIDEWAYS
+    before = np.flatnonzero(away[: grasp + 1])
+    hover = int(before[-1]) if len(before) else 0  # the descent starts after it
+    after = np.flatnonzero(away[grasp:])
+    carry = grasp + int(after[0]) if len(after) else len(pos) - 1  # the carry starts here
+    near_end = np.linalg.norm(xy - xy[-1], axis=1) < 2 * SIDEWAYS
+    arrived = np.flatnonzero(near_end[carry:])
+    arrive = carry + int(arrived[0]) if len(arrived) else len(pos) - 1
+    rise = smooth_step(steps / max(hover, 1))
+    fall = 1.0 - smooth_step((steps - carry) / max(arrive - carry, 1))
+    return np.where(steps <= grasp, rise, fall)

@@ -283,6 +283,11 @@ class WaypointTracker:
         return self._gripper
 
     @property
+    def yaw(self) -> np.ndarray | None:
+        """The plan's heading channel, shape ``(T,)``, or ``None``."""
+        return self._yaw
+
+    @property
     def phase(self) -> str:
         """``"track"``, then in ``"privileged"`` and ``"learned"`` mode ``"close"`` and
         ``"lift"``."""

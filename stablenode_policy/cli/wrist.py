@@ -1,0 +1,105 @@
+"""``stablenode wrist``: train Square's wrist-camera grasp correction
+(:mod:`stablenode_policy.lift.wrist`).
+
+The views come from the simulator (:func:`~stablenode_policy.datasets.wrist_views.wrist_views`):
+``--scenes`` hand poses above Square's table, ``--views`` nut placements under each, and as
+many held-out views (``--test-scenes``, another seed) to measure the fit on. Both are kept in
+``OUT/views.npz`` and ``OUT/test_views.npz`` and read again by a later run. The corrector goes
+to ``OUT/wrist.pt``; its errors on the held-out views to ``OUT/metrics.json``.
+
+.. code-block:: bash
+
+    stablenode wrist --out runs/square_wrist
+    stablenode evaluate --task square --checkpoint checkpoints/square200_image.pt \\
+        --wrist runs/square_wrist/wrist.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from stablenode_policy.lift.wrist import WRIST_STEPS
+    from stablenode_policy.options import OPTIONS, add_options, integer
+
+    p.add_argument("--scenes", type=integer(1), default=300, help="hand poses to train on")
+    p.add_argument("--views", type=integer(1), default=10, help="nut placements under each pose")
+    p.add_argument(
+        "--test-scenes", type=integer(1), default=60, help="held-out hand poses to measure on"
+    )
+    p.add_argument("--steps", type=integer(1), default=WRIST_STEPS, help="Adam steps")
+    OPTIONS["seed"].add(p, help="seeds the views (the held-out ones SEED + 1) and the weights")
+    OPTIONS["out"].add(p, default=Path("runs/square_wrist"), help="folder for the corrector")
+    add_options(p, "threads", "no_progress")
+
+
+def _views(path: Path, scenes: int, views: int, seed: int, progress: bool) -> dict:
+    from tqdm.auto import tqdm
+
+    from stablenode_policy.datasets.wrist_views import wrist_views
+
+    if path.exists():
+        with np.load(path) as data:
+            if len(data["labels"]) == scenes * views:
+                return dict(data)
+    with tqdm(total=scenes * views, desc=path.stem, unit="view", disable=not progress) as bar:
+        made = wrist_views(scenes, views, seed, progress=lambda n: bar.update(n - bar.n))
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **made)
+    tmp.replace(path)
+    return made
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm.auto import tqdm
+
+    from stablenode_policy.lift.wrist import save_wrist, train_wrist, view_errors
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not args.no_progress
+    train = _views(out / "views.npz", args.scenes, args.views, args.seed, progress)
+    test = _views(out / "test_views.npz", args.test_scenes, args.views, args.seed + 1, progress)
+    t0, cpu0 = time.perf_counter(), time.process_time()
+    with tqdm(total=args.steps, desc="wrist", disable=not progress) as bar:
+        corrector, losses = train_wrist(
+            train["frames"],
+            train["labels"],
+            args.steps,
+            args.seed,
+            progress=lambda step, loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.4f}")),
+        )
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    metrics = {
+        "command": shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
+        "train_views": len(train["labels"]),
+        "steps": args.steps,
+        "train_seconds": round(seconds, 1),
+        "train_cpu_seconds": round(cpu, 1),
+        "final_loss": float(np.mean(losses[-50:])),
+        "held_out": view_errors(corrector, test["frames"], test["labels"]),
+        "training_views": view_errors(corrector, train["frames"][:1000], train["labels"][:1000]),
+    }
+    save_wrist(out / "wrist.pt", corrector, losses=losses, metrics=metrics)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    held = metrics["held_out"]
+    print(
+        f"wrote {out / 'wrist.pt'}: {args.steps} steps in {seconds:.0f} s; held-out views: "
+        f"grasp {held['grasp_mm']['median']:.1f} mm (95th percentile "
+        f"{held['grasp_mm']['p95']:.1f}), heading {held['heading_deg']['median']:.1f} degrees "
+        f"({held['heading_deg']['p95']:.1f})"
+    )
+    return 0

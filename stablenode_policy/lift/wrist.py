@@ -1,0 +1,261 @@
+r"""The wrist camera's grasp correction (Square): from one ``robot0_eye_in_hand`` frame taken
+above the plan's closing point, how far the hand must move and turn to grasp where the
+demonstrator does, and the plan bent by it.
+
+A plan from the first 84x84 ``agentview`` frame closes a median 12.6 mm from Square's handle
+site (one pixel there spans 7.5 mm) and 8 degrees off its heading; a grasp holds only within a
+few millimetres. The wrist camera sees the nut from a few centimetres above it. A
+:class:`WristCorrector` (the package's 4-layer :class:`~stablenode_policy.encoders.ConvEncoder`
+with a linear head to three numbers) reads that frame and gives
+:math:`(\Delta x, \Delta y, \delta)`: the grasp point from the hand in the hand's frame and the
+handle's heading from the hand's (its training views: ``stablenode_policy.datasets.wrist_views``).
+
+The plan is then bent as the synthetic demos are (:func:`~.targets.bend_weights`): its
+positions move by :math:`w(t)\,\Delta p` and its heading by :math:`w(t)\,\Delta\psi`, where
+:math:`\Delta p` and :math:`\Delta\psi` take the plan's closing point and heading to the
+corrected grasp, and :math:`w` rises from 0 where the frame is taken to 1 half-way to the closing
+step, holds through the grasp and the lift, and falls back to 0 by where the carry arrives, so
+the placement is the plan's own. The descent's last half is vertical again.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..checks import check_int, check_number
+from ..encoders import ConvEncoder, images_to_tensor
+from .targets import bend_weights, smooth_step
+
+__all__ = [
+    "WRIST_CAMERA",
+    "WRIST_IMAGE",
+    "WristCorrector",
+    "bent_plan",
+    "hand_frame",
+    "load_wrist",
+    "save_wrist",
+    "train_wrist",
+    "view_errors",
+    "wrapped_turn",
+]
+
+#: robosuite's camera on the Panda's hand, and the observation key of its frame (robomimic's).
+WRIST_CAMERA = "robot0_eye_in_hand"
+WRIST_IMAGE = f"{WRIST_CAMERA}_image"
+
+
+def hand_frame(offset: np.ndarray, yaw: np.ndarray | float) -> np.ndarray:
+    """World-plane offsets ``(..., 2)`` in the frame of a hand of world heading ``yaw``;
+    with ``-yaw``, back from it to the world's."""
+    offset = np.asarray(offset, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y = offset[..., 0], offset[..., 1]
+    return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
+
+
+class WristCorrector(nn.Module):
+    """One wrist frame to the hand's move and turn to the grasp (the module docstring).
+
+    Args:
+        image_size: Side of the square frames, pixels.
+        channels, strides, input_scale: The :class:`ConvEncoder`'s.
+        scale: The outputs' units in metres, metres and radians: the network's outputs times
+            these are :math:`(\\Delta x, \\Delta y, \\delta)`.
+
+    Example:
+        >>> import numpy as np
+        >>> from stablenode_policy.lift.wrist import WristCorrector
+        >>> WristCorrector().predict(np.zeros((2, 84, 84, 3), np.uint8)).shape
+        (2, 3)
+    """
+
+    def __init__(
+        self,
+        image_size: int = 84,
+        channels: tuple[int, ...] = (32, 32, 64, 64),
+        strides: tuple[int, ...] = (2, 2, 2, 2),
+        input_scale: float = 4.0,
+        scale: tuple[float, float, float] = (0.02, 0.02, 0.3),
+    ) -> None:
+        super().__init__()
+        self.options = {
+            "image_size": image_size,
+            "channels": tuple(channels),
+            "strides": tuple(strides),
+            "input_scale": float(input_scale),
+            "scale": tuple(float(v) for v in scale),
+        }
+        self.encoder = ConvEncoder(3, image_size, channels, strides, "linear", input_scale)
+        self.register_buffer("scale", torch.tensor(self.options["scale"]))
+
+    @property
+    def image_size(self) -> int:
+        return self.encoder.image_size
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 3, H, W)`` frames in ``[0, 1]`` to ``(B, 3)`` in the network's units."""
+        return self.encoder(images)
+
+    def predict(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 frames ``(H, W, 3)`` or ``(B, H, W, 3)`` to float64 ``(B, 3)``: the grasp
+        point from the hand in its frame (metres) and the handle's turn from the hand's heading
+        (radians)."""
+        with torch.no_grad():
+            out = self(images_to_tensor(frames, dtype=torch.float32)) * self.scale
+        return out.double().numpy()
+
+
+def save_wrist(path: str | os.PathLike[str], corrector: WristCorrector, **fields) -> None:
+    """Writes ``corrector`` as a ``"wrist"`` checkpoint (``fields``: what made it)."""
+    from ..checkpoint import save_checkpoint
+
+    save_checkpoint(
+        path,
+        "wrist",
+        model_config=dict(corrector.options),
+        state_dict=corrector.state_dict(),
+        **fields,
+    )
+
+
+def load_wrist(path: str | os.PathLike[str]) -> WristCorrector:
+    """Restores a :func:`save_wrist` checkpoint.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: not a wrist checkpoint, or its weights do not fit its options.
+    """
+    from ..checkpoint import CheckpointError, load_checkpoint
+
+    ckpt = load_checkpoint(path, kind="wrist")
+    try:
+        corrector = WristCorrector(**ckpt["model_config"])
+        corrector.load_state_dict(ckpt["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: bad wrist checkpoint: {type(e).__name__}: {e}") from None
+    return corrector.eval()
+
+
+def bent_plan(
+    waypoints: np.ndarray,
+    gripper: np.ndarray,
+    yaw: np.ndarray | None,
+    start: int,
+    shift: np.ndarray,
+    turn: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """A plan bent from step ``start`` to move its grasp by ``shift`` and turn it by ``turn``
+    (the module docstring).
+
+    Args:
+        waypoints: The plan's positions, ``(T, 3)``.
+        gripper: Its gripper channel, ``(T,)`` (the closing step is its first positive value).
+        yaw: Its heading channel, ``(T,)``, or ``None``.
+        start: The step the correction is made at; earlier waypoints are kept.
+        shift: The grasp's move in the table plane, metres, ``(2,)``.
+        turn: The grasp's turn, radians.
+
+    Returns:
+        The bent positions ``(T, 3)`` and heading ``(T,)`` (``None`` without ``yaw``).
+    """
+    waypoints = np.asarray(waypoints, dtype=np.float64)
+    gripper = np.asarray(gripper, dtype=np.float64)
+    check_number("turn", turn, finite=True)
+    closes = np.flatnonzero(gripper > 0)
+    close = int(closes[0]) if len(closes) else len(waypoints) - 1
+    steps = np.arange(len(waypoints), dtype=np.float64)
+    middle = max((start + close) / 2.0, start + 1.0)
+    rise = smooth_step((steps - start) / (middle - start))
+    w = np.where(steps <= close, rise, bend_weights(waypoints, gripper))
+    bent = waypoints.copy()
+    bent[:, :2] += w[:, None] * np.asarray(shift, dtype=np.float64)[:2]
+    if yaw is None:
+        return bent, None
+    return bent, np.asarray(yaw, dtype=np.float64) + w * turn
+
+
+def wrapped_turn(angle: float) -> float:
+    """``angle`` moved by half turns into ``[-pi/2, pi/2)`` (a levelled hand is the same
+    under half a turn)."""
+    return (angle + math.pi / 2) % math.pi - math.pi / 2
+
+
+#: How ``stablenode wrist`` trains a corrector: Adam steps, views a step, learning rate
+#: (falling along a half cosine to 0).
+WRIST_STEPS, WRIST_BATCH, WRIST_LR = 3000, 64, 1e-3
+
+
+def train_wrist(
+    frames: np.ndarray,
+    labels: np.ndarray,
+    steps: int = WRIST_STEPS,
+    seed: int = 0,
+    progress: Any = None,
+) -> tuple[WristCorrector, list[float]]:
+    """Fits a :class:`WristCorrector` to wrist views and their labels.
+
+    The loss is the smooth L1 (Huber, 0.1) of the outputs in the corrector's units, on
+    ``WRIST_BATCH`` views a step; the encoder sees the views minus their mean image.
+
+    Args:
+        frames: uint8 ``(N, S, S, 3)`` wrist frames.
+        labels: ``(N, 3)`` the grasp from the hand (metres, metres, radians).
+        steps: Adam steps.
+        seed: Seeds the weights and the batches.
+        progress: Called with ``(step, loss)`` after each step, or ``None``.
+
+    Returns:
+        The corrector (in eval mode) and the loss of each step.
+    """
+    frames, labels = np.asarray(frames), np.asarray(labels, dtype=np.float64)
+    if frames.ndim != 4 or labels.shape != (len(frames), 3):
+        raise ValueError(
+            f"need frames (N, S, S, 3) and labels (N, 3), got {frames.shape} and {labels.shape}"
+        )
+    steps = check_int("steps", steps, 1)
+    torch.manual_seed(seed)
+    corrector = WristCorrector(image_size=frames.shape[1])
+    x = images_to_tensor(frames, dtype=torch.float32)
+    y = torch.as_tensor(labels, dtype=torch.float32) / corrector.scale
+    corrector.encoder.set_input_mean(x)
+    opt = torch.optim.Adam(corrector.parameters(), WRIST_LR)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    gen = torch.Generator().manual_seed(seed)
+    losses = []
+    corrector.train()
+    for step in range(steps):
+        batch = torch.randint(len(x), (min(WRIST_BATCH, len(x)),), generator=gen)
+        loss = nn.functional.smooth_l1_loss(corrector(x[batch]), y[batch], beta=0.1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+        losses.append(float(loss.detach()))
+        if progress is not None:
+            progress(step + 1, losses[-1])
+    return corrector.eval(), losses
+
+
+def view_errors(corrector: WristCorrector, frames: np.ndarray, labels: np.ndarray) -> dict:
+    """How far ``corrector`` is from ``labels`` on ``frames``: the grasp point's distance (mm)
+    and the heading's (degrees), median and 95th percentile."""
+    seen = np.concatenate(
+        [corrector.predict(frames[i : i + 256]) for i in range(0, len(frames), 256)]
+    )
+    miss = seen - np.asarray(labels, dtype=np.float64)
+    mm = 1000 * np.linalg.norm(miss[:, :2], axis=1)
+    degrees = np.degrees(np.abs(miss[:, 2]))
+    return {
+        "views": len(frames),
+        "grasp_mm": {"median": float(np.median(mm)), "p95": float(np.percentile(mm, 95))},
+        "heading_deg": {
+            "median": float(np.median(degrees)),
+            "p95": float(np.percentile(degrees, 95)),
+        },
+    }
