@@ -1,7 +1,6 @@
-r"""Square's wrist-camera views above the nut (``stablenode train --task square --wrist``): the
-hand hovering a few centimetres above the table, the nut put under it where the hand's grasp
-would miss the handle by as much as a plan from the first frame does, rendered by
-``robot0_eye_in_hand``.
+r"""Square's wrist-camera views above the nut (``stablenode wrist``): the hand hovering a few
+centimetres above the table, the nut put under it where the hand's grasp would miss the handle
+by as much as a plan from the first frame does, rendered by ``robot0_eye_in_hand``.
 
 A view starts from a scene's hand pose: a seeded reset, then the demonstrator's tracking law
 moves the hand (open, straight down) to a heading and a place over the nut's placement region,
@@ -9,10 +8,10 @@ moves the hand (open, straight down) to a heading and a place over the nut's pla
 set, the simulation not stepped) so that robosuite's handle site, where Square's demonstrator
 grasps, lies at :math:`(\Delta x, \Delta y)` from the hand in the hand's frame, drawn uniformly
 in a disc of radius ``REACH``, and the handle's heading is the hand's plus :math:`\delta`,
-drawn uniformly within ``TURN`` (either way along the handle: the levelled hand is symmetric
-under half a turn). The view's label is :math:`(\Delta x, \Delta y, \delta)`: what the hand must
-move and turn by to grasp as the demonstrator does. Many nut placements share one hand pose,
-so a view costs one render.
+drawn uniformly within ``turn`` (``TURN`` by default; either way along the handle: the levelled
+hand is symmetric under half a turn). The view's label is :math:`(\Delta x, \Delta y, \delta)`:
+what the hand must move and turn by to grasp as the demonstrator does. Many nut placements
+share one hand pose, so a view costs one render.
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.checks import check_int
+from stablenode_policy.checks import check_int, check_number
 from stablenode_policy.lift.rotations import yaw_of, yaw_quat
 from stablenode_policy.lift.wrist import WRIST_CAMERA, hand_frame
 
@@ -33,7 +32,7 @@ HEIGHTS = (0.03, 0.10)
 #: Largest distance of the handle site from the hand in the table plane, metres (the first
 #: frame's plans close a median 12.6 mm from it, 95th percentile 36 mm).
 REACH = 0.045
-#: Largest turn of the handle from the hand's heading, radians (30 degrees).
+#: Largest turn of the handle from the hand's heading by default, radians (30 degrees).
 TURN = math.pi / 6
 #: The hand's headings from the reset heading, radians (Square's grasps: ``grasp_turn``).
 YAWS = (-0.57, 2.57)
@@ -57,7 +56,12 @@ def _settle_hand(sim_env: Any, target: np.ndarray, turn: float, steps: int) -> d
 
 
 def wrist_views(
-    scenes: int, per_scene: int, seed: int, image_size: int = 84, progress: Any = None
+    scenes: int,
+    per_scene: int,
+    seed: int,
+    image_size: int = 84,
+    progress: Any = None,
+    turn: float = TURN,
 ) -> dict[str, np.ndarray]:
     """``scenes * per_scene`` wrist-camera views of Square's nut (the module docstring).
 
@@ -67,6 +71,8 @@ def wrist_views(
         seed: Seeds the scenes, the hand poses and the placements.
         image_size: Side of the frames, pixels.
         progress: Called with the number of views made so far after each scene, or ``None``.
+        turn: The largest turn of the handle from the hand's heading, radians (below a
+            quarter turn, so that a label is one turn of the two along the handle).
 
     Returns:
         ``{"frames": uint8 (N, S, S, 3), "labels": (N, 3) (dx, dy, delta) in the hand's frame
@@ -80,6 +86,7 @@ def wrist_views(
 
     check_int("scenes", scenes, 1)
     check_int("per_scene", per_scene, 1)
+    check_number("turn", turn, 0, math.pi / 2, strict=True)
     sim_env = make_task_env(TaskConfig("square"))
     n = scenes * per_scene
     out = {
@@ -120,7 +127,7 @@ def wrist_views(
                 r = REACH * math.sqrt(rng.uniform())
                 phi = rng.uniform(-math.pi, math.pi)
                 local = np.array([r * math.cos(phi), r * math.sin(phi)])
-                delta = float(rng.uniform(-TURN, TURN))
+                delta = float(rng.uniform(-turn, turn))
                 heading = psi + delta + math.pi * int(rng.integers(2))
                 grasp = eef[:2] + hand_frame(local, -psi)
                 nut = qpos.copy()

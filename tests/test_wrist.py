@@ -147,20 +147,22 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     from stablenode_policy.eval.success.evaluate import load_records
 
     out = tmp_path / "wrist"
-    small = ["--scenes", "2", "--views", "3", "--test-scenes", "1", "--steps", "20"]
+    small = ["--scenes", "2", "--views", "3", "--test-scenes", "1", "--steps", "20", "--turn", "45"]
     assert cli_main(["wrist", *small, "--out", str(out), "--no-progress"]) == 0
     assert "held-out views: grasp" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["train_views"] == 6 and metrics["held_out"]["views"] == 3
+    assert metrics["turn_deg"] == 45
     assert load_wrist(out / "wrist.pt").image_size == 84
     # its views (datasets/wrist_views.py): the nut moved under a hand pose, within the ranges
-    from stablenode_policy.datasets.wrist_views import HEIGHTS, REACH, TURN
+    from stablenode_policy.datasets.wrist_views import HEIGHTS, REACH
 
     views = dict(np.load(out / "views.npz"))
     assert views["frames"].shape == (6, 84, 84, 3)
     assert len({v.tobytes() for v in views["frames"]}) == 6  # the nut moved between them
     dx, dy, delta = views["labels"].T
-    assert np.all(np.hypot(dx, dy) <= REACH) and np.all(np.abs(delta) <= TURN)
+    assert np.all(np.hypot(dx, dy) <= REACH) and np.all(np.abs(delta) <= math.radians(45))
+    assert float(views["turn"]) == pytest.approx(math.radians(45))
     assert np.all((HEIGHTS[0] - 0.01 <= views["height"]) & (views["height"] <= HEIGHTS[1] + 0.01))
     # the simulator's own handle site lies at the labelled offset from the hand, in its frame,
     # and the handle (from the nut's centre to the site) at the labelled turn from its heading

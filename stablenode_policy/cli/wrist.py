@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shlex
 import sys
 import time
@@ -30,7 +31,7 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.lift.wrist import WRIST_STEPS
-    from stablenode_policy.options import OPTIONS, add_options, integer
+    from stablenode_policy.options import OPTIONS, add_options, integer, number
 
     p.add_argument("--scenes", type=integer(1), default=300, help="hand poses to train on")
     p.add_argument("--views", type=integer(1), default=10, help="nut placements under each pose")
@@ -38,22 +39,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--test-scenes", type=integer(1), default=60, help="held-out hand poses to measure on"
     )
     p.add_argument("--steps", type=integer(1), default=WRIST_STEPS, help="Adam steps")
+    p.add_argument(
+        "--turn",
+        type=number(0, 89, strict=True),
+        default=30.0,
+        metavar="DEG",
+        help="the views' largest turn of the handle from the hand's heading, degrees: the "
+        "largest heading error of a plan the correction can see",
+    )
     OPTIONS["seed"].add(p, help="seeds the views (the held-out ones SEED + 1) and the weights")
     OPTIONS["out"].add(p, default=Path("runs/square_wrist"), help="folder for the corrector")
     add_options(p, "threads", "no_progress")
 
 
-def _views(path: Path, scenes: int, views: int, seed: int, progress: bool) -> dict:
+def _views(path: Path, scenes: int, views: int, seed: int, turn: float, progress: bool) -> dict:
     from tqdm.auto import tqdm
 
     from stablenode_policy.datasets.wrist_views import wrist_views
 
     if path.exists():
-        with np.load(path) as data:
-            if len(data["labels"]) == scenes * views:
+        with np.load(path) as data:  # made with the same counts and turn: read again
+            made = float(data["turn"]) if "turn" in data else math.radians(30.0)
+            if len(data["labels"]) == scenes * views and abs(made - turn) < 1e-9:
                 return dict(data)
     with tqdm(total=scenes * views, desc=path.stem, unit="view", disable=not progress) as bar:
-        made = wrist_views(scenes, views, seed, progress=lambda n: bar.update(n - bar.n))
+        made = wrist_views(scenes, views, seed, progress=lambda n: bar.update(n - bar.n), turn=turn)
+    made["turn"] = np.array(turn)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **made)
     tmp.replace(path)
@@ -71,8 +82,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    train = _views(out / "views.npz", args.scenes, args.views, args.seed, progress)
-    test = _views(out / "test_views.npz", args.test_scenes, args.views, args.seed + 1, progress)
+    turn = math.radians(args.turn)
+    train = _views(out / "views.npz", args.scenes, args.views, args.seed, turn, progress)
+    test = _views(
+        out / "test_views.npz", args.test_scenes, args.views, args.seed + 1, turn, progress
+    )
     t0, cpu0 = time.perf_counter(), time.process_time()
     with tqdm(total=args.steps, desc="wrist", disable=not progress) as bar:
         corrector, losses = train_wrist(
@@ -86,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = {
         "command": shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
         "train_views": len(train["labels"]),
+        "turn_deg": args.turn,
         "steps": args.steps,
         "train_seconds": round(seconds, 1),
         "train_cpu_seconds": round(cpu, 1),
