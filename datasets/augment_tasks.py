@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from stablenode_policy.checks import check_int
-from stablenode_policy.lift.rotations import quat_multiply, yaw_of, yaw_quat
+from stablenode_policy.lift.rotations import quat_multiply, wrap, yaw_of, yaw_quat
 from stablenode_policy.lift.targets import approach_end, bend_weights
 
 __all__ = ["TURN", "task_augment"]
@@ -50,7 +50,7 @@ def _draw_turn(sim_env: Any, rng: np.random.Generator) -> float:
     """A turn of Square's nut in the scene ``sim_env`` holds (a demo's first state) that
     leaves the demonstrator's choices as they were (the module docstring); 0.0 if ten draws
     found none."""
-    from stablenode_policy.datasets.task_experts import _wrap, grasp_turn, placing_turn
+    from stablenode_policy.datasets.task_experts import grasp_turn, placing_turn
 
     sim = sim_env.sim
     nut = np.array(sim.data.body_xpos[sim.model.body_name2id("SquareNut_main")])
@@ -63,7 +63,7 @@ def _draw_turn(sim_env: Any, rng: np.random.Generator) -> float:
         turn = float(rng.uniform(-TURN, TURN))
         same_grasp = abs(grasp_turn(heading + turn - start) - (grasp + turn)) < 1e-9
         turned = placing_turn(heading + turn, grasp + turn)
-        if same_grasp and abs(_wrap(turned - (place - turn), 2 * math.pi)) < 1e-9:
+        if same_grasp and abs(wrap(turned - (place - turn), 2 * math.pi)) < 1e-9:
             return turn
     return 0.0
 

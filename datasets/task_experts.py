@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from stablenode_policy.lift.rotations import levelled, quat_multiply, yaw_quat
+from stablenode_policy.lift.rotations import levelled, quat_multiply, wrap, yaw_quat
 from stablenode_policy.lift.tracker import TrackerConfig, tracking_action
 
 __all__ = [
@@ -60,11 +60,6 @@ class Phase:
     steps: int
     goal: Goal
     gripper: float
-
-
-def _wrap(angle: float, period: float) -> float:
-    """``angle`` moved by whole periods into ``[-period/2, period/2)``."""
-    return (angle + period / 2) % period - period / 2
 
 
 class PhaseExpert:
@@ -199,7 +194,7 @@ def grasp_turn(want: float) -> float:
     Of the rules that keep the hand where it grasps, this one changes its choice at the fewest
     nut headings (two, half a turn apart), and the carry then turns the nut at most
     ``pi - GRASP_YAW`` (to :data:`PLACED_YAW`)."""
-    return _wrap(want - GRASP_YAW, math.pi) + GRASP_YAW
+    return wrap(want - GRASP_YAW, math.pi) + GRASP_YAW
 
 
 def placing_turn(heading: float, yaw: float) -> float:
@@ -208,7 +203,7 @@ def placing_turn(heading: float, yaw: float) -> float:
     (``yaw`` from its reset heading) nearest :data:`PLACED_YAW`. Never away from the robot
     (the hand could not reach beyond the peg); after :func:`grasp_turn` the hand ends at
     :data:`PLACED_YAW` (to the reset heading's yaw)."""
-    turns = (_wrap(goal - heading, 2 * math.pi) for goal in (math.pi / 2, -math.pi / 2))
+    turns = (wrap(goal - heading, 2 * math.pi) for goal in (math.pi / 2, -math.pi / 2))
     return min(turns, key=lambda d: abs(yaw + d - PLACED_YAW))
 
 

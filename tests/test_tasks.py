@@ -62,10 +62,10 @@ def test_square_demonstrator_grasps_along_the_handle_and_places_it_to_the_side()
         GRASP_YAW,
         PLACED_YAW,
         YAW_WINDOW,
-        _wrap,
         grasp_turn,
         placing_turn,
     )
+    from stablenode_policy.lift.rotations import wrap as _wrap
 
     switches, previous = [], None
     for heading in np.linspace(-math.pi, math.pi, 3601)[:-1]:

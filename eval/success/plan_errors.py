@@ -186,11 +186,11 @@ def task_errors(
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.datasets.collect_tasks import scene_facts
-    from stablenode_policy.datasets.task_experts import _wrap, grasp_turn, square_grasp
+    from stablenode_policy.datasets.task_experts import grasp_turn, square_grasp
     from stablenode_policy.envs.tasks import TaskEnv
     from stablenode_policy.eval.success.scene import check_task_checkpoint
     from stablenode_policy.lift.policy import StableNODEPolicy
-    from stablenode_policy.lift.rotations import yaw_of
+    from stablenode_policy.lift.rotations import wrap, yaw_of
 
     check_task_checkpoint(checkpoint, task)
     torch.set_num_threads(1)
@@ -236,7 +236,7 @@ def task_errors(
             along, across = _along_across((closing[i] - target[i])[:2] * 1000, outward[i])
             record["along_mm"], record["across_mm"] = round(along, 2), round(across, 2)
         if policy.config.yaw and headings:
-            error = _wrap(float(plans[i, index[i], 7]) - headings[i], math.pi)
+            error = wrap(float(plans[i, index[i], 7]) - headings[i], math.pi)
             record["heading_deg"] = round(math.degrees(abs(error)), 2)
         records.append(record)
     return records

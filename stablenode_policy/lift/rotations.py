@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-__all__ = ["levelled", "quat_multiply", "rotation_error", "yaw_of", "yaw_quat"]
+__all__ = ["levelled", "quat_multiply", "rotation_error", "wrap", "yaw_of", "yaw_quat"]
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -29,6 +29,11 @@ def yaw_of(quat: np.ndarray) -> float:
     """The heading (rotation about the world's vertical) of an xyzw quaternion, radians."""
     x, y, z, w = (float(v) for v in quat)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def wrap(angle: float, period: float = 2 * math.pi) -> float:
+    """``angle`` moved by whole periods into ``[-period/2, period/2)``."""
+    return (angle + period / 2) % period - period / 2
 
 
 def yaw_quat(yaw: float) -> np.ndarray:

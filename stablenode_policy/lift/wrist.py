@@ -30,6 +30,7 @@ from torch import nn
 
 from ..checks import check_int, check_number
 from ..encoders import ConvEncoder, images_to_tensor
+from .rotations import wrap
 from .targets import bend_weights, smooth_step
 
 __all__ = [
@@ -183,7 +184,7 @@ def bent_plan(
 def wrapped_turn(angle: float) -> float:
     """``angle`` moved by half turns into ``[-pi/2, pi/2)`` (a levelled hand is the same
     under half a turn)."""
-    return (angle + math.pi / 2) % math.pi - math.pi / 2
+    return wrap(angle, math.pi)
 
 
 #: How ``stablenode wrist`` trains a corrector: Adam steps, views a step, learning rate
