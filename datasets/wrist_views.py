@@ -3,14 +3,17 @@ centimetres above the table, the nut put under it where the hand's grasp would m
 by as much as a plan from the first frame does, rendered by ``robot0_eye_in_hand``.
 
 A view starts from a scene's hand pose: a seeded reset, then the demonstrator's tracking law
-moves the hand (open, straight down) to a heading and a place over the nut's placement region,
-``HEIGHTS`` above the handle site, and it settles there. The nut is then moved (its free joint
+moves the hand (open, straight down) to a heading and a place over where a handle site can lie
+(the nut's placement region grown by the site's distance from the nut's centre), ``HEIGHTS``
+above the handle site, and it settles there. The nut is then moved (its free joint
 set, the simulation not stepped) so that robosuite's handle site, where Square's demonstrator
 grasps, lies at :math:`(\Delta x, \Delta y)` from the hand in the hand's frame, drawn uniformly
 in a disc of radius ``REACH``, and the handle's heading is the hand's plus :math:`\delta`,
 drawn uniformly within ``turn`` (``TURN`` by default; either way along the handle: the levelled
-hand is symmetric under half a turn). The view's label is :math:`(\Delta x, \Delta y, \delta)`:
-what the hand must move and turn by to grasp as the demonstrator does. Many nut placements
+hand is symmetric under half a turn). The view's label is
+:math:`(\Delta x, \Delta y, \delta, \sigma)`: what the hand must move and turn by to grasp as
+the demonstrator does, and on which side of the grasp the nut's ring lies along the turned
+hand's heading (:math:`\sigma = +1` ahead, :math:`-1` behind). Many nut placements
 share one hand pose, so a view costs one render.
 """
 
@@ -75,11 +78,12 @@ def wrist_views(
             quarter turn, so that a label is one turn of the two along the handle).
 
     Returns:
-        ``{"frames": uint8 (N, S, S, 3), "labels": (N, 3) (dx, dy, delta) in the hand's frame
-        (metres, radians), "hand": (N, 4) the hand's world position and heading about the
-        vertical, "height": (N,) the hand above the handle site, "ring": (N, 2) the unit
-        vector from the handle site to the nut's centre in the hand's frame, "site" and
-        "centre": (N, 3) the handle site and the nut's centre as the simulator puts them}``.
+        ``{"frames": uint8 (N, S, S, 3), "labels": (N, 4) (dx, dy, delta, sigma) in the hand's
+        frame (metres, radians, the ring's side), "hand": (N, 4) the hand's world position
+        and heading about the vertical, "height": (N,) the hand above the handle site,
+        "ring": (N, 2) the unit vector from the handle site to the nut's centre in the hand's
+        frame, "site" and "centre": (N, 3) the handle site and the nut's centre as the
+        simulator puts them}``.
     """
     from stablenode_policy.envs.scene import close_sim_env, render_frame, seed_episode_rng
     from stablenode_policy.envs.tasks import TaskConfig, make_task_env, placement_region
@@ -91,7 +95,7 @@ def wrist_views(
     n = scenes * per_scene
     out = {
         "frames": np.empty((n, image_size, image_size, 3), np.uint8),
-        "labels": np.empty((n, 3)),
+        "labels": np.empty((n, 4)),
         "hand": np.empty((n, 4)),
         "height": np.empty(n),
         "ring": np.empty((n, 2)),
@@ -118,6 +122,8 @@ def wrist_views(
             site_offset = math.atan2(*(handle - centre)[1::-1]) - nut_yaw  # heading - body yaw
             arm = handle[2] - qpos[2]  # the site's height above the body's origin
             low, high = placement_region(sim_env)
+            # over where the handle site can lie: the region grown by the site's radius
+            low, high = np.asarray(low) - radius, np.asarray(high) + radius
             hand = np.array([*rng.uniform(low, high), handle[2] + rng.uniform(*HEIGHTS)])
             raw = _settle_hand(sim_env, hand, float(rng.uniform(*YAWS)), int(rng.integers(60, 80)))
             state = sim.get_state().flatten()
@@ -138,10 +144,12 @@ def wrist_views(
                 sim.data.set_joint_qpos(joint, nut)
                 sim.forward()
                 out["frames"][i] = render_frame(sim_env, WRIST_CAMERA, image_size)
-                out["labels"][i] = [*local, delta]
+                ring = hand_frame(nut[:2] - grasp, psi) / radius
+                side = 1.0 if ring @ [math.cos(delta), math.sin(delta)] > 0 else -1.0
+                out["labels"][i] = [*local, delta, side]
                 out["hand"][i] = [*eef, psi]
                 out["height"][i] = eef[2] - (nut[2] + arm)
-                out["ring"][i] = hand_frame(nut[:2] - grasp, psi) / radius
+                out["ring"][i] = ring
                 out["site"][i] = sim.data.site_xpos[site]  # as the simulator places them
                 out["centre"][i] = sim.data.body_xpos[body]
                 i += 1

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from stablenode_policy.lift.wrist import (
+    GRASP_OUTWARD,
     WRIST_IMAGE,
     WristCorrector,
     bent_plan,
@@ -35,14 +36,17 @@ def test_hand_frame_turns_with_the_hand_and_back():
 
 
 def _plan():
-    """A pick-and-place plan: over the object, down, close, up, carry, hold; its closing step."""
+    """A pick-and-place plan: over the object, down, close, up, carry, lower over the goal,
+    then on slowly past it (as a plan goes on towards its attractor); its closing step."""
     legs = [
         np.linspace([0.0, 0.0, 1.0], [0.1, 0.0, 0.9], 30),
         np.linspace([0.1, 0.0, 0.9], [0.1, 0.0, 0.83], 20),
         np.repeat([[0.1, 0.0, 0.83]], 6, axis=0),
         np.linspace([0.1, 0.0, 0.83], [0.1, 0.0, 1.0], 20),
         np.linspace([0.1, 0.0, 1.0], [0.3, 0.2, 1.0], 30),
-        np.repeat([[0.3, 0.2, 1.0]], 10, axis=0),
+        np.repeat([[0.3, 0.2, 1.0]], 10, axis=0),  # arrived (from index 106)
+        np.linspace([0.3, 0.2, 1.0], [0.3, 0.2, 0.9], 15),
+        np.linspace([0.3, 0.2, 0.9], [0.3, 0.23, 0.89], 60),
     ]
     pos = np.concatenate(legs)
     gripper = np.full(len(pos), -1.0)
@@ -62,15 +66,26 @@ def test_a_bent_plan_grasps_where_it_is_told_and_places_as_before():
     middle = math.ceil((start + close) / 2)
     vertical = bent[middle : close + 20, :2]
     np.testing.assert_allclose(vertical, np.broadcast_to(bent[close, :2], vertical.shape))
-    np.testing.assert_allclose(bent[-10:], pos[-10:])  # the carry arrives where it did
+    # the plan's own from where the carry arrives, not from its last waypoint (3 cm on)
+    np.testing.assert_allclose(bent[106:], pos[106:])
     assert turned[close] == pytest.approx(yaw[close] + 0.1)
-    np.testing.assert_allclose(turned[-10:], yaw[-10:])
+    np.testing.assert_allclose(turned[106:], yaw[106:])
+    assert np.all(np.abs(turned - yaw) <= 0.1 + 1e-12)
     assert bent_plan(pos, gripper, None, start, np.zeros(2))[1] is None
+    # held 7.5 mm along the turned hand from the demonstrator's hold: the grasp and all before
+    # it as without; from the carry's arrival on, that offset turned with the plan's heading
+    held = np.array([0.0075, 0.0])
+    moved, _ = bent_plan(pos, gripper, yaw, start, [0.01, -0.02], 0.1, held=held, heading=0.2)
+    np.testing.assert_allclose(moved[: close + 1], bent[: close + 1])
+    arrived = pos[106:] + np.c_[hand_frame(held, -(0.2 + yaw[106:])), np.zeros(len(pos) - 106)]
+    np.testing.assert_allclose(moved[106:], arrived)
+    with pytest.raises(ValueError, match="held needs"):
+        bent_plan(pos, gripper, None, start, np.zeros(2), held=held)
 
 
 def _constant_corrector(seen):
     """A corrector that sees ``seen`` in every frame (zero weights, the bias set)."""
-    corrector = WristCorrector()
+    corrector = WristCorrector(scale=WristCorrector().options["scale"][: len(seen)])
     with torch.no_grad():
         for p in corrector.parameters():
             p.zero_()
@@ -90,7 +105,8 @@ def test_a_corrector_checkpoint_reads_back(tmp_path):
         load_wrist("checkpoints/square200_image.pt")
 
 
-def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point():
+@pytest.mark.parametrize("side", [None, 1.0, -1.0])
+def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point(side):
     from stablenode_policy.lift.model import LiftModelConfig, OutputNormalization, build_lift_model
     from stablenode_policy.lift.policy import StableNODEPolicy
     from stablenode_policy.lift.rotations import yaw_quat
@@ -98,7 +114,7 @@ def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point():
     config = LiftModelConfig(gripper="learned", yaw=True, level=True, goals=((0, 0, 1, 1, 0),))
     norm = OutputNormalization((0, 0, 0.82), 0.1, 1.0, 50.0)
     pos, gripper, close = _plan()
-    seen = [0.012, -0.008, 0.15]
+    seen = [0.012, -0.008, 0.15] + ([] if side is None else [side])
     policy = StableNODEPolicy(
         build_lift_model(config, norm), config, norm, wrist=_constant_corrector(seen)
     )
@@ -125,9 +141,18 @@ def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point():
     policy(obs([0.1, 0.0, 0.9]))  # 7 cm above: the frame is read
     correction = policy.wrist_correction
     assert correction is not None and correction["step"] == 2  # the tracker's third step
-    grasp = np.array([0.1, 0.0]) + hand_frame(np.array(seen[:2]), -0.3)
-    np.testing.assert_allclose(policy.tracker.waypoints[close, :2], grasp)
-    np.testing.assert_allclose(correction["shift"], grasp - [0.1, 0.0])
+    local = np.array(seen[:2])
+    if side is not None:  # GRASP_OUTWARD along the handle, away from the ring
+        local -= side * GRASP_OUTWARD * np.array([math.cos(0.15), math.sin(0.15)])
+    grasp = np.array([0.1, 0.0]) + hand_frame(local, -0.3)
+    np.testing.assert_allclose(policy.tracker.waypoints[close, :2], grasp, atol=1e-6)
+    # the carry arrives where the plan's did, moved by the hold's offset (along the hand,
+    # away from the ring) turned to the plan's heading there (0.3 + 0.3 in the world)
+    away = 0.0 if side is None else -side * GRASP_OUTWARD
+    end = pos[-1, :2] + away * np.array([math.cos(0.6), math.sin(0.6)])
+    np.testing.assert_allclose(policy.tracker.waypoints[-1, :2], end, atol=1e-6)
+    assert correction["side"] == side
+    np.testing.assert_allclose(correction["shift"], grasp - [0.1, 0.0], atol=1e-6)
     # the grasp's heading: the hand's (0.3) and the handle's turn from it; the plan's there
     # was 0.3 from the held orientation, itself 0.3 from the world's x axis
     assert 0.3 + policy.tracker.yaw[close] == pytest.approx(0.3 + 0.15)
@@ -160,7 +185,7 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     views = dict(np.load(out / "views.npz"))
     assert views["frames"].shape == (6, 84, 84, 3)
     assert len({v.tobytes() for v in views["frames"]}) == 6  # the nut moved between them
-    dx, dy, delta = views["labels"].T
+    dx, dy, delta, side = views["labels"].T
     assert np.all(np.hypot(dx, dy) <= REACH) and np.all(np.abs(delta) <= math.radians(45))
     assert float(views["turn"]) == pytest.approx(math.radians(45))
     assert np.all((HEIGHTS[0] - 0.01 <= views["height"]) & (views["height"] <= HEIGHTS[1] + 0.01))
@@ -171,6 +196,11 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     np.testing.assert_allclose(local, views["labels"][:, :2], atol=1e-6)
     handle = np.arctan2(*(site - centre)[:, 1::-1].T)
     np.testing.assert_allclose(np.sin(handle - psi - delta), 0.0, atol=1e-6)
+    # and the ring (the nut's centre) on the labelled side of the site along the turned hand
+    ring = hand_frame((centre - site)[:, :2], psi)
+    np.testing.assert_array_equal(
+        np.sign(np.sum(ring * np.c_[np.cos(delta), np.sin(delta)], 1)), side
+    )
     assert np.allclose(site[:, 2], site[0, 2])  # the nut lies on the table in every view
     # the held-out views are other hand poses
     test = np.load(out / "test_views.npz")
@@ -185,7 +215,7 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     assert settings["wrist"].endswith("wrist.pt")
     (record,) = load_records(trials / "checkpoint" / "trials.jsonl")
     assert record["error"] is None and record["wrist"]["step"] > 0
-    assert len(record["wrist"]["shift"]) == 2
+    assert len(record["wrist"]["shift"]) == 2 and record["wrist"]["side"] in (-1, 1)
     lift = ["evaluate", "--task", "lift", "--wrist", str(out / "wrist.pt"), "--out", str(trials)]
     assert cli_main(lift) == 2
     assert "--wrist applies to --task square" in capsys.readouterr().err

@@ -347,6 +347,8 @@ def run_trial(
             "shift": [round(float(v), 5) for v in correction["shift"]],
             "turn": round(float(correction["turn"]), 5),
         }
+        if correction.get("side") is not None:  # the ring's side along the turned hand
+            record["wrist"]["side"] = int(correction["side"])
     if keep_path:
         record["executed"] = np.round(np.array(path), 5).tolist()
         plan = policy.last_plan

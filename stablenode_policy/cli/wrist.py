@@ -60,7 +60,8 @@ def _views(path: Path, scenes: int, views: int, seed: int, turn: float, progress
     if path.exists():
         with np.load(path) as data:  # made with the same counts and turn: read again
             made = float(data["turn"]) if "turn" in data else math.radians(30.0)
-            if len(data["labels"]) == scenes * views and abs(made - turn) < 1e-9:
+            labels = data["labels"]
+            if labels.shape == (scenes * views, 4) and abs(made - turn) < 1e-9:
                 return dict(data)
     with tqdm(total=scenes * views, desc=path.stem, unit="view", disable=not progress) as bar:
         made = wrist_views(scenes, views, seed, progress=lambda n: bar.update(n - bar.n), turn=turn)
@@ -111,10 +112,12 @@ def run(args: argparse.Namespace) -> int:
     save_wrist(out / "wrist.pt", corrector, losses=losses, metrics=metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     held = metrics["held_out"]
+    side = held.get("side_right")
     print(
         f"wrote {out / 'wrist.pt'}: {args.steps} steps in {seconds:.0f} s; held-out views: "
         f"grasp {held['grasp_mm']['median']:.1f} mm (95th percentile "
         f"{held['grasp_mm']['p95']:.1f}), heading {held['heading_deg']['median']:.1f} degrees "
         f"({held['heading_deg']['p95']:.1f})"
+        + ("" if side is None else f", the ring's side {100 * side:.1f}% right")
     )
     return 0

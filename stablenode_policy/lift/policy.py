@@ -42,7 +42,7 @@ from ..model import StableNODE
 from .model import LiftModelConfig, OutputNormalization, restore_lift_model
 from .rotations import levelled, yaw_of
 from .tracker import WaypointTracker
-from .wrist import WRIST_IMAGE, bent_plan, hand_frame, load_wrist, wrapped_turn
+from .wrist import GRASP_OUTWARD, WRIST_IMAGE, bent_plan, hand_frame, load_wrist, wrapped_turn
 
 __all__ = [
     "PLAN_HORIZON",
@@ -113,7 +113,11 @@ class StableNODEPolicy:
             gripper's plans: on the first call whose observation holds a fresh wrist frame
             (``robot0_eye_in_hand_image``) with the hand within ``WRIST_HEIGHT`` above the
             plan's closing point and ``WRIST_ALIGN`` of it in the plane, the plan is bent to
-            the grasp the frame shows (:func:`~.wrist.bent_plan`). ``None``: never.
+            the grasp the frame shows (:func:`~.wrist.bent_plan`): on the handle site, or,
+            for a corrector that sees the ring's side, ``GRASP_OUTWARD`` outward of it
+            along the handle, the carry then arriving as far from the plan's arrival
+            (turned with the hand) so the nut is placed as the plan places it. ``None``:
+            never.
         wrist_every: The env renders the wrist frame every ``wrist_every`` steps
             (``TaskConfig(wrist_every=...)``): calls ``0, N, 2N, ...`` after :meth:`reset`
             see fresh frames.
@@ -368,20 +372,33 @@ class StableNODEPolicy:
             raise ValueError(f"obs must contain {WRIST_IMAGE!r} for the wrist correction")
         seen = self.wrist.predict(obs[WRIST_IMAGE])[0]
         psi = yaw_of(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
-        grasp = eef[:2] + hand_frame(seen[:2], -psi)
+        local, held, side = seen[:2], None, None
+        if self.wrist.sees_side:  # grasp outward of the site, away from the ring
+            side = 1.0 if seen[3] >= 0 else -1.0
+            local = local - side * GRASP_OUTWARD * np.array([math.cos(seen[2]), math.sin(seen[2])])
+            held = np.array([-side * GRASP_OUTWARD, 0.0])
+        grasp = eef[:2] + hand_frame(local, -psi)
         yaw = tracker.yaw
-        turn = 0.0
+        turn, heading = 0.0, yaw_of(tracker.orientation)
         if yaw is not None:  # the plan's world heading there, to the handle's
-            turn = wrapped_turn(psi + seen[2] - (yaw_of(tracker.orientation) + yaw[k]))
+            turn = wrapped_turn(psi + seen[2] - (heading + yaw[k]))
         shift = grasp - point[:2]
         waypoints, yaw = bent_plan(
-            tracker.waypoints, tracker.gripper, yaw, tracker.step_count, shift, turn
+            tracker.waypoints,
+            tracker.gripper,
+            yaw,
+            tracker.step_count,
+            shift,
+            turn,
+            held=None if yaw is None else held,
+            heading=heading,
         )
         tracker.set_plan(waypoints, tracker.gripper, yaw)
         self.wrist_correction = {
             "step": tracker.step_count,
             "shift": shift,
             "turn": turn,
+            "side": side,
             "seen": seen,
         }
 

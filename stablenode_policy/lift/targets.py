@@ -15,6 +15,7 @@ from .model import GRASP_HEIGHT, LiftModelConfig, OutputNormalization
 __all__ = [
     "DESCENT_STEP",
     "SIDEWAYS",
+    "STILL",
     "approach_end",
     "bend_weights",
     "fit_normalization",
@@ -152,6 +153,8 @@ def replan_starts(gripper: np.ndarray, every: int, first: int = 0) -> list[int]:
 
 #: Metres of sideways distance that count as the hand moving in the plane (:func:`bend_weights`).
 SIDEWAYS = 0.005
+#: Metres a step below which a carry counts as arrived (:func:`bend_weights`, ``"still"``).
+STILL = 0.001
 
 
 def smooth_step(tau: np.ndarray) -> np.ndarray:
@@ -160,7 +163,7 @@ def smooth_step(tau: np.ndarray) -> np.ndarray:
     return tau**3 * (10 - 15 * tau + 6 * tau**2)
 
 
-def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+def bend_weights(pos: np.ndarray, gripper: np.ndarray, arrive: str = "end") -> np.ndarray:
     """The weight :math:`w(t)` of an object's offset along one demo (or plan), ``(T,)`` in
     ``[0, 1]``: rising from 0 at the start to 1 where the hand stops moving sideways above the
     object, 1 through the descent, the grasp and the lift, falling back to 0 by where the
@@ -170,7 +173,13 @@ def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     Args:
         pos: The demo's end-effector path, ``(T, 3)``.
         gripper: Its gripper actions, ``(T,)``.
+        arrive: Where the carry arrives: ``"end"``, within ``2 * SIDEWAYS`` of the path's last
+            point in the plane (a demo ends over the goal it let go at); ``"still"``, where
+            the carry first slows below :data:`STILL` a step after its fastest (a plan, whose
+            waypoints go on past the goal towards the model's attractor).
     """
+    if arrive not in ("end", "still"):
+        raise ValueError(f"arrive must be 'end' or 'still', got {arrive!r}")
     pos = np.asarray(pos, dtype=np.float64)
     steps = np.arange(len(pos), dtype=np.float64)
     grasp = approach_end(gripper, pos[:, 2])
@@ -180,9 +189,14 @@ def bend_weights(pos: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     hover = int(before[-1]) if len(before) else 0  # the descent starts after it
     after = np.flatnonzero(away[grasp:])
     carry = grasp + int(after[0]) if len(after) else len(pos) - 1  # the carry starts here
-    near_end = np.linalg.norm(xy - xy[-1], axis=1) < 2 * SIDEWAYS
-    arrived = np.flatnonzero(near_end[carry:])
-    arrive = carry + int(arrived[0]) if len(arrived) else len(pos) - 1
+    if arrive == "end":
+        near_end = np.linalg.norm(xy - xy[-1], axis=1) < 2 * SIDEWAYS
+        arrived = np.flatnonzero(near_end[carry:])
+    else:
+        speed = np.linalg.norm(np.diff(xy[carry:], axis=0), axis=1)
+        fastest = int(np.argmax(speed)) if len(speed) else 0
+        arrived = fastest + 1 + np.flatnonzero(speed[fastest:] < STILL)
+    arrive_at = carry + int(arrived[0]) if len(arrived) else len(pos) - 1
     rise = smooth_step(steps / max(hover, 1))
-    fall = 1.0 - smooth_step((steps - carry) / max(arrive - carry, 1))
+    fall = 1.0 - smooth_step((steps - carry) / max(arrive_at - carry, 1))
     return np.where(steps <= grasp, rise, fall)

@@ -1,21 +1,29 @@
 r"""The wrist camera's grasp correction (Square): from one ``robot0_eye_in_hand`` frame taken
-above the plan's closing point, how far the hand must move and turn to grasp where the
-demonstrator does, and the plan bent by it.
+above the plan's closing point, how far the hand must move and turn to grasp the handle, and
+the plan bent by it.
 
 A plan from the first 84x84 ``agentview`` frame closes a median 12.6 mm from Square's handle
 site (one pixel there spans 7.5 mm) and 8 degrees off its heading; a grasp holds only within a
 few millimetres. The wrist camera sees the nut from a few centimetres above it. A
 :class:`WristCorrector` (the package's 4-layer :class:`~stablenode_policy.encoders.ConvEncoder`
-with a linear head to three numbers) reads that frame and gives
-:math:`(\Delta x, \Delta y, \delta)`: the grasp point from the hand in the hand's frame and the
-handle's heading from the hand's (its training views: ``stablenode_policy.datasets.wrist_views``).
+with a linear head to four numbers) reads that frame and gives
+:math:`(\Delta x, \Delta y, \delta, \sigma)`: the handle site from the hand in the hand's frame,
+the handle's heading from the hand's, and on which side of the site the nut's ring lies (its
+training views: ``stablenode_policy.datasets.wrist_views``). The grasp is taken
+:data:`GRASP_OUTWARD` beyond the site, away from the ring, where the finger pads have room on
+both sides; the demonstrator grasps on the site, 2.25 mm from where the pads would touch the
+ring.
 
 The plan is then bent as the synthetic demos are (:func:`~.targets.bend_weights`): its
 positions move by :math:`w(t)\,\Delta p` and its heading by :math:`w(t)\,\Delta\psi`, where
 :math:`\Delta p` and :math:`\Delta\psi` take the plan's closing point and heading to the
 corrected grasp, and :math:`w` rises from 0 where the frame is taken to 1 half-way to the closing
-step, holds through the grasp and the lift, and falls back to 0 by where the carry arrives, so
-the placement is the plan's own. The descent's last half is vertical again.
+step, holds through the grasp and the lift, and falls back to 0 by where the carry arrives
+over the goal (where it slows, not the plan's last waypoint: a plan goes on past the goal
+towards its attractor). From the grasp on, the positions also move by
+:math:`(1 - w(t))\,R(\psi_t)\,h`, the hold's offset :math:`h` from the demonstrator's (the
+turned hand's frame, :math:`R(\psi_t)` the hand's heading along the plan), so the nut is turned
+and lowered onto the peg as the plan places it. The descent's last half is vertical again.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from .rotations import wrap
 from .targets import bend_weights, smooth_step
 
 __all__ = [
+    "GRASP_OUTWARD",
     "WRIST_CAMERA",
     "WRIST_IMAGE",
     "WristCorrector",
@@ -66,14 +75,15 @@ class WristCorrector(nn.Module):
     Args:
         image_size: Side of the square frames, pixels.
         channels, strides, input_scale: The :class:`ConvEncoder`'s.
-        scale: The outputs' units in metres, metres and radians: the network's outputs times
-            these are :math:`(\\Delta x, \\Delta y, \\delta)`.
+        scale: The outputs' units in metres, metres, radians and the side's unit: the network's
+            outputs times these are :math:`(\\Delta x, \\Delta y, \\delta, \\sigma)`; three
+            of them, no :math:`\\sigma` (the ring's side).
 
     Example:
         >>> import numpy as np
         >>> from stablenode_policy.lift.wrist import WristCorrector
         >>> WristCorrector().predict(np.zeros((2, 84, 84, 3), np.uint8)).shape
-        (2, 3)
+        (2, 4)
     """
 
     def __init__(
@@ -82,9 +92,11 @@ class WristCorrector(nn.Module):
         channels: tuple[int, ...] = (32, 32, 64, 64),
         strides: tuple[int, ...] = (2, 2, 2, 2),
         input_scale: float = 4.0,
-        scale: tuple[float, float, float] = (0.02, 0.02, 0.3),
+        scale: tuple[float, ...] = (0.02, 0.02, 0.3, 1.0),
     ) -> None:
         super().__init__()
+        if len(scale) not in (3, 4):
+            raise ValueError(f"scale must hold 3 or 4 units, got {len(scale)}")
         self.options = {
             "image_size": image_size,
             "channels": tuple(channels),
@@ -92,21 +104,27 @@ class WristCorrector(nn.Module):
             "input_scale": float(input_scale),
             "scale": tuple(float(v) for v in scale),
         }
-        self.encoder = ConvEncoder(3, image_size, channels, strides, "linear", input_scale)
+        self.encoder = ConvEncoder(len(scale), image_size, channels, strides, "linear", input_scale)
         self.register_buffer("scale", torch.tensor(self.options["scale"]))
 
     @property
     def image_size(self) -> int:
         return self.encoder.image_size
 
+    @property
+    def sees_side(self) -> bool:
+        """Whether it also gives the ring's side :math:`\\sigma` (a fourth output)."""
+        return len(self.options["scale"]) == 4
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``(B, 3, H, W)`` frames in ``[0, 1]`` to ``(B, 3)`` in the network's units."""
+        """``(B, 3, H, W)`` frames in ``[0, 1]`` to ``(B, 4)`` (or ``(B, 3)``) in the network's
+        units."""
         return self.encoder(images)
 
     def predict(self, frames: np.ndarray) -> np.ndarray:
-        """uint8 frames ``(H, W, 3)`` or ``(B, H, W, 3)`` to float64 ``(B, 3)``: the grasp
-        point from the hand in its frame (metres) and the handle's turn from the hand's heading
-        (radians)."""
+        """uint8 frames ``(H, W, 3)`` or ``(B, H, W, 3)`` to float64 ``(B, 4)``: the handle
+        site from the hand in its frame (metres), the handle's turn from the hand's heading
+        (radians) and the ring's side (near +-1; ``(B, 3)`` without it)."""
         with torch.no_grad():
             out = self(images_to_tensor(frames, dtype=torch.float32)) * self.scale
         return out.double().numpy()
@@ -150,6 +168,8 @@ def bent_plan(
     start: int,
     shift: np.ndarray,
     turn: float = 0.0,
+    held: np.ndarray | None = None,
+    heading: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """A plan bent from step ``start`` to move its grasp by ``shift`` and turn it by ``turn``
     (the module docstring).
@@ -161,6 +181,11 @@ def bent_plan(
         start: The step the correction is made at; earlier waypoints are kept.
         shift: The grasp's move in the table plane, metres, ``(2,)``.
         turn: The grasp's turn, radians.
+        held: Where the hand holds the object from where the demonstrator's did, in the
+            turned hand's frame, metres ``(2,)``, or ``None`` (the same place): the carry then
+            arrives that far from the plan's arrival, turned with the hand (``yaw`` needed),
+            so that the object is placed where the plan places it.
+        heading: The world heading of the plan's ``yaw`` 0, radians (for ``held``).
 
     Returns:
         The bent positions ``(T, 3)`` and heading ``(T,)`` (``None`` without ``yaw``).
@@ -168,17 +193,24 @@ def bent_plan(
     waypoints = np.asarray(waypoints, dtype=np.float64)
     gripper = np.asarray(gripper, dtype=np.float64)
     check_number("turn", turn, finite=True)
+    if held is not None and yaw is None:
+        raise ValueError("held needs the plan's heading (yaw)")
     closes = np.flatnonzero(gripper > 0)
     close = int(closes[0]) if len(closes) else len(waypoints) - 1
     steps = np.arange(len(waypoints), dtype=np.float64)
     middle = max((start + close) / 2.0, start + 1.0)
     rise = smooth_step((steps - start) / (middle - start))
-    w = np.where(steps <= close, rise, bend_weights(waypoints, gripper))
+    w = np.where(steps <= close, rise, bend_weights(waypoints, gripper, arrive="still"))
     bent = waypoints.copy()
     bent[:, :2] += w[:, None] * np.asarray(shift, dtype=np.float64)[:2]
     if yaw is None:
         return bent, None
-    return bent, np.asarray(yaw, dtype=np.float64) + w * turn
+    turned = np.asarray(yaw, dtype=np.float64) + w * turn
+    if held is not None:  # after the grasp, the hold's offset turns with the hand
+        after = steps > close
+        offset = hand_frame(np.asarray(held, dtype=np.float64)[:2], -(heading + turned[after]))
+        bent[after, :2] += (1.0 - w[after, None]) * offset
+    return bent, turned
 
 
 def wrapped_turn(angle: float) -> float:
@@ -186,6 +218,12 @@ def wrapped_turn(angle: float) -> float:
     under half a turn)."""
     return wrap(angle, math.pi)
 
+
+#: Metres outward of the handle site, along the handle, where the corrected grasp closes (a
+#: corrector that sees the ring's side): the middle of the handle's free length, so the finger
+#: pads (16 mm wide) clear the nut's ring by 9.75 mm and the handle's end by as much
+#: (robosuite's ``square-nut.xml``: the site 10 mm outside the ring, the handle 25.25 mm on).
+GRASP_OUTWARD = 0.0075
 
 #: How ``stablenode wrist`` trains a corrector: Adam steps, views a step, learning rate
 #: (falling along a half cosine to 0).
@@ -206,7 +244,8 @@ def train_wrist(
 
     Args:
         frames: uint8 ``(N, S, S, 3)`` wrist frames.
-        labels: ``(N, 3)`` the grasp from the hand (metres, metres, radians).
+        labels: ``(N, 4)`` the grasp from the hand (metres, metres, radians) and the ring's
+            side (``(N, 3)``: a corrector without it).
         steps: Adam steps.
         seed: Seeds the weights and the batches.
         progress: Called with ``(step, loss)`` after each step, or ``None``.
@@ -215,13 +254,15 @@ def train_wrist(
         The corrector (in eval mode) and the loss of each step.
     """
     frames, labels = np.asarray(frames), np.asarray(labels, dtype=np.float64)
-    if frames.ndim != 4 or labels.shape != (len(frames), 3):
+    if frames.ndim != 4 or labels.shape not in ((len(frames), 3), (len(frames), 4)):
         raise ValueError(
-            f"need frames (N, S, S, 3) and labels (N, 3), got {frames.shape} and {labels.shape}"
+            "need frames (N, S, S, 3) and labels (N, 3) or (N, 4), got "
+            f"{frames.shape} and {labels.shape}"
         )
     steps = check_int("steps", steps, 1)
     torch.manual_seed(seed)
-    corrector = WristCorrector(image_size=frames.shape[1])
+    scale = WristCorrector().options["scale"][: labels.shape[1]]
+    corrector = WristCorrector(image_size=frames.shape[1], scale=scale)
     x = images_to_tensor(frames, dtype=torch.float32)
     y = torch.as_tensor(labels, dtype=torch.float32) / corrector.scale
     corrector.encoder.set_input_mean(x)
@@ -245,14 +286,16 @@ def train_wrist(
 
 def view_errors(corrector: WristCorrector, frames: np.ndarray, labels: np.ndarray) -> dict:
     """How far ``corrector`` is from ``labels`` on ``frames``: the grasp point's distance (mm)
-    and the heading's (degrees), median and 95th percentile."""
+    and the heading's (degrees), median and 95th percentile; with the ring's side in both, the
+    share of views whose side it gets right (``side_right``)."""
     seen = np.concatenate(
         [corrector.predict(frames[i : i + 256]) for i in range(0, len(frames), 256)]
     )
-    miss = seen - np.asarray(labels, dtype=np.float64)
+    labels = np.asarray(labels, dtype=np.float64)
+    miss = seen[:, :3] - labels[:, :3]
     mm = 1000 * np.linalg.norm(miss[:, :2], axis=1)
     degrees = np.degrees(np.abs(miss[:, 2]))
-    return {
+    errors = {
         "views": len(frames),
         "grasp_mm": {"median": float(np.median(mm)), "p95": float(np.percentile(mm, 95))},
         "heading_deg": {
@@ -260,3 +303,6 @@ def view_errors(corrector: WristCorrector, frames: np.ndarray, labels: np.ndarra
             "p95": float(np.percentile(degrees, 95)),
         },
     }
+    if seen.shape[1] == 4 and labels.shape[1] == 4:  # the share of sides seen right
+        errors["side_right"] = float(np.mean(np.sign(seen[:, 3]) == labels[:, 3]))
+    return errors
