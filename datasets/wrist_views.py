@@ -11,10 +11,12 @@ grasps, lies at :math:`(\Delta x, \Delta y)` from the hand in the hand's frame, 
 in a disc of radius ``REACH``, and the handle's heading is the hand's plus :math:`\delta`,
 drawn uniformly within ``turn`` (``TURN`` by default; either way along the handle: the levelled
 hand is symmetric under half a turn). The view's label is
-:math:`(\Delta x, \Delta y, \delta, \sigma)`: what the hand must move and turn by to grasp as
-the demonstrator does, and on which side of the grasp the nut's ring lies along the turned
-hand's heading (:math:`\sigma = +1` ahead, :math:`-1` behind). Many nut placements
-share one hand pose, so a view costs one render.
+:math:`(\Delta x, \Delta y, \cos\theta, \sin\theta)`: where the handle site lies from the
+hand, and the handle's direction from the nut's centre out to the site, :math:`\theta` from the
+hand's heading, on the whole circle. The hand turns by :math:`\delta`, :math:`\theta` moved by
+half turns into :math:`[-\pi/2, \pi/2)`, to grasp along the handle; the direction also says on
+which side of the site the nut's ring lies, and it has no jump where :math:`\delta` has one.
+Many nut placements share one hand pose, so a view costs one render.
 """
 
 from __future__ import annotations
@@ -35,8 +37,10 @@ HEIGHTS = (0.03, 0.10)
 #: Largest distance of the handle site from the hand in the table plane, metres (the first
 #: frame's plans close a median 12.6 mm from it, 95th percentile 36 mm).
 REACH = 0.045
-#: Largest turn of the handle from the hand's heading by default, radians (30 degrees).
-TURN = math.pi / 6
+#: Largest turn of the handle from the hand's heading by default, radians: a quarter turn,
+#: every heading (a plan from the first frame can be half a turn off beside the demonstrator's
+#: jumps in grasp heading).
+TURN = math.pi / 2
 #: The hand's headings from the reset heading, radians (Square's grasps: ``grasp_turn``).
 YAWS = (-0.57, 2.57)
 
@@ -74,12 +78,12 @@ def wrist_views(
         seed: Seeds the scenes, the hand poses and the placements.
         image_size: Side of the frames, pixels.
         progress: Called with the number of views made so far after each scene, or ``None``.
-        turn: The largest turn of the handle from the hand's heading, radians (below a
-            quarter turn, so that a label is one turn of the two along the handle).
+        turn: The largest turn of the handle from the hand's heading, radians (up to a
+            quarter turn: every heading of the handle).
 
     Returns:
-        ``{"frames": uint8 (N, S, S, 3), "labels": (N, 4) (dx, dy, delta, sigma) in the hand's
-        frame (metres, radians, the ring's side), "hand": (N, 4) the hand's world position
+        ``{"frames": uint8 (N, S, S, 3), "labels": (N, 4) (dx, dy, cos theta, sin theta) in
+        the hand's frame (metres; the handle's direction), "hand": (N, 4) the hand's world position
         and heading about the vertical, "height": (N,) the hand above the handle site,
         "ring": (N, 2) the unit vector from the handle site to the nut's centre in the hand's
         frame, "site" and "centre": (N, 3) the handle site and the nut's centre as the
@@ -90,7 +94,7 @@ def wrist_views(
 
     check_int("scenes", scenes, 1)
     check_int("per_scene", per_scene, 1)
-    check_number("turn", turn, 0, math.pi / 2, strict=True)
+    check_number("turn", turn, 0, math.pi / 2)
     sim_env = make_task_env(TaskConfig("square"))
     n = scenes * per_scene
     out = {
@@ -145,8 +149,8 @@ def wrist_views(
                 sim.forward()
                 out["frames"][i] = render_frame(sim_env, WRIST_CAMERA, image_size)
                 ring = hand_frame(nut[:2] - grasp, psi) / radius
-                side = 1.0 if ring @ [math.cos(delta), math.sin(delta)] > 0 else -1.0
-                out["labels"][i] = [*local, delta, side]
+                theta = heading - psi  # the handle's direction, centre to site
+                out["labels"][i] = [*local, math.cos(theta), math.sin(theta)]
                 out["hand"][i] = [*eef, psi]
                 out["height"][i] = eef[2] - (nut[2] + arm)
                 out["ring"][i] = ring

@@ -103,10 +103,16 @@ def test_a_corrector_checkpoint_reads_back(tmp_path):
 
     with pytest.raises(CheckpointError, match="'wrist' model was expected"):
         load_wrist("checkpoints/square200_image.pt")
+    # the handle's direction, read as the site, the turn along the handle and a unit vector
+    site, turn, direction = _constant_corrector([0.01, -0.005, -1.8, -0.3]).read(frame)
+    np.testing.assert_allclose(site, [0.01, -0.005], atol=1e-6)
+    np.testing.assert_allclose(direction, np.array([-1.8, -0.3]) / math.hypot(1.8, 0.3), atol=1e-6)
+    assert turn == pytest.approx(math.atan2(-0.3, -1.8) + math.pi, abs=1e-6)  # a half turn off
+    assert again.read(frame)[1:] == (pytest.approx(0.2, abs=1e-6), None)
 
 
-@pytest.mark.parametrize("side", [None, 1.0, -1.0])
-def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point(side):
+@pytest.mark.parametrize("theta", [None, 0.15, 0.15 - math.pi])
+def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point(theta):
     from stablenode_policy.lift.model import LiftModelConfig, OutputNormalization, build_lift_model
     from stablenode_policy.lift.policy import StableNODEPolicy
     from stablenode_policy.lift.rotations import yaw_quat
@@ -114,7 +120,9 @@ def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point(side):
     config = LiftModelConfig(gripper="learned", yaw=True, level=True, goals=((0, 0, 1, 1, 0),))
     norm = OutputNormalization((0, 0, 0.82), 0.1, 1.0, 50.0)
     pos, gripper, close = _plan()
-    seen = [0.012, -0.008, 0.15] + ([] if side is None else [side])
+    # the handle site and the turn alone (a first corrector's), or the handle's direction
+    # from the nut's centre (either way round: the same turn, the ring on the other side)
+    seen = [0.012, -0.008] + ([0.15] if theta is None else [math.cos(theta), math.sin(theta)])
     policy = StableNODEPolicy(
         build_lift_model(config, norm), config, norm, wrist=_constant_corrector(seen)
     )
@@ -142,16 +150,16 @@ def test_the_policy_reads_the_wrist_frame_once_above_its_closing_point(side):
     correction = policy.wrist_correction
     assert correction is not None and correction["step"] == 2  # the tracker's third step
     local = np.array(seen[:2])
-    if side is not None:  # GRASP_OUTWARD along the handle, away from the ring
-        local -= side * GRASP_OUTWARD * np.array([math.cos(0.15), math.sin(0.15)])
+    if theta is not None:  # GRASP_OUTWARD along the handle, away from the ring
+        local += GRASP_OUTWARD * np.array([math.cos(theta), math.sin(theta)])
     grasp = np.array([0.1, 0.0]) + hand_frame(local, -0.3)
     np.testing.assert_allclose(policy.tracker.waypoints[close, :2], grasp, atol=1e-6)
     # the carry arrives where the plan's did, moved by the hold's offset (along the hand,
     # away from the ring) turned to the plan's heading there (0.3 + 0.3 in the world)
-    away = 0.0 if side is None else -side * GRASP_OUTWARD
+    away = 0.0 if theta is None else GRASP_OUTWARD * math.cos(theta - 0.15)  # +-7.5 mm
     end = pos[-1, :2] + away * np.array([math.cos(0.6), math.sin(0.6)])
     np.testing.assert_allclose(policy.tracker.waypoints[-1, :2], end, atol=1e-6)
-    assert correction["side"] == side
+    assert (correction["direction"] is None) == (theta is None)
     np.testing.assert_allclose(correction["shift"], grasp - [0.1, 0.0], atol=1e-6)
     # the grasp's heading: the hand's (0.3) and the handle's turn from it; the plan's there
     # was 0.3 from the held orientation, itself 0.3 from the world's x axis
@@ -185,22 +193,20 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     views = dict(np.load(out / "views.npz"))
     assert views["frames"].shape == (6, 84, 84, 3)
     assert len({v.tobytes() for v in views["frames"]}) == 6  # the nut moved between them
-    dx, dy, delta, side = views["labels"].T
+    dx, dy, cos, sin = views["labels"].T
+    np.testing.assert_allclose(np.hypot(cos, sin), 1.0)
+    delta = (np.arctan2(sin, cos) + math.pi / 2) % math.pi - math.pi / 2  # the hand's turn
     assert np.all(np.hypot(dx, dy) <= REACH) and np.all(np.abs(delta) <= math.radians(45))
     assert float(views["turn"]) == pytest.approx(math.radians(45))
     assert np.all((HEIGHTS[0] - 0.01 <= views["height"]) & (views["height"] <= HEIGHTS[1] + 0.01))
     # the simulator's own handle site lies at the labelled offset from the hand, in its frame,
-    # and the handle (from the nut's centre to the site) at the labelled turn from its heading
+    # and the handle (from the nut's centre out to the site) in the labelled direction
     site, centre, hand, psi = views["site"], views["centre"], views["hand"], views["hand"][:, 3]
     local = hand_frame((site - hand[:, :3])[:, :2], psi)
     np.testing.assert_allclose(local, views["labels"][:, :2], atol=1e-6)
-    handle = np.arctan2(*(site - centre)[:, 1::-1].T)
-    np.testing.assert_allclose(np.sin(handle - psi - delta), 0.0, atol=1e-6)
-    # and the ring (the nut's centre) on the labelled side of the site along the turned hand
-    ring = hand_frame((centre - site)[:, :2], psi)
-    np.testing.assert_array_equal(
-        np.sign(np.sum(ring * np.c_[np.cos(delta), np.sin(delta)], 1)), side
-    )
+    handle = hand_frame((site - centre)[:, :2], psi)
+    handle /= np.linalg.norm(handle, axis=1)[:, None]
+    np.testing.assert_allclose(handle, np.c_[cos, sin], atol=1e-6)
     assert np.allclose(site[:, 2], site[0, 2])  # the nut lies on the table in every view
     # the held-out views are other hand poses
     test = np.load(out / "test_views.npz")
@@ -215,7 +221,7 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     assert settings["wrist"].endswith("wrist.pt")
     (record,) = load_records(trials / "checkpoint" / "trials.jsonl")
     assert record["error"] is None and record["wrist"]["step"] > 0
-    assert len(record["wrist"]["shift"]) == 2 and record["wrist"]["side"] in (-1, 1)
+    assert len(record["wrist"]["shift"]) == 2 and len(record["wrist"]["direction"]) == 2
     lift = ["evaluate", "--task", "lift", "--wrist", str(out / "wrist.pt"), "--out", str(trials)]
     assert cli_main(lift) == 2
     assert "--wrist applies to --task square" in capsys.readouterr().err

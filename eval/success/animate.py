@@ -115,6 +115,7 @@ def animate_rollout(
     seed: int = 0,
     size: int = 192,
     fps: float = 10.0,
+    wrist: str | Path | None = None,
 ) -> dict[str, Any]:
     """Writes the animation; returns what it shows: the demo's name, the trial's seed, success, the
     steps executed and the frames of each part.
@@ -127,16 +128,20 @@ def animate_rollout(
         seed: The trial's reset seed (as ``stablenode evaluate``'s trial ``seed``).
         size: Side of each view, pixels.
         fps: Frames per second (one frame per control step in the execution).
+        wrist: A Square wrist correction (``stablenode wrist``): the execution reads the
+            wrist camera's frame as ``evaluate --wrist`` does, and shows the bent plan after.
     """
     import imageio.v2 as imageio
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
+    from stablenode_policy.envs.scene import render_frame
     from stablenode_policy.envs.tasks import TASKS, TaskConfig, TaskEnv
     from stablenode_policy.eval.success.scene import scene_of
     from stablenode_policy.lift.policy import StableNODEPolicy
+    from stablenode_policy.lift.wrist import WRIST_CAMERA, WRIST_IMAGE
 
-    policy = StableNODEPolicy.load(checkpoint)
+    policy = StableNODEPolicy.load(checkpoint, wrist=wrist)
     task = load_checkpoint(checkpoint, kind="lift").get("dataset", {}).get("task")
     if task in TASKS:  # Can, Square: robosuite's own placement
         env, key, done = TaskEnv(TaskConfig(task)), "object_pos", "succeeded"
@@ -179,6 +184,8 @@ def animate_rollout(
         for _ in range(env.config.horizon):
             obs, _, terminated, truncated, info = env.step(action)
             executed.append(obs["robot0_eef_pos"].copy())
+            if policy.wrist_correction is not None:  # the plan bent by the wrist frame
+                plan, text = policy.tracker.waypoints, "execution, the grasp from the wrist"
             if terminated or truncated:
                 success = bool(info["is_success"])
                 text = f"execution: {'' if success else 'not '}{done}"
@@ -186,6 +193,9 @@ def animate_rollout(
             execution.append(_frame(views, sim_env, paths, text))
             if terminated or truncated:
                 break
+            if policy.wants_wrist(obs):  # rendered on the one step it is read
+                frame = render_frame(sim_env, WRIST_CAMERA, env.config.image_size)
+                obs = {**obs, WRIST_IMAGE: frame}
             action = policy(obs)
         execution += execution[-1:] * 10
     finally:
@@ -211,11 +221,14 @@ def main(argv: list[str] | None = None) -> int:
     OPTIONS["seed"].add(p, help="the trial's reset seed")
     p.add_argument("--size", type=integer(32, 1024), default=192, help="each view's side, pixels")
     p.add_argument("--fps", type=float, default=10.0, help="frames per second")
+    p.add_argument("--wrist", type=Path, help="Square: a wrist correction (stablenode wrist)")
     OPTIONS["out"].add(
         p, default=Path("runs/lift120_rollout.webp"), help="the animation (.webp or .gif)"
     )
     args = p.parse_args(argv)
-    shown = animate_rollout(args.checkpoint, args.dataset, args.out, args.seed, args.size, args.fps)
+    shown = animate_rollout(
+        args.checkpoint, args.dataset, args.out, args.seed, args.size, args.fps, args.wrist
+    )
     print(f"{args.out}: {shown}")
     return 0
 

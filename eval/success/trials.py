@@ -347,8 +347,8 @@ def run_trial(
             "shift": [round(float(v), 5) for v in correction["shift"]],
             "turn": round(float(correction["turn"]), 5),
         }
-        if correction.get("side") is not None:  # the ring's side along the turned hand
-            record["wrist"]["side"] = int(correction["side"])
+        if correction.get("direction") is not None:  # the handle's, from the hand's heading
+            record["wrist"]["direction"] = [round(float(v), 4) for v in correction["direction"]]
     if keep_path:
         record["executed"] = np.round(np.array(path), 5).tolist()
         plan = policy.last_plan

@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from stablenode_policy.lift.wrist import WRIST_STEPS
     from stablenode_policy.options import OPTIONS, add_options, integer, number
 
-    p.add_argument("--scenes", type=integer(1), default=300, help="hand poses to train on")
+    p.add_argument("--scenes", type=integer(1), default=500, help="hand poses to train on")
     p.add_argument("--views", type=integer(1), default=10, help="nut placements under each pose")
     p.add_argument(
         "--test-scenes", type=integer(1), default=60, help="held-out hand poses to measure on"
@@ -41,15 +41,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=integer(1), default=WRIST_STEPS, help="Adam steps")
     p.add_argument(
         "--turn",
-        type=number(0, 89, strict=True),
-        default=30.0,
+        type=number(0, 90, strict=True),
+        default=90.0,
         metavar="DEG",
         help="the views' largest turn of the handle from the hand's heading, degrees: the "
-        "largest heading error of a plan the correction can see",
+        "largest heading error of a plan the correction can see (90: every heading)",
     )
     OPTIONS["seed"].add(p, help="seeds the views (the held-out ones SEED + 1) and the weights")
     OPTIONS["out"].add(p, default=Path("runs/square_wrist"), help="folder for the corrector")
     add_options(p, "threads", "no_progress")
+
+
+#: The views files' layout (their ``labels`` as ``wrist_views`` gives them now: the handle's
+#: direction); a file of another layout is made again.
+VIEWS_LAYOUT = 2
 
 
 def _views(path: Path, scenes: int, views: int, seed: int, turn: float, progress: bool) -> dict:
@@ -60,12 +65,13 @@ def _views(path: Path, scenes: int, views: int, seed: int, turn: float, progress
     if path.exists():
         with np.load(path) as data:  # made with the same counts and turn: read again
             made = float(data["turn"]) if "turn" in data else math.radians(30.0)
-            labels = data["labels"]
-            if labels.shape == (scenes * views, 4) and abs(made - turn) < 1e-9:
+            layout = int(data["layout"]) if "layout" in data else 1
+            same = len(data["labels"]) == scenes * views and abs(made - turn) < 1e-9
+            if same and layout == VIEWS_LAYOUT:
                 return dict(data)
     with tqdm(total=scenes * views, desc=path.stem, unit="view", disable=not progress) as bar:
         made = wrist_views(scenes, views, seed, progress=lambda n: bar.update(n - bar.n), turn=turn)
-    made["turn"] = np.array(turn)
+    made["turn"], made["layout"] = np.array(turn), np.array(VIEWS_LAYOUT)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **made)
     tmp.replace(path)

@@ -113,9 +113,9 @@ class StableNODEPolicy:
             gripper's plans: on the first call whose observation holds a fresh wrist frame
             (``robot0_eye_in_hand_image``) with the hand within ``WRIST_HEIGHT`` above the
             plan's closing point and ``WRIST_ALIGN`` of it in the plane, the plan is bent to
-            the grasp the frame shows (:func:`~.wrist.bent_plan`): on the handle site, or,
-            for a corrector that sees the ring's side, ``GRASP_OUTWARD`` outward of it
-            along the handle, the carry then arriving as far from the plan's arrival
+            the grasp the frame shows (:func:`~.wrist.bent_plan`): ``GRASP_OUTWARD`` outward
+            of the handle site along the handle (on the site for a corrector of the turn
+            alone), the carry then arriving as far from the plan's arrival
             (turned with the hand) so the nut is placed as the plan places it. ``None``:
             never.
         wrist_every: The env renders the wrist frame every ``wrist_every`` steps
@@ -370,18 +370,17 @@ class StableNODEPolicy:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if WRIST_IMAGE not in obs:
             raise ValueError(f"obs must contain {WRIST_IMAGE!r} for the wrist correction")
-        seen = self.wrist.predict(obs[WRIST_IMAGE])[0]
+        site, delta, direction = self.wrist.read(obs[WRIST_IMAGE])
         psi = yaw_of(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
-        local, held, side = seen[:2], None, None
-        if self.wrist.sees_side:  # grasp outward of the site, away from the ring
-            side = 1.0 if seen[3] >= 0 else -1.0
-            local = local - side * GRASP_OUTWARD * np.array([math.cos(seen[2]), math.sin(seen[2])])
-            held = np.array([-side * GRASP_OUTWARD, 0.0])
+        local, held = site, None
+        if direction is not None:  # grasp outward of the site, away from the ring
+            local = site + GRASP_OUTWARD * direction
+            held = GRASP_OUTWARD * hand_frame(direction, delta)  # in the turned hand's frame
         grasp = eef[:2] + hand_frame(local, -psi)
         yaw = tracker.yaw
         turn, heading = 0.0, yaw_of(tracker.orientation)
         if yaw is not None:  # the plan's world heading there, to the handle's
-            turn = wrapped_turn(psi + seen[2] - (heading + yaw[k]))
+            turn = wrapped_turn(psi + delta - (heading + yaw[k]))
         shift = grasp - point[:2]
         waypoints, yaw = bent_plan(
             tracker.waypoints,
@@ -398,8 +397,7 @@ class StableNODEPolicy:
             "step": tracker.step_count,
             "shift": shift,
             "turn": turn,
-            "side": side,
-            "seen": seen,
+            "direction": direction,
         }
 
     def _goal(self, plan: np.ndarray) -> np.ndarray:

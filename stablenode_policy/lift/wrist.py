@@ -7,9 +7,11 @@ site (one pixel there spans 7.5 mm) and 8 degrees off its heading; a grasp holds
 few millimetres. The wrist camera sees the nut from a few centimetres above it. A
 :class:`WristCorrector` (the package's 4-layer :class:`~stablenode_policy.encoders.ConvEncoder`
 with a linear head to four numbers) reads that frame and gives
-:math:`(\Delta x, \Delta y, \delta, \sigma)`: the handle site from the hand in the hand's frame,
-the handle's heading from the hand's, and on which side of the site the nut's ring lies (its
-training views: ``stablenode_policy.datasets.wrist_views``). The grasp is taken
+:math:`(\Delta x, \Delta y, \cos\theta, \sin\theta)`: the handle site from the hand in the
+hand's frame, and the handle's direction (from the nut's centre out to the site) from the
+hand's heading, on the whole circle (its training views:
+``stablenode_policy.datasets.wrist_views``). The hand turns by :math:`\theta` moved by half turns
+into :math:`[-\pi/2, \pi/2)` to grasp along the handle, and the grasp is taken
 :data:`GRASP_OUTWARD` beyond the site, away from the ring, where the finger pads have room on
 both sides; the demonstrator grasps on the site, 2.25 mm from where the pads would touch the
 ring.
@@ -75,9 +77,10 @@ class WristCorrector(nn.Module):
     Args:
         image_size: Side of the square frames, pixels.
         channels, strides, input_scale: The :class:`ConvEncoder`'s.
-        scale: The outputs' units in metres, metres, radians and the side's unit: the network's
-            outputs times these are :math:`(\\Delta x, \\Delta y, \\delta, \\sigma)`; three
-            of them, no :math:`\\sigma` (the ring's side).
+        scale: The outputs' units: the network's outputs times these are
+            :math:`(\\Delta x, \\Delta y, \\cos\\theta, \\sin\\theta)` (metres, and the
+            handle's direction); three of them, :math:`(\\Delta x, \\Delta y, \\delta)` (the
+            turn alone, radians: a first corrector's).
 
     Example:
         >>> import numpy as np
@@ -92,7 +95,7 @@ class WristCorrector(nn.Module):
         channels: tuple[int, ...] = (32, 32, 64, 64),
         strides: tuple[int, ...] = (2, 2, 2, 2),
         input_scale: float = 4.0,
-        scale: tuple[float, ...] = (0.02, 0.02, 0.3, 1.0),
+        scale: tuple[float, ...] = (0.02, 0.02, 1.0, 1.0),
     ) -> None:
         super().__init__()
         if len(scale) not in (3, 4):
@@ -112,8 +115,8 @@ class WristCorrector(nn.Module):
         return self.encoder.image_size
 
     @property
-    def sees_side(self) -> bool:
-        """Whether it also gives the ring's side :math:`\\sigma` (a fourth output)."""
+    def sees_direction(self) -> bool:
+        """Whether it gives the handle's direction (four outputs), not its turn alone."""
         return len(self.options["scale"]) == 4
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -123,11 +126,23 @@ class WristCorrector(nn.Module):
 
     def predict(self, frames: np.ndarray) -> np.ndarray:
         """uint8 frames ``(H, W, 3)`` or ``(B, H, W, 3)`` to float64 ``(B, 4)``: the handle
-        site from the hand in its frame (metres), the handle's turn from the hand's heading
-        (radians) and the ring's side (near +-1; ``(B, 3)`` without it)."""
+        site from the hand in its frame (metres) and the handle's direction there
+        :math:`(\\cos\\theta, \\sin\\theta)` (``(B, 3)``, the turn :math:`\\delta` in
+        radians, for a corrector of three outputs)."""
         with torch.no_grad():
             out = self(images_to_tensor(frames, dtype=torch.float32)) * self.scale
         return out.double().numpy()
+
+    def read(self, frame: np.ndarray) -> tuple[np.ndarray, float, np.ndarray | None]:
+        """One frame's grasp: the handle site from the hand ``(2,)`` (metres, the hand's
+        frame), the hand's turn to grasp along the handle (radians, in ``[-pi/2, pi/2)``) and
+        the handle's unit direction from the nut's centre ``(2,)`` (``None`` for a corrector
+        of three outputs)."""
+        seen = self.predict(frame)[0]
+        if not self.sees_direction:
+            return seen[:2], wrapped_turn(float(seen[2])), None
+        direction = seen[2:] / max(float(np.linalg.norm(seen[2:])), 1e-9)
+        return seen[:2], wrapped_turn(math.atan2(direction[1], direction[0])), direction
 
 
 def save_wrist(path: str | os.PathLike[str], corrector: WristCorrector, **fields) -> None:
@@ -227,7 +242,7 @@ GRASP_OUTWARD = 0.0075
 
 #: How ``stablenode wrist`` trains a corrector: Adam steps, views a step, learning rate
 #: (falling along a half cosine to 0).
-WRIST_STEPS, WRIST_BATCH, WRIST_LR = 3000, 64, 1e-3
+WRIST_STEPS, WRIST_BATCH, WRIST_LR = 4000, 64, 1e-3
 
 
 def train_wrist(
@@ -244,8 +259,8 @@ def train_wrist(
 
     Args:
         frames: uint8 ``(N, S, S, 3)`` wrist frames.
-        labels: ``(N, 4)`` the grasp from the hand (metres, metres, radians) and the ring's
-            side (``(N, 3)``: a corrector without it).
+        labels: ``(N, 4)`` the handle site from the hand (metres) and the handle's direction
+            :math:`(\\cos\\theta, \\sin\\theta)` (``(N, 3)``: the turn alone, radians).
         steps: Adam steps.
         seed: Seeds the weights and the batches.
         progress: Called with ``(step, loss)`` after each step, or ``None``.
@@ -285,16 +300,25 @@ def train_wrist(
 
 
 def view_errors(corrector: WristCorrector, frames: np.ndarray, labels: np.ndarray) -> dict:
-    """How far ``corrector`` is from ``labels`` on ``frames``: the grasp point's distance (mm)
-    and the heading's (degrees), median and 95th percentile; with the ring's side in both, the
-    share of views whose side it gets right (``side_right``)."""
+    """How far ``corrector`` is from ``labels`` on ``frames``: the handle site's distance (mm)
+    and the turn's (degrees), median and 95th percentile; for a corrector of the handle's
+    direction, also the share of views where it points the right way (within a quarter turn:
+    the nut's ring on the right side of the site, ``side_right``)."""
     seen = np.concatenate(
         [corrector.predict(frames[i : i + 256]) for i in range(0, len(frames), 256)]
     )
     labels = np.asarray(labels, dtype=np.float64)
-    miss = seen[:, :3] - labels[:, :3]
-    mm = 1000 * np.linalg.norm(miss[:, :2], axis=1)
-    degrees = np.degrees(np.abs(miss[:, 2]))
+    if seen.shape[1] != labels.shape[1]:
+        raise ValueError(f"a corrector of {seen.shape[1]} outputs, labels of {labels.shape[1]}")
+    mm = 1000 * np.linalg.norm(seen[:, :2] - labels[:, :2], axis=1)
+
+    def turns(v: np.ndarray) -> np.ndarray:
+        if v.shape[1] == 3:
+            return v[:, 2]
+        return np.arctan2(v[:, 3], v[:, 2])
+
+    miss = (turns(seen) - turns(labels) + math.pi / 2) % math.pi - math.pi / 2  # half turns
+    degrees = np.degrees(np.abs(miss))
     errors = {
         "views": len(frames),
         "grasp_mm": {"median": float(np.median(mm)), "p95": float(np.percentile(mm, 95))},
@@ -303,6 +327,6 @@ def view_errors(corrector: WristCorrector, frames: np.ndarray, labels: np.ndarra
             "p95": float(np.percentile(degrees, 95)),
         },
     }
-    if seen.shape[1] == 4 and labels.shape[1] == 4:  # the share of sides seen right
-        errors["side_right"] = float(np.mean(np.sign(seen[:, 3]) == labels[:, 3]))
+    if seen.shape[1] == 4:
+        errors["side_right"] = float(np.mean(np.sum(seen[:, 2:] * labels[:, 2:], axis=1) > 0))
     return errors
