@@ -249,3 +249,17 @@ def test_a_task_env_with_the_wrist_camera_renders_it_every_n_steps():
         assert same == [True, True, False, True, True, False]
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_the_shipped_corrector_finds_the_handle_in_views_it_was_not_trained_on():
+    from stablenode_policy.datasets.wrist_views import wrist_views
+    from stablenode_policy.lift.wrist import view_errors
+
+    corrector = load_wrist("checkpoints/square200_wrist.pt")
+    assert corrector.sees_direction
+    views = wrist_views(2, 4, seed=7)  # trained on seed 0, measured on 1 (stablenode wrist)
+    errors = view_errors(corrector, views["frames"], views["labels"])
+    # its held-out views: 3.2 mm and 3.3 degrees (medians), the ring's side on every view
+    assert errors["grasp_mm"]["median"] < 8.0 and errors["heading_deg"]["median"] < 8.0
+    assert errors["side_right"] == 1.0
