@@ -8,9 +8,9 @@ moves the hand (open, straight down) to a heading and a place over where a handl
 above the handle site, and it settles there. The nut is then moved (its free joint
 set, the simulation not stepped) so that robosuite's handle site, where Square's demonstrator
 grasps, lies at :math:`(\Delta x, \Delta y)` from the hand in the hand's frame, drawn uniformly
-in a disc of radius ``REACH``, and the handle's heading is the hand's plus :math:`\delta`,
-drawn uniformly within ``turn`` (``TURN`` by default; either way along the handle: the levelled
-hand is symmetric under half a turn). The view's label is
+in a disc of radius ``reach`` (``REACH`` by default), and the handle's heading is the hand's
+plus :math:`\delta`, drawn uniformly within ``turn`` (``TURN`` by default; either way along the
+handle: the levelled hand is symmetric under half a turn). The view's label is
 :math:`(\Delta x, \Delta y, \cos\theta, \sin\theta)`: where the handle site lies from the
 hand, and the handle's direction from the nut's centre out to the site, :math:`\theta` from the
 hand's heading, on the whole circle. The hand turns by :math:`\delta`, :math:`\theta` moved by
@@ -69,6 +69,7 @@ def wrist_views(
     image_size: int = 84,
     progress: Any = None,
     turn: float = TURN,
+    reach: float = REACH,
 ) -> dict[str, np.ndarray]:
     """``scenes * per_scene`` wrist-camera views of Square's nut (the module docstring).
 
@@ -80,6 +81,8 @@ def wrist_views(
         progress: Called with the number of views made so far after each scene, or ``None``.
         turn: The largest turn of the handle from the hand's heading, radians (up to a
             quarter turn: every heading of the handle).
+        reach: The largest distance of the handle site from the hand in the table plane,
+            metres.
 
     Returns:
         ``{"frames": uint8 (N, S, S, 3), "labels": (N, 4) (dx, dy, cos theta, sin theta) in
@@ -95,6 +98,7 @@ def wrist_views(
     check_int("scenes", scenes, 1)
     check_int("per_scene", per_scene, 1)
     check_number("turn", turn, 0, math.pi / 2)
+    check_number("reach", reach, 0, strict=True)
     sim_env = make_task_env(TaskConfig("square"))
     n = scenes * per_scene
     out = {
@@ -134,7 +138,7 @@ def wrist_views(
             eef = np.asarray(raw["robot0_eef_pos"], np.float64)
             psi = yaw_of(raw["robot0_eef_quat"])
             for _ in range(per_scene):
-                r = REACH * math.sqrt(rng.uniform())
+                r = reach * math.sqrt(rng.uniform())
                 phi = rng.uniform(-math.pi, math.pi)
                 local = np.array([r * math.cos(phi), r * math.sin(phi)])
                 delta = float(rng.uniform(-turn, turn))

@@ -180,15 +180,16 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     from stablenode_policy.eval.success.evaluate import load_records
 
     out = tmp_path / "wrist"
-    small = ["--scenes", "2", "--views", "3", "--test-scenes", "1", "--steps", "20", "--turn", "45"]
+    small = ["--scenes", "2", "--views", "3", "--test-scenes", "1", "--steps", "20", "--turn", "45",
+             "--reach", "30"]  # fmt: skip
     assert cli_main(["wrist", *small, "--out", str(out), "--no-progress"]) == 0
     assert "held-out views: grasp" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["train_views"] == 6 and metrics["held_out"]["views"] == 3
-    assert metrics["turn_deg"] == 45
+    assert metrics["turn_deg"] == 45 and metrics["reach_mm"] == 30
     assert load_wrist(out / "wrist.pt").image_size == 84
     # its views (datasets/wrist_views.py): the nut moved under a hand pose, within the ranges
-    from stablenode_policy.datasets.wrist_views import HEIGHTS, REACH
+    from stablenode_policy.datasets.wrist_views import HEIGHTS
 
     views = dict(np.load(out / "views.npz"))
     assert views["frames"].shape == (6, 84, 84, 3)
@@ -196,7 +197,7 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     dx, dy, cos, sin = views["labels"].T
     np.testing.assert_allclose(np.hypot(cos, sin), 1.0)
     delta = (np.arctan2(sin, cos) + math.pi / 2) % math.pi - math.pi / 2  # the hand's turn
-    assert np.all(np.hypot(dx, dy) <= REACH) and np.all(np.abs(delta) <= math.radians(45))
+    assert np.all(np.hypot(dx, dy) <= 0.03) and np.all(np.abs(delta) <= math.radians(45))
     assert float(views["turn"]) == pytest.approx(math.radians(45))
     assert np.all((HEIGHTS[0] - 0.01 <= views["height"]) & (views["height"] <= HEIGHTS[1] + 0.01))
     # the simulator's own handle site lies at the labelled offset from the hand, in its frame,

@@ -47,6 +47,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the views' largest turn of the handle from the hand's heading, degrees: the "
         "largest heading error of a plan the correction can see (90: every heading)",
     )
+    p.add_argument(
+        "--reach",
+        type=number(0, 200, strict=True),
+        default=45.0,
+        metavar="MM",
+        help="the views' largest distance of the handle site from the hand in the table plane, "
+        "millimetres: the farthest plan the correction can see",
+    )
     OPTIONS["seed"].add(p, help="seeds the views (the held-out ones SEED + 1) and the weights")
     OPTIONS["out"].add(p, default=Path("runs/square_wrist"), help="folder for the corrector")
     add_options(p, "threads", "no_progress")
@@ -57,7 +65,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 VIEWS_LAYOUT = 2
 
 
-def _views(path: Path, scenes: int, views: int, seed: int, turn: float, progress: bool) -> dict:
+def _views(
+    path: Path, scenes: int, views: int, seed: int, turn: float, reach: float, progress: bool
+) -> dict:
     from tqdm.auto import tqdm
 
     from stablenode_policy.datasets.wrist_views import wrist_views
@@ -66,12 +76,17 @@ def _views(path: Path, scenes: int, views: int, seed: int, turn: float, progress
         with np.load(path) as data:  # made with the same counts and turn: read again
             made = float(data["turn"]) if "turn" in data else math.radians(30.0)
             layout = int(data["layout"]) if "layout" in data else 1
+            was = float(data["reach"]) if "reach" in data else 0.045
             same = len(data["labels"]) == scenes * views and abs(made - turn) < 1e-9
+            same = same and abs(was - reach) < 1e-9
             if same and layout == VIEWS_LAYOUT:
                 return dict(data)
     with tqdm(total=scenes * views, desc=path.stem, unit="view", disable=not progress) as bar:
-        made = wrist_views(scenes, views, seed, progress=lambda n: bar.update(n - bar.n), turn=turn)
-    made["turn"], made["layout"] = np.array(turn), np.array(VIEWS_LAYOUT)
+        made = wrist_views(
+            scenes, views, seed, progress=lambda n: bar.update(n - bar.n), turn=turn, reach=reach
+        )
+    made["turn"], made["reach"] = np.array(turn), np.array(reach)
+    made["layout"] = np.array(VIEWS_LAYOUT)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **made)
     tmp.replace(path)
@@ -89,10 +104,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-    turn = math.radians(args.turn)
-    train = _views(out / "views.npz", args.scenes, args.views, args.seed, turn, progress)
+    turn, reach = math.radians(args.turn), args.reach / 1000
+    train = _views(out / "views.npz", args.scenes, args.views, args.seed, turn, reach, progress)
     test = _views(
-        out / "test_views.npz", args.test_scenes, args.views, args.seed + 1, turn, progress
+        out / "test_views.npz", args.test_scenes, args.views, args.seed + 1, turn, reach, progress
     )
     t0, cpu0 = time.perf_counter(), time.process_time()
     with tqdm(total=args.steps, desc="wrist", disable=not progress) as bar:
@@ -108,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         "command": shlex.join(["stablenode", *getattr(args, "argv", sys.argv[1:])]),
         "train_views": len(train["labels"]),
         "turn_deg": args.turn,
+        "reach_mm": args.reach,
         "steps": args.steps,
         "train_seconds": round(seconds, 1),
         "train_cpu_seconds": round(cpu, 1),
