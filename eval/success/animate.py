@@ -135,11 +135,10 @@ def animate_rollout(
 
     from stablenode_policy.checkpoint import load_checkpoint
     from stablenode_policy.envs.lift import LiftConfig, LiftEnv
-    from stablenode_policy.envs.scene import render_frame
     from stablenode_policy.envs.tasks import TASKS, TaskConfig, TaskEnv
     from stablenode_policy.eval.success.scene import scene_of
+    from stablenode_policy.eval.success.trials import with_wrist_frame
     from stablenode_policy.lift.policy import StableNODEPolicy
-    from stablenode_policy.lift.wrist import WRIST_CAMERA, WRIST_IMAGE
 
     policy = StableNODEPolicy.load(checkpoint, wrist=wrist)
     task = load_checkpoint(checkpoint, kind="lift").get("dataset", {}).get("task")
@@ -193,10 +192,7 @@ def animate_rollout(
             execution.append(_frame(views, sim_env, paths, text))
             if terminated or truncated:
                 break
-            if policy.wants_wrist(obs):  # rendered on the one step it is read
-                frame = render_frame(sim_env, WRIST_CAMERA, env.config.image_size)
-                obs = {**obs, WRIST_IMAGE: frame}
-            action = policy(obs)
+            action = policy(with_wrist_frame(policy, env, obs))
         execution += execution[-1:] * 10
     finally:
         env.close()

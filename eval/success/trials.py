@@ -36,6 +36,7 @@ __all__ = [
     "failed_record",
     "pool_worker",
     "run_trial",
+    "with_wrist_frame",
 ]
 
 #: Trials whose planned and executed paths are stored in their records (for the figure).
@@ -176,13 +177,22 @@ class LearnedPolicy:
         self.policy.reset()
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        if self.env is not None and self.policy.wants_wrist(obs):
-            from stablenode_policy.envs.scene import render_frame
-            from stablenode_policy.lift.wrist import WRIST_CAMERA, WRIST_IMAGE
-
-            frame = render_frame(self.env.sim_env, WRIST_CAMERA, self.env.config.image_size)
-            obs = {**obs, WRIST_IMAGE: frame}
+        if self.env is not None:
+            obs = with_wrist_frame(self.policy, self.env, obs)
         return self.policy(obs)
+
+
+def with_wrist_frame(policy: Any, env: Any, obs: dict[str, Any]) -> dict[str, Any]:
+    """``obs`` with the wrist camera's frame added when ``policy`` (a
+    :class:`~stablenode_policy.lift.policy.StableNODEPolicy`) reads it on this call: the frame
+    a ``wrist_every=1`` scene would give then, rendered from ``env`` on that step only."""
+    if not policy.wants_wrist(obs):
+        return obs
+    from stablenode_policy.envs.scene import render_frame
+    from stablenode_policy.lift.wrist import WRIST_CAMERA, WRIST_IMAGE
+
+    frame = render_frame(env.sim_env, WRIST_CAMERA, env.config.image_size)
+    return {**obs, WRIST_IMAGE: frame}
 
 
 def _make_policy(spec: dict[str, Any]) -> Any:

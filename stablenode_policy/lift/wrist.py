@@ -235,8 +235,9 @@ def wrapped_turn(angle: float) -> float:
 
 
 #: Metres outward of the handle site, along the handle, where the corrected grasp closes (a
-#: corrector that sees the ring's side): the middle of the handle's free length, so the finger
-#: pads (16 mm wide) clear the nut's ring by 9.75 mm and the handle's end by as much
+#: corrector of the handle's direction, which says where the ring is): the middle of the
+#: handle's free length, so the finger pads (16 mm wide) clear the nut's ring by 9.75 mm and
+#: the handle's end by as much
 #: (robosuite's ``square-nut.xml``: the site 10 mm outside the ring, the handle 25.25 mm on).
 GRASP_OUTWARD = 0.0075
 
@@ -317,8 +318,7 @@ def view_errors(corrector: WristCorrector, frames: np.ndarray, labels: np.ndarra
             return v[:, 2]
         return np.arctan2(v[:, 3], v[:, 2])
 
-    miss = (turns(seen) - turns(labels) + math.pi / 2) % math.pi - math.pi / 2  # half turns
-    degrees = np.degrees(np.abs(miss))
+    degrees = np.degrees(np.abs(wrap(turns(seen) - turns(labels), math.pi)))  # half turns
     errors = {
         "views": len(frames),
         "grasp_mm": {"median": float(np.median(mm)), "p95": float(np.percentile(mm, 95))},
