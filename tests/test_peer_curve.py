@@ -62,8 +62,8 @@ def test_the_curve_writes_its_records_table_and_figure(tmp_path, monkeypatch):
     run = fake_run(tmp_path, [1800, 3700, 7300])
     evaluated = []
 
-    def point(out, name, checkpoint, trials, workers, task, horizon):
-        assert (task, horizon) == ("lift", None)
+    def point(out, name, checkpoint, trials, workers, task, horizon, wrist=None):
+        assert (task, horizon, wrist) == ("lift", None, None)
         evaluated.append(name)
         k = {"model_step_0002000": 10, "model_step_0003000": 30}.get(checkpoint.stem, 49)
         return {"checkpoint": str(checkpoint), "trials": trials, "successes": k,
@@ -185,3 +185,36 @@ def test_two_runs_of_one_folder_name_are_refused(tmp_path):
     runs = [fake_run(tmp_path / "a", [3700]), fake_run(tmp_path / "b", [3700])]
     with pytest.raises(ValueError, match="share a folder name"):
         peer_curve.training_curve(tmp_path / "curve", runs)
+
+
+def test_a_wrist_corrector_is_evaluated_with_the_plans_and_adds_its_cost(tmp_path, monkeypatch):
+    from stablenode_policy.lift.wrist import WristCorrector, save_wrist
+
+    wrist = tmp_path / "wrist.pt"
+    save_wrist(
+        wrist, WristCorrector(), metrics={"train_cpu_seconds": 265.0, "views_cpu_seconds": 900.0}
+    )
+    assert peer_curve.wrist_cost(wrist) == 1165.0
+    older = tmp_path / "older.pt"  # made before its views' cost was recorded
+    save_wrist(older, WristCorrector(), metrics={"train_cpu_seconds": 265.0})
+    assert peer_curve.wrist_cost(older) is None
+    evaluated = []
+
+    def point(out, name, checkpoint, trials, workers, task, horizon, wrist=None):
+        evaluated.append((name, task, wrist))
+        return {"checkpoint": str(checkpoint), "trials": trials, "successes": 48,
+                "wilson95": [0.86, 0.99], "errors": 0, "policy_ms_per_step": 1.0,
+                "median_steps": 211.0, "checkpoint_mb": 1.6}  # fmt: skip
+
+    monkeypatch.setattr(peer_curve, "_point", point)
+    monkeypatch.setattr(peer_curve, "stablenode_cost", lambda path: 1000.0)
+    plan = tmp_path / "sn" / "model.pt"
+    curve = peer_curve.training_curve(tmp_path / "c", [], [plan], task="square", wrist=wrist)
+    # its own records folder, beside the plan's alone
+    assert evaluated == [("stablenode/sn_model+wrist", "square", wrist)]
+    assert curve["stablenode"][0]["cpu_s"] == 2165.0
+    assert curve["stablenode"][0]["wrist"] == str(wrist)
+    curve = peer_curve.training_curve(tmp_path / "c", [], [plan], task="square", wrist=older)
+    assert curve["stablenode"][0]["cpu_s"] is None  # an unknown cost is left off the figure
+    with pytest.raises(ValueError, match="corrects StableNODE"):
+        peer_curve.training_curve(tmp_path / "c", [], [], task="square", wrist=wrist)

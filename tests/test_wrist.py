@@ -187,6 +187,11 @@ def test_stablenode_wrist_trains_a_corrector_that_evaluate_reads_on_square(tmp_p
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["train_views"] == 6 and metrics["held_out"]["views"] == 3
     assert metrics["turn_deg"] == 45 and metrics["reach_mm"] == 30
+    # the corrector's cost: its fit and the rendering of its training views (the views file's)
+    assert metrics["train_cpu_seconds"] > 0 and metrics["views_cpu_seconds"] > 0
+    assert metrics["views_cpu_seconds"] == round(
+        float(np.load(out / "views.npz")["cpu_seconds"]), 1
+    )
     assert load_wrist(out / "wrist.pt").image_size == 84
     # its views (datasets/wrist_views.py): the nut moved under a hand pose, within the ranges
     from stablenode_policy.datasets.wrist_views import HEIGHTS

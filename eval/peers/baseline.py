@@ -95,6 +95,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=integer(1),
         help="control steps per trial (default: the scene's or the task's own)",
     )
+    c.add_argument(
+        "--wrist",
+        type=Path,
+        metavar="PATH",
+        help="a wrist-camera grasp correction (stablenode wrist) the --stablenode checkpoints "
+        "run with (Square's); its training cost is added to theirs",
+    )
     add_options(c, "trials", "workers", trials=50, workers=1)
     OPTIONS["out"].add(c, default=Path("runs/curve"), help="folder for records and the figure")
     c.set_defaults(_agent_run=_curve)
@@ -118,6 +125,7 @@ def _curve(args: argparse.Namespace) -> int:
         workers=args.workers,
         task=args.task,
         horizon=args.horizon,
+        wrist=args.wrist,
     )
     print((args.out / "curve.md").read_text(), end="")
     print(f"figure: {args.out / 'curve.png'}")

@@ -10,12 +10,15 @@ stopped curve picks up where it was), runs the same trials of each StableNODE ch
 ms per control step), ``OUT/curve.md`` and ``OUT/curve.png``. A checkpoint evaluated here before
 whose weights are gone is read back from its trial records, so ``--run`` may name a run's
 committed records (``baseline bc-rnn --records``) and the curve is drawn again from ``OUT``'s
-records alone, anywhere.
+records alone, anywhere. ``--wrist`` evaluates the StableNODE checkpoints with a wrist-camera
+grasp correction (Square's, ``stablenode wrist``), whose cost is added to theirs.
 
 Training cost is CPU-seconds of the training process (all its threads): a BC-RNN run's
 ``models/*.json`` sidecars, a StableNODE checkpoint's ``train_cpu_seconds``; a checkpoint
 trained before that was recorded gives its wall-clock ``train_seconds`` when its command line
 says ``--threads 1`` (one thread: CPU time and wall time agree), and is left off otherwise.
+A wrist corrector's cost is its fit's and its training views' (rendering them) CPU-seconds, both
+in its checkpoint's metrics; one made before the views' were recorded leaves the point off.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["pick_checkpoints", "stablenode_cost", "training_curve"]
+__all__ = ["pick_checkpoints", "stablenode_cost", "training_curve", "wrist_cost"]
 
 
 def pick_checkpoints(
@@ -78,6 +81,15 @@ def stablenode_cost(checkpoint: Path) -> float | None:
     return float(ckpt["train_seconds"]) if one_thread else None
 
 
+def wrist_cost(wrist: Path) -> float | None:
+    """A wrist corrector's training CPU-seconds (module docstring), or ``None``."""
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    metrics = load_checkpoint(wrist, kind="wrist").get("metrics") or {}
+    fit, views = metrics.get("train_cpu_seconds"), metrics.get("views_cpu_seconds")
+    return None if fit is None or views is None else float(fit) + float(views)
+
+
 def _point(
     out: Path,
     name: str,
@@ -86,6 +98,7 @@ def _point(
     workers: int,
     task: str,
     horizon: int | None,
+    wrist: Path | None = None,
 ) -> dict[str, Any]:
     from stablenode_policy.eval.success.evaluate import evaluate
     from stablenode_policy.eval.success.scene import scene_of
@@ -102,6 +115,7 @@ def _point(
         workers=workers,
         checkpoint=str(checkpoint),
         progress=False,
+        **({} if wrist is None else {"wrist": str(wrist)}),
         **where,
     )
     return _of_records(records, str(checkpoint), Path(checkpoint).stat().st_size)
@@ -162,11 +176,15 @@ def training_curve(
     workers: int = 1,
     task: str = "lift",
     horizon: int | None = None,
+    wrist: str | Path | None = None,
 ) -> dict[str, Any]:
     """Evaluates (or resumes) the curve's points and writes its records and figure: on
     ``task``'s seeded trials (``"lift"``, ``"can"``, ``"square"``), each checkpoint refused
     unless trained on that task's demos; ``horizon`` shortens the episodes (default: the
-    scene's or the task's own)."""
+    scene's or the task's own); ``wrist``, a corrector the StableNODE checkpoints run with."""
+    wrist = None if wrist is None else Path(wrist)
+    if wrist is not None and not stablenode:
+        raise ValueError("wrist corrects StableNODE checkpoints' plans: give one (stablenode)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     curve: dict[str, Any] = {"trials": trials, "seed": 0, "peers": {}, "stablenode": []}
@@ -196,10 +214,15 @@ def training_curve(
             points.append({"step": saved["step"], "cpu_s": saved["cpu_s"], **point})
             print(f"{label} step {saved['step']}: {point['successes']}/{point['trials']}")
         curve["peers"][run.name] = {"label": label, "meta": meta, "points": points}
+    extra = 0.0 if wrist is None else wrist_cost(wrist)
     for checkpoint in map(Path, stablenode):
         cost = stablenode_cost(checkpoint)
-        point = _point(out, f"stablenode/{checkpoint.parent.name}_{checkpoint.stem}", checkpoint,
-                       trials, workers, task, horizon)  # fmt: skip
+        cost = None if cost is None or extra is None else cost + extra
+        name = f"stablenode/{checkpoint.parent.name}_{checkpoint.stem}"
+        name += "" if wrist is None else f"+{wrist.stem}"
+        point = _point(out, name, checkpoint, trials, workers, task, horizon, wrist)
+        if wrist is not None:
+            point["wrist"] = str(wrist)
         curve["stablenode"].append({"cpu_s": cost, **point})
         print(f"StableNODE {checkpoint}: {point['successes']}/{point['trials']}")
     (out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")

@@ -81,10 +81,12 @@ def _views(
             same = same and abs(was - reach) < 1e-9
             if same and layout == VIEWS_LAYOUT:
                 return dict(data)
+    cpu0 = time.process_time()
     with tqdm(total=scenes * views, desc=path.stem, unit="view", disable=not progress) as bar:
         made = wrist_views(
             scenes, views, seed, progress=lambda n: bar.update(n - bar.n), turn=turn, reach=reach
         )
+    made["cpu_seconds"] = np.array(time.process_time() - cpu0)
     made["turn"], made["reach"] = np.array(turn), np.array(reach)
     made["layout"] = np.array(VIEWS_LAYOUT)
     tmp = path.with_suffix(".tmp.npz")
@@ -127,6 +129,11 @@ def run(args: argparse.Namespace) -> int:
         "steps": args.steps,
         "train_seconds": round(seconds, 1),
         "train_cpu_seconds": round(cpu, 1),
+        # Making the training views (rendering them): part of the corrector's cost; unknown
+        # (None) for views files made before they recorded it.
+        "views_cpu_seconds": (
+            round(float(train["cpu_seconds"]), 1) if "cpu_seconds" in train else None
+        ),
         "final_loss": float(np.mean(losses[-50:])),
         "held_out": view_errors(corrector, test["frames"], test["labels"]),
         "training_views": view_errors(corrector, train["frames"][:1000], train["labels"][:1000]),
