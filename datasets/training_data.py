@@ -27,7 +27,7 @@ __all__ = [
 ]
 
 #: ``--augment-map`` choices.
-AUGMENT_MAPS = ("fitted", "camera", "camera-mean")
+AUGMENT_MAPS = ("fitted", "camera", "camera-mean", "render")
 
 
 def describe(
@@ -39,6 +39,7 @@ def describe(
     task: str = "lift",
     augment_rect: tuple[float, float] | None = None,
     augment_map: str = "fitted",
+    augment_arm: bool = False,
     replan_every: int = 0,
     replan_data: str | Path | None = None,
     replan_names: Sequence[str] | None = None,
@@ -60,6 +61,8 @@ def describe(
         info["augment_rect"] = list(augment_rect)
     if augment_map != "fitted":
         info["augment_map"] = augment_map
+    if augment_arm:
+        info["augment_arm"] = True
     if replan_every:
         info["replan_every"] = replan_every
     if replan_data is not None:
@@ -76,6 +79,7 @@ def lift_training_data(
     augment: int = 0,
     augment_rect: tuple[float, float] | None = None,
     augment_map: str = "fitted",
+    augment_arm: bool = False,
     seed: int = 0,
     replan_every: int = 0,
     replan_data: str | Path | None = None,
@@ -100,7 +104,11 @@ def lift_training_data(
             fitted from the demos' grasp points to their cubes' pixels; ``"camera"``, the
             scene's calibrated camera (:func:`~stablenode_policy.envs.lift.camera_projection`
             of the scene the demos' ``env_args`` describe); ``"camera-mean"``, the camera with
-            the demos' mean grasp offset.
+            the demos' mean grasp offset; ``"render"``, the cube moved in the demo's first
+            MuJoCo state and the scene rendered again, each demo keeping its own grasp offset
+            (:func:`~stablenode_policy.datasets.augment_tasks.task_augment`, as Can's).
+        augment_arm: With ``"render"``: the arm's start pose drawn again as robosuite's reset
+            draws it, the path starting where the hand then is.
         seed: Seed of the synthetic demos (the training seed).
         replan_every: For a policy that re-plans from live frames
             (``StableNODEPolicy(replan_every=...)``): also train on pairs of a later frame and
@@ -138,12 +146,31 @@ def lift_training_data(
         raise ValueError(f"--augment-map must be one of {AUGMENT_MAPS}, got {augment_map!r}")
     if augment_map != "fitted" and not augment:
         raise ValueError("--augment-map needs --augment N")
+    if augment_arm and augment_map != "render":
+        raise ValueError("--augment-arm needs --augment-map render (or --task can)")
+    made = None
     if augment:
-        from stablenode_policy.datasets.augment import augment_demos
-
         where = rect
         if augment_rect is not None:
             where = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
+    if augment and augment_map == "render":
+        import h5py
+
+        from stablenode_policy.datasets.augment_tasks import task_augment
+        from stablenode_policy.envs.env_args import lift_config_from_env_args
+        from stablenode_policy.envs.lift import LiftConfig
+
+        fields, _ = lift_config_from_env_args(demos.env_args) if demos.env_args else ({}, [])
+        with h5py.File(dataset, "r") as f:
+            states = [f[f"data/{name}/states"][0] for name in demos.names]
+        region = tuple(zip(where["x_range"], where["y_range"], strict=True))
+        made = task_augment(
+            "lift", states, demos.eef_pos, demos.gripper, augment, seed,
+            arm=augment_arm, lift_config=LiftConfig(**fields), region=region,
+        )  # fmt: skip
+    elif augment:
+        from stablenode_policy.datasets.augment import augment_demos
+
         project = None
         if augment_map in ("camera", "camera-mean"):
             from stablenode_policy.envs.env_args import lift_config_from_env_args
@@ -154,6 +181,9 @@ def lift_training_data(
         shared = augment_map == "camera-mean"
         demos = augment_demos(demos, augment, where, seed, project, shared)
     frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
+    if made is not None:
+        frames = np.concatenate([frames, made["frames"]])
+        eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
     whole = len(eef_pos)
     shares = None
     replan_names: list[str] = []
@@ -184,6 +214,7 @@ def lift_training_data(
         augment,
         augment_rect=augment_rect,
         augment_map=augment_map,
+        augment_arm=augment_arm,
         replan_every=replan_every,
         replan_data=replan_data,
         replan_names=replan_names,
@@ -209,13 +240,15 @@ def task_training_data(
     *,
     filter_key: str | None = None,
     augment: int = 0,
+    augment_arm: bool = False,
     seed: int = 0,
     replan_every: int = 0,
 ) -> LiftTrainingData:
     """Reads the training set of a Can or Square model: each demo's first frame and its whole
     path (approach, grasp, carry, release, leave) with its gripper channel, and ``augment``
     synthetic demos made from them, the object moved and rendered again
-    (:func:`~stablenode_policy.datasets.augment_tasks.task_augment`, seeded by ``seed``).
+    (:func:`~stablenode_policy.datasets.augment_tasks.task_augment`, seeded by ``seed``; with
+    ``augment_arm``, Can's, the arm's start pose drawn again too).
     With ``replan_every``, also pairs of a later frame of each real demo and the demo's rest,
     every ``replan_every`` steps of the approach (before the first close), as for Lift
     (:func:`lift_training_data`); a rest's heading stays measured from the demo's first step,
@@ -265,12 +298,17 @@ def task_training_data(
 
         with h5py.File(dataset, "r") as f:
             states = [f[f"data/{name}/states"][0] for name in demos.names]
-        made = task_augment(task, states, eef_pos, gripper, augment, seed, yaw)
+        made = task_augment(task, states, eef_pos, gripper, augment, seed, yaw, arm=augment_arm)
         frames = np.concatenate([frames, made["frames"]])
         eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
         yaw = None if yaw is None else yaw + made["yaw"]
     whole, shares = len(eef_pos), None
-    info = describe(dataset, demos.names, filter_key, augment, task=task, replan_every=replan_every)
+    if augment_arm and not augment:
+        raise ValueError("--augment-arm needs --augment N")
+    info = describe(
+        dataset, demos.names, filter_key, augment, task=task, augment_arm=augment_arm,
+        replan_every=replan_every,
+    )  # fmt: skip
     if replan_every:
         picks, shares = [], [1.0] * whole
         rows = zip(demos.names, demos.eef_pos, demos.gripper, strict=True)  # the real demos
@@ -320,6 +358,7 @@ def train_lift_from_file(
     rect: tuple[float, float] | None = None,
     augment_rect: tuple[float, float] | None = None,
     augment_map: str = "fitted",
+    augment_arm: bool = False,
     replan_every: int = 0,
     replan_data: str | Path | None = None,
     task: str = "lift",
@@ -347,6 +386,7 @@ def train_lift_from_file(
             task=task,
             augment_rect=augment_rect,
             augment_map=augment_map,
+            augment_arm=augment_arm,
             replan_every=replan_every,
             replan_data=replan_data,
             replan_names=None if replan_data is None else load_demos(replan_data).names,
@@ -372,6 +412,7 @@ def train_lift_from_file(
             n_demos,
             filter_key=filter_key,
             augment=augment,
+            augment_arm=augment_arm,
             seed=(train_config or LIFT_TRAIN).seed,
             replan_every=replan_every,
         )
@@ -384,6 +425,7 @@ def train_lift_from_file(
             augment=augment,
             augment_rect=augment_rect,
             augment_map=augment_map,
+            augment_arm=augment_arm,
             seed=(train_config or LIFT_TRAIN).seed,
             replan_every=replan_every,
             replan_data=replan_data,

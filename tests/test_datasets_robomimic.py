@@ -480,3 +480,85 @@ def test_truncated_file_and_too_short_demos_are_clear_errors(tmp_path, capsys):
     argv += ["--recipe", "paper"]
     assert cli_main([*argv, "--no-progress"]) == 2
     assert ">= 2 steps" in capsys.readouterr().err
+
+
+@pytest.mark.sim
+def test_rendered_synthetic_lift_demos_move_the_cube_and_draw_the_arm_again(collected):
+    """``--augment-map render``: the cube moved in a demo's first state and rendered where the
+    calibrated camera says a cube there appears; the path keeps the demo's grasp offset from
+    its cube. With ``--augment-arm`` the arm starts in a pose drawn as robosuite's reset draws
+    it, and the path starts where the hand then is and rejoins the demo's bent path."""
+    from stablenode_policy.datasets.augment import cube_centroid
+    from stablenode_policy.datasets.augment_tasks import arm_noise, task_augment
+    from stablenode_policy.envs import make_lift_env
+    from stablenode_policy.envs.lift import LiftConfig, camera_projection, close_sim_env
+    from stablenode_policy.lift.targets import approach_end, bend_weights
+
+    demos = load_demos(collected)
+    pos, grip = np.asarray(demos.eef_pos[0]), np.asarray(demos.gripper[0])
+    with h5py.File(collected, "r") as f:
+        state = f["data/demo_0/states"][0]
+        cube = f["data/demo_0/obs/object"][0, :3]
+    grasp, w = approach_end(grip, pos[:, 2]), bend_weights(pos, grip)
+    region = ((-0.03, -0.03), (0.03, 0.03))
+    project = camera_projection(LiftConfig())
+    still: dict = {}
+    for arm in (False, True):
+        made = task_augment("lift", [state], [pos], [grip], 4, seed=0, arm=arm, region=region)
+        assert made["frames"].shape == (4, 84, 84, 3)
+        assert np.all(np.abs(made["objects"]) <= 0.03)
+        for path, xy, hand, frame in zip(
+            made["eef_pos"], made["objects"], made["hands"], made["frames"], strict=True
+        ):
+            np.testing.assert_allclose(path[grasp, :2] - xy, pos[grasp, :2] - cube[:2], atol=1e-9)
+            np.testing.assert_allclose(path[0], hand, atol=1e-12)
+            np.testing.assert_allclose(path[grasp:], pos[grasp:] + [*(xy - cube[:2]), 0])
+            # the cube's pixels moved from the demo's frame as the camera moves a cube's
+            moved = cube_centroid(frame) - cube_centroid(demos.first_frames[0])
+            assert np.linalg.norm(moved - (project([*xy, cube[2]]) - project(cube))) < 0.5
+            if arm:
+                assert 0.002 < np.linalg.norm(hand - pos[0]) < 0.06
+                # between start and hover the path moves from the new start to the demo's
+                k = int(np.argmax(w > 0.5))
+                shift = np.array([*(xy - cube[:2]), 0])
+                between = pos[k] + w[k] * shift + (1 - w[k]) * (hand - pos[0])
+                np.testing.assert_allclose(path[k], between, atol=1e-12)
+            else:
+                np.testing.assert_allclose(hand, pos[0])
+        if arm:  # the redrawn arm is seen: the frames differ from the unredrawn ones
+            assert not np.array_equal(made["frames"], still["frames"])
+            np.testing.assert_allclose(made["objects"], still["objects"])  # same cubes
+        still = made
+    # the arm's draws are robosuite's: its reset pose plus noise of its magnitude
+    sim_env = make_lift_env()
+    try:
+        robot = sim_env.robots[0]
+        draws = np.array([arm_noise(sim_env, np.random.default_rng(i)) for i in range(400)])
+        noise = draws - np.asarray(robot.init_qpos)
+        assert robot.initialization_noise["type"] == "gaussian"
+        np.testing.assert_allclose(noise.std(0), robot.initialization_noise["magnitude"], rtol=0.2)
+    finally:
+        close_sim_env(sim_env)
+
+
+@pytest.mark.sim
+def test_train_records_rendered_synthetic_demos_and_refuses_the_arm_without_them(
+    collected, tmp_path, capsys
+):
+    from stablenode_policy.checkpoint import load_checkpoint
+
+    tiny = ["--recipe", "paper", "--dataset", str(collected), "--steps", "1", "--samples", "8",
+            "--hidden", "8", "--icnn-hidden", "8", "--flow-hidden", "8",
+            "--channels", "4", "4", "4", "4", "--no-progress"]  # fmt: skip
+    out = tmp_path / "render"
+    argv = ["train", *tiny, "--augment", "2", "--augment-map", "render", "--augment-arm"]
+    assert cli_main([*argv, "--out", str(out)]) == 0
+    made = load_checkpoint(out / "model.pt", kind="lift")["dataset"]
+    assert (made["augment"], made["augment_map"], made["augment_arm"]) == (2, "render", True)
+    # a finished run resumes only with the same synthetic demos
+    assert cli_main([*argv, "--out", str(out), "--resume"]) == 0
+    assert "already trained" in capsys.readouterr().out
+    assert cli_main([*argv[:-1], "--out", str(out), "--resume"]) == 2
+    bad = ["train", *tiny, "--augment", "2", "--augment-arm", "--out", str(tmp_path / "bad")]
+    assert cli_main(bad) == 2
+    assert "--augment-arm needs --augment-map render" in capsys.readouterr().err

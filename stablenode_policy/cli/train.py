@@ -191,7 +191,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="where a synthetic demo's cube is drawn: fitted, an affine map from the demos' "
         "grasp points to their cubes' pixels; camera, the scene's calibrated camera, each "
         "demo's copies keeping its own grasp offset from the cube; camera-mean, the camera with "
-        "the demos' mean grasp offset, so one cube image means one grasp point",
+        "the demos' mean grasp offset, so one cube image means one grasp point; render, the "
+        "cube moved in the demo's first simulator state and the scene rendered again, each "
+        "demo keeping its own grasp offset (as Can's synthetic demos)",
+    )
+    p.add_argument(
+        "--augment-arm",
+        action="store_true",
+        help="with --augment-map render (or --task can): the arm's start pose in each "
+        "synthetic demo drawn again as robosuite's reset draws it, its path starting where the "
+        "hand then is, so a few demos' frames show the arm in as many poses as new scenes do",
     )
     p.add_argument("--resume", action="store_true", help="continue OUT/model.pt")
     add_options(p, "force")
@@ -288,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
             rect=args.rect,
             augment_rect=args.augment_rect,
             augment_map=args.augment_map,
+            augment_arm=args.augment_arm,
             replan_every=args.replan_every,
             replan_data=args.replan_data,
             task=args.task,

@@ -92,10 +92,12 @@ class LiftRecipe:
 
 def recipe_flag(key: str, value: Any) -> list[str]:
     """One setting as command-line tokens: ``("augment_rect", (0.03, 0.03))`` ->
-    ``["--augment-rect", "0.03", "0.03"]``."""
+    ``["--augment-rect", "0.03", "0.03"]``; a switch is its flag when on, nothing when off."""
     flag = "--" + {"encoder_head": "encoder", "nominal_hidden": "hidden"}.get(key, key).replace(
         "_", "-"
     )
+    if isinstance(value, bool):
+        return [flag] if value else []
     if isinstance(value, (tuple, list)):
         return [flag, *map(str, value)]
     return [flag, str(value)]
@@ -113,6 +115,7 @@ BASE: dict[str, Any] = {
     "augment": 0,
     "augment_rect": None,
     "augment_map": "fitted",
+    "augment_arm": False,
     "replan_every": 0,
     "samples": 25,
 }

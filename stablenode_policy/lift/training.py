@@ -189,6 +189,7 @@ def _made_of(info: dict[str, Any]) -> dict[str, Any]:
         "augment": info.get("augment", 0),
         "augment_rect": info.get("augment_rect"),
         "augment_map": info.get("augment_map", "fitted"),
+        "augment_arm": info.get("augment_arm", False),
         "replan_every": info.get("replan_every", 0),
         "replan_data": (info.get("replan_data") or {}).get("names"),
     }
