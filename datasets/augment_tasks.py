@@ -48,7 +48,7 @@ from stablenode_policy.checks import check_int
 from stablenode_policy.lift.rotations import quat_multiply, wrap, yaw_of, yaw_quat
 from stablenode_policy.lift.targets import approach_end, bend_weights
 
-__all__ = ["TURN", "arm_noise", "task_augment"]
+__all__ = ["TURN", "arm_noise", "first_states", "task_augment"]
 
 #: The largest turn of Square's nut in a synthetic demo, radians (30 degrees).
 TURN = math.pi / 6
@@ -74,6 +74,14 @@ def _draw_turn(sim_env: Any, rng: np.random.Generator) -> float:
         if same_grasp and abs(wrap(turned - (place - turn), 2 * math.pi)) < 1e-9:
             return turn
     return 0.0
+
+
+def first_states(dataset: Any, names: Sequence[str]) -> list[np.ndarray]:
+    """Each named demo's first flattened MuJoCo state (robomimic's ``data/<name>/states``)."""
+    import h5py
+
+    with h5py.File(dataset, "r") as f:
+        return [f[f"data/{name}/states"][0] for name in names]
 
 
 def arm_noise(sim_env: Any, rng: np.random.Generator) -> np.ndarray:

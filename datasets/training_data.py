@@ -4,6 +4,11 @@ frame and the rest of its demo (``--replan-every``, ``--replan-data``).
 
 :func:`lift_training_data` returns a :class:`~stablenode_policy.lift.training.LiftTrainingData`
 for :func:`~stablenode_policy.lift.training.train_lift`.
+
+Why one module: a finished run is told from its checkpoint by :func:`describe` alone, without
+building its data again (thousands of synthetic demos are rendered), so the description and
+the two readers that make what it describes (Lift's, the tasks') must agree option by option;
+they are kept side by side, with :func:`train_lift_from_file`, which chooses between them.
 """
 
 from __future__ import annotations
@@ -150,36 +155,31 @@ def lift_training_data(
         raise ValueError("--augment-arm needs --augment-map render (or --task can)")
     made = None
     if augment:
-        where = rect
-        if augment_rect is not None:
-            where = {"x_range": (-hx, hx), "y_range": (-hy, hy)}
-    if augment and augment_map == "render":
-        import h5py
-
-        from stablenode_policy.datasets.augment_tasks import task_augment
-        from stablenode_policy.envs.env_args import lift_config_from_env_args
-        from stablenode_policy.envs.lift import LiftConfig
-
-        fields, _ = lift_config_from_env_args(demos.env_args) if demos.env_args else ({}, [])
-        with h5py.File(dataset, "r") as f:
-            states = [f[f"data/{name}/states"][0] for name in demos.names]
-        region = tuple(zip(where["x_range"], where["y_range"], strict=True))
-        made = task_augment(
-            "lift", states, demos.eef_pos, demos.gripper, augment, seed,
-            arm=augment_arm, lift_config=LiftConfig(**fields), region=region,
-        )  # fmt: skip
-    elif augment:
-        from stablenode_policy.datasets.augment import augment_demos
-
-        project = None
-        if augment_map in ("camera", "camera-mean"):
+        where = rect if augment_rect is None else {"x_range": (-hx, hx), "y_range": (-hy, hy)}
+        scene = None
+        if augment_map != "fitted":  # the demos' scene: its camera, or its simulator
             from stablenode_policy.envs.env_args import lift_config_from_env_args
-            from stablenode_policy.envs.lift import LiftConfig, camera_projection
+            from stablenode_policy.envs.lift import LiftConfig
 
             fields, _ = lift_config_from_env_args(demos.env_args) if demos.env_args else ({}, [])
-            project = camera_projection(LiftConfig(**fields))
-        shared = augment_map == "camera-mean"
-        demos = augment_demos(demos, augment, where, seed, project, shared)
+            scene = LiftConfig(**fields)
+        if augment_map == "render":
+            from stablenode_policy.datasets.augment_tasks import first_states, task_augment
+
+            states = first_states(dataset, demos.names)
+            region = tuple(zip(where["x_range"], where["y_range"], strict=True))
+            made = task_augment(
+                "lift", states, demos.eef_pos, demos.gripper, augment, seed,
+                arm=augment_arm, lift_config=scene, region=region,
+            )  # fmt: skip
+        else:
+            from stablenode_policy.datasets.augment import augment_demos
+            from stablenode_policy.envs.lift import camera_projection
+
+            project = None if scene is None else camera_projection(scene)
+            demos = augment_demos(
+                demos, augment, where, seed, project, augment_map == "camera-mean"
+            )
     frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
     if made is not None:
         frames = np.concatenate([frames, made["frames"]])
@@ -292,12 +292,9 @@ def task_training_data(
     frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
     augment = check_int("--augment", augment, 0)
     if augment:
-        import h5py
+        from stablenode_policy.datasets.augment_tasks import first_states, task_augment
 
-        from stablenode_policy.datasets.augment_tasks import task_augment
-
-        with h5py.File(dataset, "r") as f:
-            states = [f[f"data/{name}/states"][0] for name in demos.names]
+        states = first_states(dataset, demos.names)
         made = task_augment(task, states, eef_pos, gripper, augment, seed, yaw, arm=augment_arm)
         frames = np.concatenate([frames, made["frames"]])
         eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]

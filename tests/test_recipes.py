@@ -63,7 +63,8 @@ def test_train_with_no_flags_is_the_headline_recipe(captured, capsys):
 def test_a_flag_beside_a_recipe_overrides_that_setting_alone(captured):
     six = train(captured, "--recipe", "six-demo")
     assert six["n_demos"] == 6 and six["config"].steps == 6000 and six["augment"] == 1200
-    assert six["overrides"]["gripper"] == "learned" and six["augment_rect"] is None
+    assert six["overrides"]["gripper"] == "learned" and list(six["augment_rect"]) == [0.03, 0.03]
+    assert six["augment_map"] == "render" and six["augment_arm"] is True
     fewer = train(captured, "--recipe", "six-demo", "--steps", "3000")
     assert fewer["config"].steps == 3000
     for call in (fewer, six):

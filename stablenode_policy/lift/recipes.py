@@ -14,7 +14,10 @@ option's own default (:data:`BASE`). Each recipe names the checkpoint it trained
   (``checkpoints/lift120_image.pt``, 1000/1000 on the paper's rectangle);
 - ``wide``: the image recipe with the synthetic cubes drawn over the demos' own rectangle
   (``checkpoints/wide120_image.pt``, from demos on the wide rectangle);
-- ``six-demo``: six demos and 1200 synthetic ones, 6000 steps (``checkpoints/lift6_image.pt``);
+- ``six-demo``: six demos and 1200 synthetic ones rendered by the simulator, the cube moved over
+  +-3 cm and the arm's start pose drawn again as robosuite's reset draws it, 6000 steps
+  (``checkpoints/lift6_image.pt``): with the arm of only six demos in their frames, two of four
+  training seeds planned poorly on new scenes;
 - ``reactive``: the image recipe trained to re-plan from a live frame every 5 steps, 4000 steps
   (``checkpoints/lift120_reactive.pt``; add ``--replan-data`` pushed demos, ``collect --push``);
 - ``paper``: the paper's model as published, one latent coordinate per output, the gripper's
@@ -151,9 +154,8 @@ LIFT_RECIPES: dict[str, LiftRecipe] = {
         ),
         LiftRecipe(
             "six-demo",
-            "six demos and 1200 synthetic ones",
-            {"demos": 6, **{k: v for k, v in _IMAGE.items() if k != "augment_rect"}}
-            | {"steps": 6000},
+            "six demos and 1200 synthetic ones rendered, the arm drawn again",
+            {"demos": 6, **_IMAGE, "steps": 6000, "augment_map": "render", "augment_arm": True},
             "lift6_image.pt",
         ),
         LiftRecipe(
