@@ -200,12 +200,11 @@ def task_augment(
             sim.forward()
             frames[i] = render_frame(sim_env, config.camera, config.image_size)
             path = np.asarray(eef_pos[j], np.float64)
-            hands[i] = path[0]
-            if arm:  # the hand starts where the redrawn arm holds it
-                hands[i] = sim_env._get_observations(force_update=True)["robot0_eef_pos"]
-            start = hands[i] - path[0]
+            # the hand starts where the (redrawn) arm holds it
+            obs = sim_env._get_observations(force_update=True) if arm else None
+            hands[i] = obs["robot0_eef_pos"] if arm else path[0]
             w = weights[j][:, None]
-            paths.append(path + w * shift + (1.0 - w) * start)
+            paths.append(path + w * shift + (1.0 - w) * (hands[i] - path[0]))
             grips.append(np.asarray(gripper[j]))
             if yaw is not None:
                 headings.append(np.asarray(yaw[j], np.float64) + weights[j] * turns[i])

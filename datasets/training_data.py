@@ -272,6 +272,9 @@ def task_training_data(
         raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
     n_demos = None if n_demos is None else check_int("--demos", n_demos, 1)
     replan_every = check_int("--replan-every", replan_every, 0)
+    augment = check_int("--augment", augment, 0)
+    if augment_arm and not augment:
+        raise ValueError("--augment-arm needs --augment N")
     demos = load_demos(dataset, filter_key=filter_key, max_demos=n_demos)
     env_name = demos.env_args.get("env_name")
     if env_name != TASKS[task].env_name:
@@ -290,7 +293,6 @@ def task_training_data(
         yaw = load_headings(dataset, demos.names)
         goal.append(float(np.mean([h[-1] for h in yaw])))
     frames, eef_pos, gripper = demos.first_frames, list(demos.eef_pos), list(demos.gripper)
-    augment = check_int("--augment", augment, 0)
     if augment:
         from stablenode_policy.datasets.augment_tasks import first_states, task_augment
 
@@ -300,8 +302,6 @@ def task_training_data(
         eef_pos, gripper = eef_pos + made["eef_pos"], gripper + made["gripper"]
         yaw = None if yaw is None else yaw + made["yaw"]
     whole, shares = len(eef_pos), None
-    if augment_arm and not augment:
-        raise ValueError("--augment-arm needs --augment N")
     info = describe(
         dataset, demos.names, filter_key, augment, task=task, augment_arm=augment_arm,
         replan_every=replan_every,

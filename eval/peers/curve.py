@@ -115,7 +115,7 @@ def _point(
         workers=workers,
         checkpoint=str(checkpoint),
         progress=False,
-        **({} if wrist is None else {"wrist": str(wrist)}),
+        wrist=None if wrist is None else str(wrist),
         **where,
     )
     return _of_records(records, str(checkpoint), Path(checkpoint).stat().st_size)
