@@ -253,10 +253,34 @@ def test_the_agent_reads_what_robomimics_env_would_give(image_run):
             ob["agentview_image"].transpose(1, 2, 0) * 255, obs["agentview_image"], atol=1e-3
         )
         np.testing.assert_allclose(ob["robot0_eef_pos"], obs["robot0_eef_pos"])
+        torch.manual_seed(0)
         action = agent(obs)
         assert action.shape == (7,) and np.isfinite(action).all()
+        # It acts with oneDNN off, for speed alone: robomimic's policy with it on, from the same
+        # RNN state and observation, gives the same action.
+        agent.reset(obs)
+        torch.manual_seed(0)
+        assert torch.backends.mkldnn.enabled  # and leaves it as it was
+        direct = agent.policy(ob=agent.observation())
+        np.testing.assert_allclose(action, direct, atol=1e-5)
     finally:
         env.close()
+
+
+def test_the_agent_benchmark_times_both_kernels_and_they_act_alike(image_run):
+    """benchmarks/bench_robomimic_agent.py: robomimic's policy with oneDNN on and off, from the
+    same RNN state along a real episode, gives the same actions."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_robomimic_agent.py"
+    spec = importlib.util.spec_from_file_location("bench_robomimic_agent", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    figures = bench.measure(str(sorted(image_run.glob("models/*.pth"))[-1]), steps=12)
+    assert figures["largest action difference"] < 1e-5
+    assert all(figures[f"{part} ms"] > 0 for part in ("observation", "env"))
+    assert figures["oneDNN on / off"] > 0 and torch.backends.mkldnn.enabled
 
 
 def test_missing_wrist_frames_name_the_collect_flag(tmp_path):

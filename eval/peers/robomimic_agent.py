@@ -14,6 +14,11 @@ robomimic 0.3.0's own env wrapper imports ``mujoco_py`` at module level and cann
 robosuite 1.5, so this class is its stand-in on the observation side; the agent, its
 preprocessing and its action are robomimic's.
 
+The agent acts with torch's oneDNN kernels off: for one observation at a time (a batch of one,
+one time step) oneDNN's LSTM costs several times torch's own (BC-RNN image: 87 ms against 13 ms
+of CPU per step here, the same action), while in training, on batches, oneDNN is the faster, so
+training keeps it.
+
 Example::
 
     agent = RobomimicAgent("runs/bc_rnn_image/models/model_step_0004000.pth")
@@ -146,4 +151,13 @@ class RobomimicAgent:
     def __call__(self, obs: Mapping[str, Any] | None = None) -> np.ndarray:
         """The action for the env's current state, float64 ``(7,)``; ``obs`` is not read (the
         agent renders what it needs)."""
-        return np.asarray(self.policy(ob=self.observation()), dtype=np.float64)
+        import torch
+
+        ob = self.observation()
+        onednn = torch.backends.mkldnn.enabled
+        torch.backends.mkldnn.enabled = False  # the module docstring says why
+        try:
+            action = self.policy(ob=ob)
+        finally:
+            torch.backends.mkldnn.enabled = onednn
+        return np.asarray(action, dtype=np.float64)
