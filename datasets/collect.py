@@ -335,7 +335,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep the demos of a collection that stops (in .NAME.partial beside --out) and "
         "go on from them when run again with the same options: the same file as one "
-        "uninterrupted run",
+        "uninterrupted run; run again once it is done, it keeps the file",
     )
     add_options(parser, "no_progress")
 
@@ -344,8 +344,13 @@ def run(args: argparse.Namespace) -> int:
     """Runs ``stablenode collect``; bad options raise ``ValueError``."""
     if args.out is None:
         args.out = Path(f"runs/datasets/{args.task}_scripted.hdf5")
-    if args.out.exists() and not args.force:
-        raise ValueError(f"--out {args.out} exists; pass --force to replace it")
+    if args.force and args.resume:
+        raise ValueError("--force replaces --out and --resume keeps it: pass one of them")
+    if args.out.exists() and not args.force and not args.resume:
+        raise ValueError(
+            f"--out {args.out} exists; pass --force to replace it, or --resume to keep it "
+            "if it holds these demos"
+        )
     if args.out.suffix not in (".hdf5", ".h5"):
         raise ValueError(f"--out must end in .hdf5 or .h5, got {args.out}")
     if args.grasp_outward and args.task != "square":
@@ -387,7 +392,8 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
     )
     print(
-        f"wrote {summary.demos} demos ({summary.total_samples} steps) to {summary.path}; "
+        f"{'kept' if summary.kept else 'wrote'} {summary.demos} demos ({summary.total_samples} "
+        f"steps) {'at' if summary.kept else 'to'} {summary.path}; "
         f"scripted success {summary.demos}/{summary.attempts} = {summary.success_rate:.1%}"
     )
     return 0
@@ -428,8 +434,9 @@ def _run_task(args: argparse.Namespace) -> int:
         resume=args.resume,
     )
     print(
-        f"wrote {summary.demos} {args.task} demos ({summary.total_samples} steps) to "
-        f"{summary.path}; scripted success {summary.demos}/{summary.attempts} = "
+        f"{'kept' if summary.kept else 'wrote'} {summary.demos} {args.task} demos "
+        f"({summary.total_samples} steps) {'at' if summary.kept else 'to'} {summary.path}; "
+        f"scripted success {summary.demos}/{summary.attempts} = "
         f"{summary.success_rate:.1%}"
     )
     return 0

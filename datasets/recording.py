@@ -55,12 +55,14 @@ class CollectSummary:
         demos: Demos written.
         attempts: Episodes run, failures included.
         total_samples: Steps over all demos (``data.attrs["total"]``).
+        kept: Whether the file was a finished collection, found and kept as it was.
     """
 
     path: Path
     demos: int
     attempts: int
     total_samples: int
+    kept: bool = False
 
     @property
     def success_rate(self) -> float:
@@ -174,6 +176,29 @@ def write_record(w: RobomimicWriter, record: dict[str, Any], attrs: dict[str, An
     )
 
 
+def finished_collection(out: str | Path, env_args: dict[str, Any], n_demos: int) -> CollectSummary:
+    """The summary of the finished collection at ``out`` if it holds ``n_demos`` demos of these
+    ``env_args`` (a collection run again with ``resume`` once it is done); else ``ValueError``."""
+    import json
+
+    import h5py
+
+    with h5py.File(out, "r") as f:
+        held = json.loads(f["data"].attrs.get("env_args", "{}"))
+        names = list(f["data"])
+        total = int(f["data"].attrs.get("total", 0))
+        attempts = [int(f["data"][n].attrs.get("stablenode_attempt", -1)) for n in names]
+    wanted = json.loads(json.dumps(env_args))
+    if held != wanted or len(names) != n_demos:
+        differ = sorted(k for k in held.keys() | wanted.keys() if held.get(k) != wanted.get(k))
+        what = f"{', '.join(differ)} differ" if differ else f"{len(names)} demos, not {n_demos}"
+        raise ValueError(
+            f"{out} holds a finished collection with other settings ({what}); pass --force to "
+            "replace it, or choose another --out"
+        )
+    return CollectSummary(Path(out), len(names), max(attempts, default=-1) + 1, total, kept=True)
+
+
 def record_demos(
     out: str | Path,
     env_args: dict[str, Any],
@@ -196,10 +221,13 @@ def record_demos(
     ``stablenode_attempt = i``); the file is complete only when renamed at the end. With
     ``resume`` an interrupted collection of the same ``env_args`` goes on from the attempt
     after its last demo (:class:`~.robomimic.RobomimicWriter`), so the file is the one an
-    uninterrupted collection writes. Too few successes: ``ValueError(shortfall(kept,
+    uninterrupted collection writes, and a collection that finished is found at ``out`` and
+    kept as it is (:func:`finished_collection`). Too few successes: ``ValueError(shortfall(kept,
     tried))``."""
     from tqdm import tqdm
 
+    if resume and Path(out).exists():
+        return finished_collection(out, env_args, n_demos)
     with RobomimicWriter(out, env_args, resume=resume) as w:
         kept = len(w.names)
         if kept > n_demos:

@@ -12,6 +12,7 @@ import pytest
 
 from stablenode_policy.cli import main as cli_main
 from stablenode_policy.datasets import DemoFileError, RobomimicWriter, load_demos
+from stablenode_policy.records import file_sha256
 
 LOW_DIM = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
@@ -129,7 +130,9 @@ def test_demos_record_the_whole_lift_and_stop_at_success_cuts_them(collected, tm
 
 
 @pytest.mark.sim
-def test_an_interrupted_collection_resumes_to_the_same_file(collected, tmp_path, monkeypatch):
+def test_an_interrupted_collection_resumes_to_the_same_file(
+    collected, tmp_path, monkeypatch, capsys
+):
     # --resume keeps the demos of a collection that stops (Ctrl-C here, as a session's end)
     # and goes on after them. Attempt i has the same seed and style for any number of
     # workers and demos are kept in attempt order, so two processes, stopped and resumed,
@@ -170,6 +173,20 @@ def test_an_interrupted_collection_resumes_to_the_same_file(collected, tmp_path,
                 np.testing.assert_array_equal(a[key][()], b[key][()])
         for key in ("train", "valid"):
             assert f[f"mask/{key}"][()].tolist() == g[f"mask/{key}"][()].tolist()
+    # Run again once done, it keeps the finished file as it is (a script that collects with
+    # --resume can run twice); other settings, or more demos, are refused by name.
+    digest = file_sha256(path)
+    capsys.readouterr()
+    assert cli_main([*argv, "--seed", "0"]) == 0
+    assert "kept 2 demos" in capsys.readouterr().out
+    assert file_sha256(path) == digest and not partial.exists()
+    assert cli_main([*argv, "--seed", "1"]) == 2
+    assert "other settings" in capsys.readouterr().err
+    assert cli_main([*argv[:2], "3", *argv[3:], "--seed", "0"]) == 2
+    assert "2 demos, not 3" in capsys.readouterr().err
+    assert cli_main([*argv, "--seed", "0", "--force"]) == 2
+    assert "pass one of them" in capsys.readouterr().err
+    assert file_sha256(path) == digest
 
 
 def test_a_resumed_writer_drops_a_half_written_demo_and_keeps_the_rest(tmp_path):
