@@ -28,7 +28,7 @@ def measure(checkpoint: str, steps: int = 40, seed: int = 0) -> dict[str, float]
 
     from stablenode_policy.envs.lift import LiftEnv
     from stablenode_policy.envs.tasks import TASKS, TaskEnv
-    from stablenode_policy.eval.peers.robomimic_agent import RobomimicAgent
+    from stablenode_policy.eval.peers.robomimic_agent import RobomimicAgent, onednn
 
     torch.set_num_threads(1)
     agent = RobomimicAgent(checkpoint)
@@ -48,15 +48,14 @@ def measure(checkpoint: str, steps: int = 40, seed: int = 0) -> dict[str, float]
             state = agent.policy.policy._rnn_hidden_state
             counter = agent.policy.policy._rnn_counter
             actions = {}
-            for onednn in (True, False):
+            for enabled in (True, False):
                 agent.policy.policy._rnn_hidden_state = state
                 agent.policy.policy._rnn_counter = counter
-                torch.backends.mkldnn.enabled = onednn
                 torch.manual_seed(0)
                 t0 = time.process_time()
-                actions[onednn] = np.asarray(agent.policy(ob=ob), dtype=np.float64)
-                cpu[f"policy, oneDNN {'on' if onednn else 'off'}"] += time.process_time() - t0
-            torch.backends.mkldnn.enabled = True
+                with onednn(enabled):
+                    actions[enabled] = np.asarray(agent.policy(ob=ob), dtype=np.float64)
+                cpu[f"policy, oneDNN {'on' if enabled else 'off'}"] += time.process_time() - t0
             worst = max(worst, float(np.abs(actions[True] - actions[False]).max()))
             t0 = time.process_time()
             obs, _, terminated, truncated, _ = env.step(actions[False])
@@ -65,7 +64,6 @@ def measure(checkpoint: str, steps: int = 40, seed: int = 0) -> dict[str, float]
                 obs, _ = env.reset(seed=seed + 1)
                 agent.reset(obs)
     finally:
-        torch.backends.mkldnn.enabled = True
         env.close()
     out = {f"{key} ms": 1000.0 * value / steps for key, value in cpu.items()}
     out["oneDNN on / off"] = cpu["policy, oneDNN on"] / max(cpu["policy, oneDNN off"], 1e-12)

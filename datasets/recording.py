@@ -18,7 +18,7 @@ import numpy as np
 from stablenode_policy.envs.scene import close_sim_env, render_frame
 from stablenode_policy.lift.wrist import WRIST_CAMERA
 
-from .robomimic import RobomimicWriter
+from .robomimic import RobomimicWriter, differing_keys
 
 __all__ = [
     "LOW_DIM_KEYS",
@@ -190,7 +190,7 @@ def finished_collection(out: str | Path, env_args: dict[str, Any], n_demos: int)
         attempts = [int(f["data"][n].attrs.get("stablenode_attempt", -1)) for n in names]
     wanted = json.loads(json.dumps(env_args))
     if held != wanted or len(names) != n_demos:
-        differ = sorted(k for k in held.keys() | wanted.keys() if held.get(k) != wanted.get(k))
+        differ = differing_keys(held, wanted)
         what = f"{', '.join(differ)} differ" if differ else f"{len(names)} demos, not {n_demos}"
         raise ValueError(
             f"{out} holds a finished collection with other settings ({what}); pass --force to "

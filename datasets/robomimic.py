@@ -369,6 +369,11 @@ def _parse_env_args(path: str, raw: Any) -> dict[str, Any]:
     return env_args
 
 
+def differing_keys(held: Mapping[str, Any], wanted: Mapping[str, Any]) -> list[str]:
+    """The keys whose values differ between two ``env_args`` (either missing one counts)."""
+    return sorted(k for k in held.keys() | wanted.keys() if held.get(k) != wanted.get(k))
+
+
 class RobomimicWriter:
     """Writes demos in robomimic's schema, atomically.
 
@@ -449,7 +454,7 @@ class RobomimicWriter:
         wanted = json.loads(self._env_args)
         if held != wanted:
             self._file.close()
-            differ = sorted(k for k in held.keys() | wanted.keys() if held.get(k) != wanted.get(k))
+            differ = differing_keys(held, wanted)
             raise ValueError(
                 f"{self._tmp} holds demos collected with other settings ({', '.join(differ)} "
                 f"differ); remove it, or collect without --resume"

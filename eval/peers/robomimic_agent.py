@@ -31,15 +31,29 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
 
-__all__ = ["RobomimicAgent", "is_robomimic_checkpoint", "read_robomimic_checkpoint"]
+__all__ = ["RobomimicAgent", "is_robomimic_checkpoint", "onednn", "read_robomimic_checkpoint"]
 
 _KEYS = ("model", "config", "algo_name", "env_metadata", "shape_metadata")
+
+
+@contextlib.contextmanager
+def onednn(enabled: bool) -> Iterator[None]:
+    """torch's oneDNN kernels on or off inside the block, as they were after it."""
+    import torch
+
+    before = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = enabled
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = before
 
 
 def read_robomimic_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any] | None:
@@ -151,13 +165,7 @@ class RobomimicAgent:
     def __call__(self, obs: Mapping[str, Any] | None = None) -> np.ndarray:
         """The action for the env's current state, float64 ``(7,)``; ``obs`` is not read (the
         agent renders what it needs)."""
-        import torch
-
         ob = self.observation()
-        onednn = torch.backends.mkldnn.enabled
-        torch.backends.mkldnn.enabled = False  # the module docstring says why
-        try:
+        with onednn(False):  # the module docstring says why
             action = self.policy(ob=ob)
-        finally:
-            torch.backends.mkldnn.enabled = onednn
         return np.asarray(action, dtype=np.float64)
