@@ -135,8 +135,8 @@ def test_an_interrupted_collection_resumes_to_the_same_file(
 ):
     # --resume keeps the demos of a collection that stops (Ctrl-C here, as a session's end)
     # and goes on after them. Attempt i has the same seed and style for any number of
-    # workers and demos are kept in attempt order, so two processes, stopped and resumed,
-    # write what the one-process fixture wrote in one go: the same seed, the same demos.
+    # workers and demos are kept in attempt order, so a collection stopped in one process and
+    # resumed in two writes what the one-process fixture wrote in one go: the same demos.
     from stablenode_policy.datasets import recording
 
     path, partial = tmp_path / "resumed.hdf5", tmp_path / ".resumed.hdf5.partial"
@@ -150,7 +150,8 @@ def test_an_interrupted_collection_resumes_to_the_same_file(
         real(w, record, attrs)
 
     monkeypatch.setattr(recording, "write_record", stops_at_the_second)
-    assert cli_main([*argv, "--seed", "0"]) == 130
+    one_process = [*argv[:-1], "1"]
+    assert cli_main([*one_process, "--seed", "0"]) == 130
     assert not path.exists()
     with h5py.File(partial, "r") as f:
         assert list(f["data"]) == ["demo_0"] and "mask" not in f

@@ -220,20 +220,6 @@ def test_import_registers_without_simulator():
 
 
 @pytest.mark.sim
-def test_gymnasium_make_by_module_id_with_no_prior_import():
-    code = (
-        "import gymnasium, numpy as np;"
-        "env = gymnasium.make('stablenode_policy:StableNODE/Lift-v0', horizon=3);"
-        "obs, info = env.reset(seed=0);"
-        "assert obs['agentview_image'].shape == (84, 84, 3) and not info['is_success'];"
-        "flags = [env.step(np.zeros(7, np.float32))[3] for _ in range(3)];"
-        "assert flags == [False, False, True], flags;"
-        "env.close()"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
-
-
-@pytest.mark.sim
 def test_passes_gymnasium_env_checker(env):
     from gymnasium.utils.env_checker import check_env
 

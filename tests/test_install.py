@@ -131,12 +131,19 @@ def test_every_public_name_resolves():
 @pytest.mark.sim
 @pytest.mark.parametrize("module", ["stablenode_policy", "stablenode_policy.envs"])
 def test_gymnasium_makes_the_env_by_its_module_prefix_alone(module):
+    # a fresh interpreter, nothing imported but gymnasium: the prefix alone registers the env,
+    # and it resets, observes and truncates at the horizon asked for
     code = (
-        "import gymnasium as gym; "
-        f"env = gym.make('{module}:StableNODE/Lift-v0'); print(type(env.unwrapped).__name__); "
+        "import gymnasium, numpy as np;"
+        f"env = gymnasium.make('{module}:StableNODE/Lift-v0', horizon=3);"
+        "print(type(env.unwrapped).__name__);"
+        "obs, info = env.reset(seed=0);"
+        "assert obs['agentview_image'].shape == (84, 84, 3) and not info['is_success'];"
+        "flags = [env.step(np.zeros(7, np.float32))[3] for _ in range(3)];"
+        "assert flags == [False, False, True], flags;"
         "env.close()"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "LiftEnv"
 
