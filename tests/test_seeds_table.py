@@ -59,3 +59,23 @@ def test_rows_of_other_trials_or_one_seed_twice_are_refused(monkeypatch, capsys)
     with pytest.raises(SystemExit):
         seeds.main([str(ROOT / "docs")])
     assert "no checkpoint/run.json" in capsys.readouterr().err
+
+
+def test_the_wide_seeds_give_their_committed_table(capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    wide = [
+        f"{R / 'wide'}={C / 'wide120_image.pt'}",
+        f"{R / 'wide_seeds' / 'seed1'}={C / 'wide120_image_seed1.pt'}",
+        f"{R / 'wide_seeds' / 'seed2'}={C / 'wide120_image_seed2.pt'}",
+    ]
+    rows = seeds.seed_rows(wide)
+    assert [(r["seed"], r["successes"], r["median_steps"]) for r in rows] == [
+        (0, 1000, 49.0),
+        (1, 996, 45.0),
+        (2, 997, 52.0),
+    ]
+    assert seeds.main(wide) == 0
+    printed = capsys.readouterr().out
+    assert printed in (R / "wide_seeds" / "summary.md").read_text()  # the table as committed
+    with pytest.raises(ValueError, match="holds other trials than"):
+        seeds.seed_rows([wide[1], HEADLINE[2]])  # the paper's rectangle
