@@ -79,3 +79,22 @@ def test_the_wide_seeds_give_their_committed_table(capsys, monkeypatch):
     assert printed in (R / "wide_seeds" / "summary.md").read_text()  # the table as committed
     with pytest.raises(ValueError, match="holds other trials than"):
         seeds.seed_rows([wide[1], HEADLINE[2]])  # the paper's rectangle
+
+
+def test_the_multi_operator_seeds_give_their_committed_table(capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    mh = [
+        f"{R / 'mh'}={C / 'lift120_mh_image.pt'}",
+        f"{R / 'mh_seeds' / 'seed1'}={C / 'lift120_mh_image_seed1.pt'}",
+        f"{R / 'mh_seeds' / 'seed2'}={C / 'lift120_mh_image_seed2.pt'}",
+    ]
+    rows = seeds.seed_rows(mh)
+    assert [(r["seed"], r["successes"], r["median_steps"]) for r in rows] == [
+        (0, 1000, 125.0),
+        (1, 1000, 118.0),
+        (2, 1000, 123.0),
+    ]
+    assert seeds.main(mh) == 0
+    assert capsys.readouterr().out in (R / "mh_seeds" / "summary.md").read_text()
+    with pytest.raises(ValueError, match="holds other trials than"):
+        seeds.seed_rows([mh[1], HEADLINE[2]])  # horizon 200, not 500
