@@ -187,6 +187,28 @@ def test_two_runs_of_one_folder_name_are_refused(tmp_path):
         peer_curve.training_curve(tmp_path / "curve", runs)
 
 
+def test_two_runs_of_one_agent_are_told_apart_by_folder(tmp_path, monkeypatch):
+    first = fake_run(tmp_path / "a", [3700])
+    second = fake_run(tmp_path / "b", [3700]).rename(tmp_path / "b" / "bc_rnn_image_2")
+    other = fake_run(tmp_path / "c", [3700]).rename(tmp_path / "c" / "bc_rnn_low_dim")
+    meta = {"kind": "low_dim", "backbone": None}
+    (other / "meta.json").write_text(json.dumps(meta))
+
+    def point(out, name, checkpoint, *rest):
+        return {"checkpoint": str(checkpoint), "trials": 50, "successes": 1,
+                "wilson95": [0.0, 0.1], "errors": 0, "policy_ms_per_step": 1.0}  # fmt: skip
+
+    monkeypatch.setattr(peer_curve, "_point", point)
+    curve = peer_curve.training_curve(tmp_path / "curve", [first, second, other], trials=50)
+    assert [p["label"] for p in curve["peers"].values()] == [
+        "BC-RNN image (ShallowConv), bc_rnn_image",
+        "BC-RNN image (ShallowConv), bc_rnn_image_2",
+        "BC-RNN low-dim (object state)",
+    ]
+    table = (tmp_path / "curve" / "curve.md").read_text()
+    assert "| BC-RNN image (ShallowConv), bc_rnn_image_2 | `model_step_0001000.pth` |" in table
+
+
 def test_a_wrist_corrector_is_evaluated_with_the_plans_and_adds_its_cost(tmp_path, monkeypatch):
     from stablenode_policy.lift.wrist import WristCorrector, save_wrist
 

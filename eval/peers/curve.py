@@ -214,6 +214,10 @@ def training_curve(
             points.append({"step": saved["step"], "cpu_s": saved["cpu_s"], **point})
             print(f"{label} step {saved['step']}: {point['successes']}/{point['trials']}")
         curve["peers"][run.name] = {"label": label, "meta": meta, "points": points}
+    labels = [peer["label"] for peer in curve["peers"].values()]
+    for name, peer in curve["peers"].items():  # two runs of one agent: told apart by folder
+        if labels.count(peer["label"]) > 1:
+            peer["label"] += f", {name}"
     extra = 0.0 if wrist is None else wrist_cost(wrist)
     for checkpoint in map(Path, stablenode):
         cost = stablenode_cost(checkpoint)
