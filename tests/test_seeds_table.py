@@ -61,40 +61,28 @@ def test_rows_of_other_trials_or_one_seed_twice_are_refused(monkeypatch, capsys)
     assert "no checkpoint/run.json" in capsys.readouterr().err
 
 
-def test_the_wide_seeds_give_their_committed_table(capsys, monkeypatch):
+@pytest.mark.parametrize(
+    ("seed0", "folder", "stem", "expected"),
+    [
+        # the wide rectangle; refused beside the paper's rectangle
+        ("wide", "wide_seeds", "wide120_image", [(0, 1000, 49.0), (1, 996, 45.0), (2, 997, 52.0)]),
+        # multi-operator demos; refused beside horizon 200's trials (theirs are 500)
+        ("mh", "mh_seeds", "lift120_mh_image",
+         [(0, 1000, 125.0), (1, 1000, 118.0), (2, 1000, 123.0)]),
+    ],
+)  # fmt: skip
+def test_a_rows_seeds_give_their_committed_table(
+    seed0, folder, stem, expected, capsys, monkeypatch
+):
     monkeypatch.chdir(ROOT)
-    wide = [
-        f"{R / 'wide'}={C / 'wide120_image.pt'}",
-        f"{R / 'wide_seeds' / 'seed1'}={C / 'wide120_image_seed1.pt'}",
-        f"{R / 'wide_seeds' / 'seed2'}={C / 'wide120_image_seed2.pt'}",
+    specs = [
+        f"{R / seed0}={C / f'{stem}.pt'}",
+        f"{R / folder / 'seed1'}={C / f'{stem}_seed1.pt'}",
+        f"{R / folder / 'seed2'}={C / f'{stem}_seed2.pt'}",
     ]
-    rows = seeds.seed_rows(wide)
-    assert [(r["seed"], r["successes"], r["median_steps"]) for r in rows] == [
-        (0, 1000, 49.0),
-        (1, 996, 45.0),
-        (2, 997, 52.0),
-    ]
-    assert seeds.main(wide) == 0
-    printed = capsys.readouterr().out
-    assert printed in (R / "wide_seeds" / "summary.md").read_text()  # the table as committed
+    rows = seeds.seed_rows(specs)
+    assert [(r["seed"], r["successes"], r["median_steps"]) for r in rows] == expected
+    assert seeds.main(specs) == 0
+    assert capsys.readouterr().out in (R / folder / "summary.md").read_text()  # as committed
     with pytest.raises(ValueError, match="holds other trials than"):
-        seeds.seed_rows([wide[1], HEADLINE[2]])  # the paper's rectangle
-
-
-def test_the_multi_operator_seeds_give_their_committed_table(capsys, monkeypatch):
-    monkeypatch.chdir(ROOT)
-    mh = [
-        f"{R / 'mh'}={C / 'lift120_mh_image.pt'}",
-        f"{R / 'mh_seeds' / 'seed1'}={C / 'lift120_mh_image_seed1.pt'}",
-        f"{R / 'mh_seeds' / 'seed2'}={C / 'lift120_mh_image_seed2.pt'}",
-    ]
-    rows = seeds.seed_rows(mh)
-    assert [(r["seed"], r["successes"], r["median_steps"]) for r in rows] == [
-        (0, 1000, 125.0),
-        (1, 1000, 118.0),
-        (2, 1000, 123.0),
-    ]
-    assert seeds.main(mh) == 0
-    assert capsys.readouterr().out in (R / "mh_seeds" / "summary.md").read_text()
-    with pytest.raises(ValueError, match="holds other trials than"):
-        seeds.seed_rows([mh[1], HEADLINE[2]])  # horizon 200, not 500
+        seeds.seed_rows([specs[1], HEADLINE[2]])  # the headline's trials
